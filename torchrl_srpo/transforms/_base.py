@@ -1,0 +1,55 @@
+"""Common base of the SRPO batch transforms."""
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
+
+__all__ = ["TrajectoryBatchTransform"]
+
+
+class TrajectoryBatchTransform(Transform):
+    """A transform that works on whole batches of trajectories, never inside an environment.
+
+    SRPO needs whole trajectories (their returns and the ranks of their steps), which an env
+    step never sees. Like torchrl's :class:`~torchrl.envs.transforms.Reward2GoTransform`, these
+    transforms therefore refuse to be appended to an environment. They run
+
+    * called directly on a collected batch, before the advantage is computed;
+    * inside a :class:`~torchrl.envs.transforms.Compose`;
+    * at replay-buffer write time, with ``rb.append_transform(t, invert=True)`` (the forward
+      pass then runs in ``extend``, and sampling leaves the stored values untouched).
+
+    Subclasses implement :meth:`_apply_batch`.
+    """
+
+    ENV_ERR = (
+        "{name} works on batches of whole trajectories and cannot be appended to an environment. "
+        "Call it on the collected batch (or inside Compose), or add it to a replay buffer with "
+        "`rb.append_transform(transform, invert=True)` so that it runs when data is written."
+    )
+
+    def _env_error(self) -> ValueError:
+        return ValueError(self.ENV_ERR.format(name=type(self).__name__))
+
+    def set_container(self, container) -> None:
+        if isinstance(container, EnvBase) or getattr(container, "parent", None) is not None:
+            raise self._env_error()
+        super().set_container(container)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        raise self._env_error()
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        raise self._env_error()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply_batch(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Identity on the inverse path: with `append_transform(..., invert=True)` the replay
+        # buffer calls `forward` at write time and this at sample time.
+        return tensordict
+
+    def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError

@@ -1,0 +1,248 @@
+"""Rank-based step-level credit assignment of SRPO (paper Sec. IV-B, Eqs. 5-9)."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives.value.functional import reward2go
+
+from torchrl_srpo.transforms._base import TrajectoryBatchTransform
+from torchrl_srpo.transforms._segments import (
+    TrajectorySegments,
+    read_step_tensor,
+    segment_batch,
+    write_step_tensor,
+)
+
+__all__ = ["RankCreditAssignment", "average_ranks", "rank_weights"]
+
+PROXIES = ("reward", "return_to_go", "advantage")
+CREDITS = ("rank", "uniform")
+
+
+def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.Tensor:
+    """Ascending ranks of ``values`` within each segment, ties sharing their average rank.
+
+    Ranks start at 1 (the lowest value of the segment) and end at the segment's length. One
+    lexicographic sort by (segment, value) serves all segments at once.
+
+    Args:
+        values: ``[M]`` per-step values (the proxy).
+        segments: the batch's segmentation.
+
+    Returns:
+        ``[M]`` float ranks.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_srpo.transforms._segments import segment_batch
+        >>> td = TensorDict({("next", "done"): torch.tensor([0, 0, 1, 0, 1]).bool()}, [5])
+        >>> average_ranks(torch.tensor([3.0, 1.0, 3.0, 5.0, 2.0]), segment_batch(td))
+        tensor([2.5000, 1.0000, 2.5000, 2.0000, 1.0000])
+    """
+    num_steps = values.numel()
+    if num_steps == 0:
+        return values.new_zeros(0)
+    # Stable sort by value, then stable sort by segment: a lexicographic (segment, value) order.
+    by_value = torch.sort(values, stable=True).indices
+    order = by_value[torch.sort(segments.segment_ids[by_value], stable=True).indices]
+    sorted_segments = segments.segment_ids[order]
+    sorted_values = values[order]
+    # Segments are contiguous in flat order, so in sorted order segment s still occupies
+    # [starts[s], starts[s] + lengths[s]).
+    flat_index = torch.arange(num_steps, device=values.device)
+    ordinal = flat_index - segments.starts[sorted_segments]  # 0-based rank within the segment
+    new_group = torch.ones(num_steps, dtype=torch.bool, device=values.device)
+    new_group[1:] = (sorted_segments[1:] != sorted_segments[:-1]) | (sorted_values[1:] != sorted_values[:-1])
+    group_ids = torch.cumsum(new_group.long(), 0) - 1
+    group_first = ordinal[new_group]
+    group_size = torch.bincount(group_ids)
+    tied_rank = group_first.to(values.dtype) + (group_size.to(values.dtype) + 1) / 2
+    ranks = torch.empty_like(values)
+    ranks[order] = tied_rank[group_ids]
+    return ranks
+
+
+def rank_weights(
+    ranks: torch.Tensor, scores: torch.Tensor, segments: TrajectorySegments, power: float = 1.0
+) -> torch.Tensor:
+    """Step weights of Eqs. 6-7 with ``rho(k) = k**power``; ``1/T`` where the score is 0.
+
+    High ranks are emphasised when a trajectory's score is positive, low ranks when negative.
+    Weights are non-negative and sum to one over each segment.
+
+    Args:
+        ranks: ``[M]`` ascending ranks (1 = lowest).
+        scores: ``[M]`` the trajectory score broadcast to its steps.
+        segments: the batch's segmentation.
+        power: the exponent ``p`` of ``rho``; 1 gives the closed form of Eq. 8.
+    """
+    lengths = segments.broadcast(segments.lengths).to(ranks.dtype)
+    emphasised = torch.where(scores < 0, lengths - ranks + 1, ranks)
+    rho = emphasised.pow(power)
+    weights = rho / segments.broadcast(segments.segment_sum(rho))
+    return torch.where(scores == 0, 1.0 / lengths, weights)
+
+
+class RankCreditAssignment(TrajectoryBatchTransform):
+    """Spreads each trajectory's self-reflection score over its steps and shapes the reward.
+
+    Reads the per-step score ``g`` written by :class:`SelfReflectionScore` and computes weights
+    ``w`` from the ascending ranks of a per-step proxy within each trajectory (ties get their
+    average rank), with ``rho(k) = k**power`` (Eqs. 6-7; Eq. 8 for ``power=1``): high ranks get
+    more weight when ``g > 0``, low ranks when ``g < 0``, and ``w = 1/T`` when ``g = 0``. The
+    weights of a trajectory sum to one, so its total shaping is ``lam * g``. It writes the
+    weights and the shaped reward ``r + lam * g * w`` (Eq. 9) to a *new* key, so the
+    environment's reward is never rewritten. Point the loss at it, e.g.
+    ``ClipPPOLoss(...).set_keys(reward="shaped_reward")`` (GAE then reads
+    ``("next", "shaped_reward")``).
+
+    Steps whose ``valid`` entry is ``False`` (trajectories cut by the batch, see
+    :class:`SelfReflectionScore`) get weight 0 and keep their raw reward.
+
+    Args:
+        lam: the reflection coefficient ``lambda >= 0``.
+        proxy: what orders the steps: ``"reward"`` (default), ``"return_to_go"``
+            (discounted with ``gamma``) or ``"advantage"`` (reads ``advantage_key``, so the
+            advantage must have been computed before this transform runs).
+        power: exponent ``p > 0`` of ``rho(k) = k**p``.
+        credit: ``"rank"`` (default) or ``"uniform"`` (``w = 1/T`` always: the paper's
+            trajectory-level shaping ablation).
+        gamma: discount of the ``"return_to_go"`` proxy (required for it).
+        max_shaping: if given, ``lam * g * w`` is clipped to ``[-max_shaping, max_shaping]``
+            (the paper's practical note iii).
+        in_keys: ``[reward_key, score_key, valid_key]``. Defaults to
+            ``[("next", "reward"), "srpo_score", "srpo_valid"]``. A missing valid key means all
+            steps are valid.
+        out_keys: ``[weight_key, shaped_reward_key]``. Defaults to
+            ``["srpo_weight", ("next", "shaped_reward")]``.
+        advantage_key: key of the advantage proxy. Defaults to ``"advantage"``.
+        done_keys: keys marking the last step of a trajectory. Defaults to
+            ``[("next", "done"), ("next", "truncated")]``.
+        traj_key: per-step trajectory ids, used when present. Defaults to
+            ``("collector", "traj_ids")``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(
+        ...     {"next": {"reward": torch.tensor([[0.0], [2.0], [1.0]]),
+        ...               "done": torch.tensor([[False], [False], [True]])},
+        ...      "srpo_score": torch.full((3, 1), 1.5)},
+        ...     batch_size=[3],
+        ... )
+        >>> td = RankCreditAssignment(lam=1.0)(td)
+        >>> td["srpo_weight"].squeeze(-1)  # ranks 1, 3, 2 -> rank / (T (T + 1) / 2)
+        tensor([0.1667, 0.5000, 0.3333])
+        >>> td["next", "shaped_reward"].squeeze(-1)
+        tensor([0.2500, 2.7500, 1.5000])
+    """
+
+    def __init__(
+        self,
+        lam: float,
+        proxy: str = "reward",
+        power: float = 1.0,
+        credit: str = "rank",
+        *,
+        gamma: float | None = None,
+        max_shaping: float | None = None,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        advantage_key: NestedKey = "advantage",
+        done_keys: Sequence[NestedKey] | None = None,
+        traj_key: NestedKey | None = ("collector", "traj_ids"),
+    ) -> None:
+        if not lam >= 0:
+            raise ValueError(f"RankCreditAssignment: lam must be >= 0, got lam={lam}.")
+        if proxy not in PROXIES:
+            raise ValueError(f"RankCreditAssignment: proxy must be one of {PROXIES}, got proxy={proxy!r}.")
+        if credit not in CREDITS:
+            raise ValueError(f"RankCreditAssignment: credit must be one of {CREDITS}, got credit={credit!r}.")
+        if not power > 0:
+            raise ValueError(f"RankCreditAssignment: power must be > 0, got power={power}.")
+        if proxy == "return_to_go" and gamma is None:
+            raise ValueError("RankCreditAssignment: proxy='return_to_go' needs gamma.")
+        if gamma is not None and not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"RankCreditAssignment: gamma must be in [0, 1], got gamma={gamma}.")
+        if max_shaping is not None and not max_shaping > 0:
+            raise ValueError(f"RankCreditAssignment: max_shaping must be > 0, got max_shaping={max_shaping}.")
+        in_keys = list(in_keys) if in_keys is not None else [("next", "reward"), "srpo_score", "srpo_valid"]
+        out_keys = list(out_keys) if out_keys is not None else ["srpo_weight", ("next", "shaped_reward")]
+        if len(in_keys) != 3 or len(out_keys) != 2:
+            raise ValueError(
+                "RankCreditAssignment: in_keys must be [reward_key, score_key, valid_key] and out_keys "
+                f"[weight_key, shaped_reward_key]; got in_keys={in_keys}, out_keys={out_keys}."
+            )
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.lam = float(lam)
+        self.proxy = proxy
+        self.power = float(power)
+        self.credit = credit
+        self.gamma = None if gamma is None else float(gamma)
+        self.max_shaping = None if max_shaping is None else float(max_shaping)
+        self.advantage_key = advantage_key
+        self.done_keys = tuple(done_keys) if done_keys is not None else (
+            ("next", "done"),
+            ("next", "truncated"),
+        )
+        self.traj_key = traj_key
+
+    @property
+    def reward_key(self) -> NestedKey:
+        return self.in_keys[0]
+
+    @property
+    def score_key(self) -> NestedKey:
+        return self.in_keys[1]
+
+    @property
+    def valid_key(self) -> NestedKey:
+        return self.in_keys[2]
+
+    @property
+    def weight_key(self) -> NestedKey:
+        return self.out_keys[0]
+
+    @property
+    def shaped_reward_key(self) -> NestedKey:
+        return self.out_keys[1]
+
+    def _proxy_values(
+        self, tensordict: TensorDictBase, rewards: torch.Tensor, segments: TrajectorySegments
+    ) -> torch.Tensor:
+        if self.proxy == "reward":
+            return rewards
+        if self.proxy == "advantage":
+            return read_step_tensor(tensordict, self.advantage_key)
+        segment_end = torch.zeros_like(rewards, dtype=torch.bool)
+        segment_end[segments.ends] = True
+        return reward2go(rewards.unsqueeze(-1), segment_end.unsqueeze(-1), self.gamma).reshape(-1)
+
+    def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rewards = read_step_tensor(tensordict, self.reward_key)
+        scores = read_step_tensor(tensordict, self.score_key).to(rewards.dtype)
+        valid = tensordict.get(self.valid_key, None)
+        segments = segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key)
+        if self.credit == "uniform":
+            weights = 1.0 / segments.broadcast(segments.lengths).to(rewards.dtype)
+        else:
+            ranks = average_ranks(self._proxy_values(tensordict, rewards, segments), segments)
+            weights = rank_weights(ranks, scores, segments, self.power)
+        if valid is not None:
+            weights = torch.where(valid.reshape(-1).bool(), weights, torch.zeros_like(weights))
+        shaping = self.lam * scores * weights
+        if self.max_shaping is not None:
+            shaping = shaping.clamp(-self.max_shaping, self.max_shaping)
+        write_step_tensor(tensordict, self.weight_key, weights, like=self.reward_key)
+        write_step_tensor(tensordict, self.shaped_reward_key, rewards + shaping, like=self.reward_key)
+        return tensordict
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(lam={self.lam}, proxy={self.proxy!r}, power={self.power}, "
+            f"credit={self.credit!r}, max_shaping={self.max_shaping})"
+        )
