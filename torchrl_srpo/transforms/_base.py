@@ -37,8 +37,12 @@ class TrajectoryBatchTransform(Transform):
             raise self._env_error()
         super().set_container(container)
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        raise self._env_error()
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Reached from an env step (refused) or, through torchrl's inverted-transform wrapper,
+        # from a replay buffer's write path (a batch).
+        if self.parent is not None:
+            raise self._env_error()
+        return self._apply_batch(tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         raise self._env_error()

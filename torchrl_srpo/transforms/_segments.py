@@ -40,6 +40,8 @@ class TrajectorySegments:
         ends_row: ``[S]`` whether the segment reaches the last step of a batch row.
         traj_ids: ``[S]`` trajectory id of each segment, when the batch carries trajectory ids.
         row_ids: ``[S]`` flat index of the batch row holding each segment.
+        padding: ``[S]`` whether the segment is padding (masked out by the collector's
+            ``("collector", "mask")`` in the padded trajectory layout).
     """
 
     batch_shape: torch.Size
@@ -52,6 +54,7 @@ class TrajectorySegments:
     ends_row: torch.Tensor
     traj_ids: torch.Tensor | None
     row_ids: torch.Tensor
+    padding: torch.Tensor
 
     @property
     def num_segments(self) -> int:
@@ -100,6 +103,7 @@ def segment_batch(
     *,
     done_keys: tuple[NestedKey, ...] = (("next", "done"), ("next", "truncated")),
     traj_key: NestedKey | None = ("collector", "traj_ids"),
+    mask_key: NestedKey | None = ("collector", "mask"),
 ) -> TrajectorySegments:
     """Splits a batch into contiguous trajectory segments.
 
@@ -112,6 +116,9 @@ def segment_batch(
         done_keys: keys whose ``True`` values end a trajectory. Missing keys are skipped, but
             at least one of them (or ``traj_key``) must be present.
         traj_key: key of per-step trajectory ids, or ``None`` to ignore them.
+        mask_key: key of the valid-step mask of padded trajectory batches
+            (``Collector(..., trajs_per_batch=k, traj_format="padded")``); masked-out steps form
+            padding segments. ``None`` ignores it.
 
     Returns:
         The :class:`TrajectorySegments` of the batch.
@@ -160,23 +167,28 @@ def segment_batch(
         new_segment[1:] |= done[:-1]
     if done is None:
         done = torch.zeros(num_steps, dtype=torch.bool, device=device)
+    mask = _flat_bool(tensordict, mask_key) if mask_key is not None else None
+    if mask is not None:
+        new_segment[1:] |= mask[1:] != mask[:-1]
 
     segment_ids = torch.cumsum(new_segment.long(), 0) - 1
     starts = flat_index[new_segment]
     lengths = torch.diff(starts, append=torch.tensor([num_steps], device=device))
     position = flat_index - starts[segment_ids]
     ends = starts + lengths - 1
+    padding = ~mask[starts] if mask is not None else torch.zeros_like(starts, dtype=torch.bool)
     return TrajectorySegments(
         batch_shape=batch_shape,
         segment_ids=segment_ids,
         starts=starts,
         lengths=lengths,
         position=position,
-        ends_with_done=done[ends],
+        ends_with_done=done[ends] & ~padding,
         starts_row=row_start[starts],
         ends_row=(ends % time_len) == time_len - 1,
         traj_ids=step_traj_ids[starts] if step_traj_ids is not None else None,
         row_ids=starts // time_len,
+        padding=padding,
     )
 
 

@@ -53,6 +53,7 @@ class BoundsShaping(TrajectoryBatchTransform):
         out_keys: ``[shaped_reward_key]``. Defaults to ``[("next", "shaped_reward")]``.
         done_keys: keys marking the last step of a trajectory.
         traj_key: per-step trajectory ids, used when present.
+        mask_key: valid-step mask of padded trajectory batches; padding is left unshaped.
 
     Examples:
         >>> import torch
@@ -81,6 +82,7 @@ class BoundsShaping(TrajectoryBatchTransform):
         out_keys: Sequence[NestedKey] | None = None,
         done_keys: Sequence[NestedKey] | None = None,
         traj_key: NestedKey | None = ("collector", "traj_ids"),
+        mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
         if not r_max > r_min:
             raise ValueError(f"BoundsShaping: need r_max > r_min, got r_min={r_min}, r_max={r_max}.")
@@ -110,6 +112,7 @@ class BoundsShaping(TrajectoryBatchTransform):
             ("next", "truncated"),
         )
         self.traj_key = traj_key
+        self.mask_key = mask_key
 
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         reward_key, shaped_key = self.in_keys[0], self.out_keys[0]
@@ -119,7 +122,9 @@ class BoundsShaping(TrajectoryBatchTransform):
                 f"BoundsShaping: {reward_key!r} has values in [{rewards.min().item():.4g}, "
                 f"{rewards.max().item():.4g}], outside the declared bounds [{self.r_min}, {self.r_max}]."
             )
-        segments = segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key)
+        segments = segment_batch(
+            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
+        )
         complete = segments.ends_with_done
         if self.policy_return is not None:
             policy_return = torch.as_tensor(self.policy_return, dtype=torch.float64)
@@ -150,5 +155,6 @@ class BoundsShaping(TrajectoryBatchTransform):
             shaping = self.lam * (self.r_max - r) * delta / (b_max - policy_return).clamp_min(1e-12)
         else:
             shaping = torch.zeros_like(r)
+        shaping = torch.where(segments.broadcast(segments.padding), torch.zeros_like(shaping), shaping)
         write_step_tensor(tensordict, shaped_key, (r + shaping).to(rewards.dtype), like=reward_key)
         return tensordict

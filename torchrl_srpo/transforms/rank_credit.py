@@ -124,6 +124,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
             ``[("next", "done"), ("next", "truncated")]``.
         traj_key: per-step trajectory ids, used when present. Defaults to
             ``("collector", "traj_ids")``.
+        mask_key: valid-step mask of padded trajectory batches; padding gets weight 0.
+            Defaults to ``("collector", "mask")``.
 
     Examples:
         >>> import torch
@@ -155,6 +157,7 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         advantage_key: NestedKey = "advantage",
         done_keys: Sequence[NestedKey] | None = None,
         traj_key: NestedKey | None = ("collector", "traj_ids"),
+        mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
         if not lam >= 0:
             raise ValueError(f"RankCreditAssignment: lam must be >= 0, got lam={lam}.")
@@ -190,6 +193,7 @@ class RankCreditAssignment(TrajectoryBatchTransform):
             ("next", "truncated"),
         )
         self.traj_key = traj_key
+        self.mask_key = mask_key
 
     @property
     def reward_key(self) -> NestedKey:
@@ -226,14 +230,18 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         rewards = read_step_tensor(tensordict, self.reward_key)
         scores = read_step_tensor(tensordict, self.score_key).to(rewards.dtype)
         valid = tensordict.get(self.valid_key, None)
-        segments = segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key)
+        segments = segment_batch(
+            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
+        )
         if self.credit == "uniform":
             weights = 1.0 / segments.broadcast(segments.lengths).to(rewards.dtype)
         else:
             ranks = average_ranks(self._proxy_values(tensordict, rewards, segments), segments)
             weights = rank_weights(ranks, scores, segments, self.power)
+        unshaped = segments.broadcast(segments.padding)
         if valid is not None:
-            weights = torch.where(valid.reshape(-1).bool(), weights, torch.zeros_like(weights))
+            unshaped = unshaped | ~valid.reshape(-1).bool()
+        weights = torch.where(unshaped, torch.zeros_like(weights), weights)
         shaping = self.lam * scores * weights
         if self.max_shaping is not None:
             shaping = shaping.clamp(-self.max_shaping, self.max_shaping)

@@ -70,6 +70,8 @@ class SelfReflectionScore(TrajectoryBatchTransform):
             ``[("next", "done"), ("next", "truncated")]``.
         traj_key: per-step trajectory ids, used when present. Defaults to
             ``("collector", "traj_ids")``; ``None`` ignores them.
+        mask_key: valid-step mask of padded trajectory batches; padding is never scored.
+            Defaults to ``("collector", "mask")``.
         update_reference: if ``True``, call ``reference.observe(returns)`` with the returns of
             this batch's complete trajectories after scoring.
         track_open_trajectories: remember trajectories cut by the batch end (see above).
@@ -98,6 +100,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         out_keys: Sequence[NestedKey] | None = None,
         done_keys: Sequence[NestedKey] | None = None,
         traj_key: NestedKey | None = ("collector", "traj_ids"),
+        mask_key: NestedKey | None = ("collector", "mask"),
         update_reference: bool = False,
         track_open_trajectories: bool = True,
     ) -> None:
@@ -134,6 +137,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
             ("next", "truncated"),
         )
         self.traj_key = traj_key
+        self.mask_key = mask_key
         self.update_reference = update_reference
         self.track_open_trajectories = track_open_trajectories
         self.last_returns: torch.Tensor | None = None
@@ -174,7 +178,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         return continuation
 
     def _remember_open(self, segments: TrajectorySegments) -> None:
-        left_open = segments.ends_row & ~segments.ends_with_done
+        left_open = segments.ends_row & ~segments.ends_with_done & ~segments.padding
         if segments.traj_ids is not None:
             self._open_traj_ids = segments.traj_ids[left_open]
             self._open_rows = None
@@ -190,7 +194,9 @@ class SelfReflectionScore(TrajectoryBatchTransform):
 
         Does not update the memory of open trajectories.
         """
-        segments = segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key)
+        segments = segment_batch(
+            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
+        )
         complete = segments.ends_with_done
         if self.track_open_trajectories:
             complete = complete & ~self._continues_earlier_batch(segments)
