@@ -9,7 +9,7 @@ Every choice the paper leaves open is listed in docs/highway.md.
 Examples:
     >>> from torchrl.envs import ParallelEnv
     >>> env = make_highway_env(HighwayConfig(vehicles_count=3), seed=0)
-    >>> td = env.rollout(3)
+    >>> td = env.rollout(3, break_when_any_done=False)
     >>> td["next", "reward_terms", "crash"].shape
     torch.Size([3, 1])
     >>> penv = ParallelEnv(2, HighwayEnvFactory(HighwayConfig(), adversarial=True))
