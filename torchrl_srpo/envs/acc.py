@@ -77,7 +77,7 @@ class ACCEnv(EnvBase):
     The env is stateful (the true state lives in the env, as in a simulator); it writes the
     true state under ``state_key`` for evaluation. Sub-envs that are done are reset alone
     through TorchRL's ``"_reset"`` mask. ``reset(td, set_state=True)`` starts the sub-envs from
-    ``td[state_key]`` (e.g. the oracle's initial states).
+    ``td[state_key]`` (e.g. the oracle's initial states); without that entry it samples.
 
     Args:
         config: Task parameters; defaults to the nominal :class:`ACCConfig`.
@@ -214,10 +214,11 @@ class ACCEnv(EnvBase):
         reset_mask = None
         if tensordict is not None:
             reset_mask = tensordict.get("_reset", None)
-        if set_state:
-            if tensordict is None or self.state_key not in tensordict.keys(True, True):
-                raise KeyError(f"reset(set_state=True) needs the initial state under {self.state_key!r}")
-            initial = tensordict.get(self.state_key).to(self._state.dtype).reshape(self._state.shape)
+        # TorchRL also passes set_state=True implicitly whenever the input carries any
+        # state-spec entry (e.g. an adversary's action), so a missing state samples as usual.
+        given_state = tensordict.get(self.state_key, None) if (set_state and tensordict is not None) else None
+        if given_state is not None:
+            initial = given_state.to(self._state.dtype).reshape(self._state.shape)
         else:
             initial = sample_initial_state(self.params, self._generator)
         fields = {"done": self._false_column, "terminated": self._false_column, "truncated": self._false_column}
