@@ -356,3 +356,20 @@ def test_padded_layout_matches_cat_layout():
         torch.testing.assert_close(td_pad[key][mask], td_cat[key])
     assert (td_pad["srpo_weight"][~mask] == 0).all()
     assert not td_pad["srpo_valid"][~mask].any()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    trajs=st.lists(
+        st.lists(st.floats(-1e6, 1e6, width=32, allow_subnormal=False) | st.sampled_from([0.0, -0.0]), min_size=1, max_size=10),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_average_ranks_on_arbitrary_floats(trajs):
+    td = flat_batch(trajs)
+    segments = segment_batch(td)
+    rewards = td["next", "reward"].reshape(-1)
+    expected = torch.tensor([k for t in trajs for k in reference_ranks([float(np.float32(x)) for x in t])])
+    torch.testing.assert_close(average_ranks(rewards, segments), expected)
+    torch.testing.assert_close(average_ranks(rewards.double(), segments), expected.double())

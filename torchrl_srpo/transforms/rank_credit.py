@@ -22,6 +22,34 @@ PROXIES = ("reward", "return_to_go", "advantage")
 CREDITS = ("rank", "uniform")
 
 
+def _order_preserving_int(values: torch.Tensor) -> torch.Tensor:
+    """Maps float32 values to int64 keys in [0, 2**32) with the same order (and -0.0 == 0.0)."""
+    bits = values.contiguous().view(torch.int32).to(torch.int64)
+    magnitude = bits & 0x7FFFFFFF
+    return torch.where(bits < 0, -magnitude, magnitude) + 2**31
+
+
+def _sorted_groups(values: torch.Tensor, segment_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sorts the steps by (segment, value).
+
+    Returns:
+        The sorting permutation, the segment of each sorted step, and a mask of the sorted steps
+        that start a new group of equal (segment, value).
+    """
+    if values.dtype in (torch.float32, torch.float16, torch.bfloat16):
+        # One sort of a packed (segment, value) int64 key instead of two stable sorts.
+        keys, order = torch.sort((segment_ids << 32) | _order_preserving_int(values.float()))
+        new_group = torch.ones_like(keys, dtype=torch.bool)
+        new_group[1:] = keys[1:] != keys[:-1]
+        return order, keys >> 32, new_group
+    by_value = torch.sort(values, stable=True).indices
+    order = by_value[torch.sort(segment_ids[by_value], stable=True).indices]
+    sorted_segments, sorted_values = segment_ids[order], values[order]
+    new_group = torch.ones_like(sorted_segments, dtype=torch.bool)
+    new_group[1:] = (sorted_segments[1:] != sorted_segments[:-1]) | (sorted_values[1:] != sorted_values[:-1])
+    return order, sorted_segments, new_group
+
+
 def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.Tensor:
     """Ascending ranks of ``values`` within each segment, ties sharing their average rank.
 
@@ -46,23 +74,15 @@ def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.T
     num_steps = values.numel()
     if num_steps == 0:
         return values.new_zeros(0)
-    # Stable sort by value, then stable sort by segment: a lexicographic (segment, value) order.
-    by_value = torch.sort(values, stable=True).indices
-    order = by_value[torch.sort(segments.segment_ids[by_value], stable=True).indices]
-    sorted_segments = segments.segment_ids[order]
-    sorted_values = values[order]
+    order, sorted_segments, new_group = _sorted_groups(values, segments.segment_ids)
     # Segments are contiguous in flat order, so in sorted order segment s still occupies
-    # [starts[s], starts[s] + lengths[s]).
-    flat_index = torch.arange(num_steps, device=values.device)
-    ordinal = flat_index - segments.starts[sorted_segments]  # 0-based rank within the segment
-    new_group = torch.ones(num_steps, dtype=torch.bool, device=values.device)
-    new_group[1:] = (sorted_segments[1:] != sorted_segments[:-1]) | (sorted_values[1:] != sorted_values[:-1])
-    group_ids = torch.cumsum(new_group.long(), 0) - 1
-    group_first = ordinal[new_group]
-    group_size = torch.bincount(group_ids)
-    tied_rank = group_first.to(values.dtype) + (group_size.to(values.dtype) + 1) / 2
+    # [starts[s], starts[s] + lengths[s]): the 0-based rank of sorted step i is i - starts[s].
+    group_starts = new_group.nonzero().squeeze(-1)
+    group_sizes = torch.diff(group_starts, append=group_starts.new_tensor([num_steps]))
+    group_first = group_starts - segments.starts[sorted_segments[group_starts]]
+    tied_rank = group_first.to(values.dtype) + (group_sizes.to(values.dtype) + 1) / 2
     ranks = torch.empty_like(values)
-    ranks[order] = tied_rank[group_ids]
+    ranks[order] = torch.repeat_interleave(tied_rank, group_sizes, output_size=num_steps)
     return ranks
 
 
