@@ -373,3 +373,13 @@ def test_average_ranks_on_arbitrary_floats(trajs):
     expected = torch.tensor([k for t in trajs for k in reference_ranks([float(np.float32(x)) for x in t])])
     torch.testing.assert_close(average_ranks(rewards, segments), expected)
     torch.testing.assert_close(average_ranks(rewards.double(), segments), expected.double())
+
+
+def test_is_init_flag_decides_where_trajectories_start():
+    score = SelfReflectionScore(reference_stub(), gamma=GAMMA)
+    rewards = torch.ones(2, 4, 1)
+    done = torch.tensor([[0, 1, 0, 1], [0, 0, 0, 1]]).bool().unsqueeze(-1)
+    is_init = torch.tensor([[1, 0, 1, 0], [0, 0, 0, 0]]).bool().unsqueeze(-1)  # row 1 continues
+    td = TensorDict({"is_init": is_init, "next": {"reward": rewards, "done": done}}, [2, 4])
+    for _ in range(2):  # no memory involved: the same answer every time
+        assert score(td.clone())["srpo_valid"].squeeze(-1).tolist() == [[True] * 4, [False] * 4]

@@ -48,9 +48,11 @@ class SelfReflectionScore(TrajectoryBatchTransform):
 
     **Trajectories cut by the batch** are never scored as if complete. A trajectory is complete
     when its last step is done (terminated or truncated) *and* it did not begin in an earlier
-    batch. The transform remembers the trajectories left open at the end of each call (by
-    trajectory id, or by batch row when there are no ids), so the head of such a trajectory in
-    the next batch is recognised as a continuation. Steps of incomplete trajectories get
+    batch. Where the batch carries :class:`~torchrl.envs.transforms.InitTracker`'s ``"is_init"``
+    flag, a trajectory began in this batch iff its first step is flagged. Otherwise the
+    transform remembers the trajectories left open at the end of each call (by trajectory id,
+    or by batch row when there are no ids), so the head of such a trajectory in the next batch
+    is recognised as a continuation. Steps of incomplete trajectories get
     ``score = 0`` and ``valid = False``; :class:`RankCreditAssignment` gives them weight 0, i.e.
     they are left unshaped. Call :meth:`reset_trajectory_memory` when switching data streams.
 
@@ -72,6 +74,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
             ``("collector", "traj_ids")``; ``None`` ignores them.
         mask_key: valid-step mask of padded trajectory batches; padding is never scored.
             Defaults to ``("collector", "mask")``.
+        init_key: the episode-start flag written by ``InitTracker``; used when present.
         update_reference: if ``True``, call ``reference.observe(returns)`` with the returns of
             this batch's complete trajectories after scoring.
         track_open_trajectories: remember trajectories cut by the batch end (see above).
@@ -101,6 +104,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         done_keys: Sequence[NestedKey] | None = None,
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
+        init_key: NestedKey | None = "is_init",
         update_reference: bool = False,
         track_open_trajectories: bool = True,
     ) -> None:
@@ -138,6 +142,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         )
         self.traj_key = traj_key
         self.mask_key = mask_key
+        self.init_key = init_key
         self.update_reference = update_reference
         self.track_open_trajectories = track_open_trajectories
         self.last_returns: torch.Tensor | None = None
@@ -198,7 +203,10 @@ class SelfReflectionScore(TrajectoryBatchTransform):
             tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
         )
         complete = segments.ends_with_done
-        if self.track_open_trajectories:
+        is_init = tensordict.get(self.init_key, None) if self.init_key is not None else None
+        if is_init is not None:
+            complete = complete & is_init.reshape(-1)[segments.starts].bool()
+        elif self.track_open_trajectories:
             complete = complete & ~self._continues_earlier_batch(segments)
         return segments, complete
 
