@@ -208,6 +208,11 @@ def make_highway_parallel_env(
         seed: seeds worker ``i`` with a seed derived from ``seed`` (TorchRL's ``set_seed``).
         reward_terms_key: where the reward terms are written.
         **parallel_env_kwargs: forwarded to :class:`~torchrl.envs.ParallelEnv`.
+            ``use_buffers`` defaults to ``False`` here: with shared buffers
+            the parent process spin-polls the workers, taking a whole core
+            from CPU-bound simulators (measured 0.6x instead of 1.2-1.3x
+            with 2 workers on 2 cores, see docs/highway.md), while pipes cost
+            little for highway's small TensorDicts.
 
     Examples:
         >>> env = make_highway_parallel_env(2, seed=0)
@@ -222,6 +227,7 @@ def make_highway_parallel_env(
         device=None if device is None else str(device),
         reward_terms_key=reward_terms_key,
     )
+    parallel_env_kwargs.setdefault("use_buffers", False)
     env = ParallelEnv(num_workers, factory, **parallel_env_kwargs)
     if seed is not None:
         env.set_seed(seed)
