@@ -246,3 +246,11 @@ def test_gym_twin_works_through_torchrl_gymenv_and_rejects_unknown_kwargs():
     assert env._env.unwrapped.config.friction == 0.2
     with pytest.raises(TypeError, match="fricton"):
         gym.make(ACC_GYM_ID, fricton=0.2)
+
+
+def test_reset_from_given_initial_states():
+    states = torch.tensor([[12.0, 3.0, 4.0, 0.5], [30.0, 9.0, 6.0, -0.5]])
+    env = ACCEnv(RAW, batch_size=2, seed=0)
+    torch.testing.assert_close(env.reset(initial_state=states)["state"], states)
+    with pytest.raises(TypeError, match="bogus"):
+        env.reset(bogus=1)

@@ -76,8 +76,9 @@ class ACCEnv(EnvBase):
 
     The env is stateful (the true state lives in the env, as in a simulator); it writes the
     true state under ``state_key`` for evaluation. Sub-envs that are done are reset alone
-    through TorchRL's ``"_reset"`` mask. ``reset(td, set_state=True)`` starts the sub-envs from
-    ``td[state_key]`` (e.g. the oracle's initial states); without that entry it samples.
+    through TorchRL's ``"_reset"`` mask. ``reset(initial_state=states)`` (``[N, 4]``, also
+    through a ``TransformedEnv``) or ``reset(td, set_state=True)`` with ``td[state_key]`` start
+    the sub-envs from given true states (e.g. the oracle's scenarios) instead of sampling.
 
     Args:
         config: Task parameters; defaults to the nominal :class:`ACCConfig`.
@@ -210,15 +211,25 @@ class ACCEnv(EnvBase):
         # The values are built here with the right shapes/devices: skip TensorDict's checks.
         return TensorDict._new_unsafe(fields, batch_size=self.batch_size, device=self.device)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs) -> TensorDictBase:
+    def _reset(
+        self,
+        tensordict: TensorDictBase | None = None,
+        set_state: bool = False,
+        initial_state: torch.Tensor | None = None,
+        **kwargs,
+    ) -> TensorDictBase:
+        if kwargs:
+            raise TypeError(f"ACCEnv.reset() got unexpected keyword argument(s) {sorted(kwargs)}")
         reset_mask = None
         if tensordict is not None:
             reset_mask = tensordict.get("_reset", None)
+        given_state = initial_state
         # TorchRL also passes set_state=True implicitly whenever the input carries any
         # state-spec entry (e.g. an adversary's action), so a missing state samples as usual.
-        given_state = tensordict.get(self.state_key, None) if (set_state and tensordict is not None) else None
+        if given_state is None and set_state and tensordict is not None:
+            given_state = tensordict.get(self.state_key, None)
         if given_state is not None:
-            initial = given_state.to(self._state.dtype).reshape(self._state.shape)
+            initial = torch.as_tensor(given_state, dtype=self._state.dtype, device=self.device).reshape(self._state.shape)
         else:
             initial = sample_initial_state(self.params, self._generator)
         fields = {"done": self._false_column, "terminated": self._false_column, "truncated": self._false_column}
