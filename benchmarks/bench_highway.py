@@ -56,23 +56,25 @@ def straight_action(td):
     return td.set("action", torch.zeros(td.batch_size + (2,)))
 
 
-def gym_steps_per_second(env: gym.Env, steps: int, seed: int) -> float:
+def gym_steps_per_second(env: gym.Env, steps: int, seed: int) -> tuple[float, float]:
+    """(wall-clock, process-CPU-time) steps per second of a plain gymnasium loop."""
     action = np.zeros(2, dtype=np.float32)
     env.reset(seed=seed)
-    start = time.perf_counter()
+    env.reset()  # same scene sequence as the TorchRL run (set_seed resets, rollout resets again)
+    wall, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-    return steps / (time.perf_counter() - start)
+    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
 
 
-def torchrl_steps_per_second(env, steps_per_worker: int) -> float:
-    env.reset()
-    start = time.perf_counter()
+def torchrl_steps_per_second(env, steps_per_worker: int, seed: int) -> tuple[float, float]:
+    """(wall-clock, parent-process-CPU-time) steps per second of ``env.rollout``."""
+    env.set_seed(seed)
+    wall, cpu = time.perf_counter(), time.process_time()
     td = env.rollout(steps_per_worker, straight_action, break_when_any_done=False)
-    elapsed = time.perf_counter() - start
-    return td.numel() / elapsed
+    return td.numel() / (time.perf_counter() - wall), td.numel() / (time.process_time() - cpu)
 
 
 def profile_episode(config: HighwayConfig, adversarial: bool, seed: int, top: int) -> str:
@@ -132,18 +134,22 @@ def component_times(stats: pstats.Stats) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=200, help="agent steps per measurement (per worker for ParallelEnv)")
+    parser.add_argument("--steps", type=int, default=150, help="agent steps per measurement (per worker for ParallelEnv)")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repetitions; the median is reported")
     parser.add_argument("--vehicles", type=int, default=8, help="other vehicles (paper: 8 nominal)")
     parser.add_argument("--adversarial", action="store_true", help="benchmark the perturbed test env (20 vehicles)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile-top", type=int, default=25, help="functions listed in the profile")
     parser.add_argument("--no-profile", action="store_true")
+    parser.add_argument("--profile-only", action="store_true", help="skip the throughput runs")
     parser.add_argument("--json", type=str, default=None, help="also write the numbers to this file")
     args = parser.parse_args()
 
     torch.set_num_threads(1)
     config = HighwayConfig(vehicles_count=args.vehicles)
+    if args.profile_only:
+        print(profile_episode(config, args.adversarial, args.seed, args.profile_top))
+        return
     gym_config = highway_env_config(config, adversarial=args.adversarial)
     stock_config = {k: v for k, v in gym_config.items() if k not in SRPO_ONLY_KEYS}
     if args.adversarial:
@@ -160,19 +166,31 @@ def main() -> None:
     parallel.reset()  # start the workers outside the timed region
     parallel_shm.reset()
 
-    results: dict[str, list[float]] = defaultdict(list)
+    # Each variant is timed on the wall clock and, for the single-process ones, on the
+    # process CPU clock too: on a machine shared with other jobs the CPU clock is the
+    # steadier measure of our own cost (it does not count time the scheduler gave away).
+    variants = {
+        "gym highway-v0": lambda seed: gym_steps_per_second(stock, args.steps, seed),
+        "gym SRPOHighwayEnv": lambda seed: gym_steps_per_second(ours_gym, args.steps, seed),
+        "torchrl env": lambda seed: torchrl_steps_per_second(ours_torchrl, args.steps, seed),
+        "ParallelEnv(2)": lambda seed: torchrl_steps_per_second(parallel, args.steps, seed),
+        "ParallelEnv(2) shm": lambda seed: torchrl_steps_per_second(parallel_shm, args.steps, seed),
+    }
+    wall: dict[str, list[float]] = defaultdict(list)
+    cpu: dict[str, list[float]] = defaultdict(list)
     for repeat in range(args.repeats):
-        results["gym highway-v0"].append(gym_steps_per_second(stock, args.steps, args.seed + repeat))
-        results["gym SRPOHighwayEnv"].append(gym_steps_per_second(ours_gym, args.steps, args.seed + repeat))
-        results["torchrl env"].append(torchrl_steps_per_second(ours_torchrl, args.steps))
-        results["ParallelEnv(2)"].append(torchrl_steps_per_second(parallel, args.steps))
-        results["ParallelEnv(2) shm"].append(torchrl_steps_per_second(parallel_shm, args.steps))
+        for name, measure in variants.items():
+            wall_sps, cpu_sps = measure(args.seed + repeat)
+            wall[name].append(wall_sps)
+            cpu[name].append(cpu_sps)
     parallel.close()
     parallel_shm.close()
 
-    median = {name: statistics.median(values) for name, values in results.items()}
+    median = {name: statistics.median(values) for name, values in wall.items()}
+    median_cpu = {name: statistics.median(cpu[name]) for name in list(variants)[:3]}
     overhead = 1.0 - median["torchrl env"] / median["gym highway-v0"]
-    wrapper_only = 1.0 - median["torchrl env"] / median["gym SRPOHighwayEnv"]
+    overhead_cpu = 1.0 - median_cpu["torchrl env"] / median_cpu["gym highway-v0"]
+    wrapper_only_cpu = 1.0 - median_cpu["torchrl env"] / median_cpu["gym SRPOHighwayEnv"]
     scaling = median["ParallelEnv(2)"] / median["torchrl env"]
     scaling_shm = median["ParallelEnv(2) shm"] / median["torchrl env"]
     print(
@@ -181,13 +199,16 @@ def main() -> None:
         f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}"
     )
     print(f"# steps={args.steps} repeats={args.repeats} vehicles={args.vehicles} adversarial={args.adversarial}")
-    for name, values in results.items():
+    print(f"{'variant':22s} {'wall steps/s':>12s} {'cpu steps/s':>12s}   wall runs")
+    for name, values in wall.items():
+        cpu_text = f"{median_cpu[name]:12.1f}" if name in median_cpu else f"{'-':>12s}"
         spread = ", ".join(f"{v:.1f}" for v in values)
-        print(f"{name:22s} {median[name]:8.1f} steps/s   (runs: {spread})")
-    print(f"overhead vs stock highway-v0 : {100 * overhead:5.1f} %  (goal <= 10 %: {'met' if overhead <= 0.10 else 'MISSED'})")
-    print(f"overhead of the TorchRL layer: {100 * wrapper_only:5.1f} %  (vs our gymnasium env)")
-    print(f"ParallelEnv(2) scaling       : {scaling:5.2f}x  (goal >= 1.8x: {'met' if scaling >= 1.8 else 'MISSED'})")
-    print(f"ParallelEnv(2) shm scaling   : {scaling_shm:5.2f}x  (use_buffers=True)")
+        print(f"{name:22s} {median[name]:12.1f} {cpu_text}   ({spread})")
+    verdict = "met" if overhead_cpu <= 0.10 else "MISSED"
+    print(f"overhead vs stock highway-v0 : {100 * overhead_cpu:5.1f} % cpu, {100 * overhead:5.1f} % wall  (goal <= 10 %: {verdict} on cpu time)")
+    print(f"  of which the TorchRL layer : {100 * wrapper_only_cpu:5.1f} % cpu  (vs our gymnasium env)")
+    print(f"ParallelEnv(2) scaling       : {scaling:5.2f}x wall  (goal >= 1.8x: {'met' if scaling >= 1.8 else 'MISSED'})")
+    print(f"ParallelEnv(2) shm scaling   : {scaling_shm:5.2f}x wall  (use_buffers=True)")
 
     profile = None
     if not args.no_profile:
@@ -196,8 +217,9 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(
-                {"args": vars(args), "runs": results, "median": median, "overhead": overhead,
-                 "torchrl_layer_overhead": wrapper_only, "scaling": scaling,
+                {"args": vars(args), "wall_runs": wall, "cpu_runs": cpu, "median_wall": median,
+                 "median_cpu": median_cpu, "overhead_wall": overhead, "overhead_cpu": overhead_cpu,
+                 "torchrl_layer_overhead_cpu": wrapper_only_cpu, "scaling": scaling,
                  "scaling_shared_memory": scaling_shm,
                  "load_avg": os.getloadavg(), "profile": profile},
                 handle, indent=2,

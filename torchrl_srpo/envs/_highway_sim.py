@@ -209,9 +209,11 @@ class NoisyIDMVehicle(IDMVehicle):
 
     def resample_control_noise(self) -> None:
         """Draw a new (acceleration, yaw rate) perturbation."""
-        rng = self.road.np_random
-        self.acceleration_noise = float(rng.normal(0.0, self.acceleration_noise_std))
-        self.yaw_rate_noise = float(rng.normal(0.0, self.yaw_rate_noise_std))
+        acceleration_noise, yaw_rate_noise = self.road.np_random.normal(
+            0.0, (self.acceleration_noise_std, self.yaw_rate_noise_std)
+        )
+        self.acceleration_noise = float(acceleration_noise)
+        self.yaw_rate_noise = float(yaw_rate_noise)
 
     def act(self, action: dict | str = None) -> None:
         super().act(action)
