@@ -1,0 +1,19 @@
+# Defaults of recipes/ppo_srpo.py (PPO baseline: SRPO off). Every key is documented in
+# torchrl_srpo/training/config.py (PPOTrainConfig); override any of them on the command line.
+recipe: ppo
+seed: 0
+env:
+  name: acc
+  num_envs: 64
+collector:
+  total_frames: 1_000_000
+ppo:
+  lr: 3.0e-4
+  epochs: 4
+  minibatch_size: 2048
+srpo:
+  enabled: false
+  lam: 1.0
+  credit: rank
+  reference_mode: hard
+  update_interval: 5

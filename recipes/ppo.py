@@ -1,0 +1,12 @@
+"""PPO baseline: the PPO+SRPO recipe with the SRPO shaping switched off (same pieces, same loop).
+
+    python recipes/ppo.py [key=value ...]      # e.g. seed=3 env.name=highway
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ppo_srpo import main
+
+if __name__ == "__main__":
+    main(defaults=Path(__file__).parent / "configs" / "ppo.yaml")

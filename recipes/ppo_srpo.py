@@ -1,0 +1,78 @@
+"""PPO + SRPO (Self-Reflection Policy Optimization), on the ACC simulator by default.
+
+    python recipes/ppo_srpo.py                                  # the main job: ~3 min on 2 cores
+    python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
+    python recipes/ppo_srpo.py srpo.credit=uniform              # trajectory-level shaping ablation
+    python recipes/ppo_srpo.py print_config=true                # show the resolved config
+    python recipes/ppo_srpo.py resume=runs/<run dir>            # continue from the last checkpoint
+
+Algorithm 1 of the paper, with stock TorchRL pieces:
+  1. pi_ref <- pi_0; J_ref from the first batch (done by SelfReflectionScore on first use)
+  2. for each iteration: collect a batch of whole trajectories with pi
+  3.   score each trajectory against J_ref (Eqs. 2-4) and spread the score over its steps by
+       rank (Eqs. 6-8): ("next", "shaped_reward") = r + lambda g w
+  4.   GAE + clipped PPO on the shaped reward
+  5.   every K iterations: pi_ref <- pi, J_ref <- returns of the batch that made it
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import PPOTrainConfig
+from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.run import start_run
+
+DEFAULTS = Path(__file__).parent / "configs" / "ppo_srpo.yaml"
+
+
+def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | None:
+    cfg, run, checkpoint = start_run(PPOTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
+    if run is None:
+        return None
+    torch.manual_seed(cfg.seed)
+
+    env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
+    actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
+    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+    loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr)
+    state = {"actor": actor, "critic": critic, "optimizer": optimizer, "reference": reference}
+
+    progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
+    if progress["initial_eval"] is None:
+        progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
+    collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=progress["frames"])
+    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
+               disable=not cfg.run.progress, dynamic_ncols=True)
+
+    resume_rng(progress)
+    env.set_seed(cfg.seed + progress["iteration"])
+    for data in collector:
+        t0 = time.perf_counter()
+        if shaping is not None:
+            data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
+        losses = builders.ppo_update(loss, optimizer, data, cfg.ppo)
+        if reference is not None:
+            reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
+        progress["iteration"] += 1
+        progress["frames"] += data.numel()
+        row = {**batch_metrics(data, cfg.ppo.gamma, reference), **losses, "update_s": time.perf_counter() - t0}
+        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
+        bar.update(data.numel())
+        bar.set_postfix(ret=f"{row['episode_return']:.1f}")
+        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
+            save(run, state, progress)
+        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
+    bar.close()
+    collector.shutdown()
+    return finish_run(run, cfg, actor, progress)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""The PPO / PPO+SRPO recipes: smoke runs, config errors, resume determinism, SIGKILL safety."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import ppo_srpo  # noqa: E402
+
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config  # noqa: E402
+
+TINY = [
+    "env.num_envs=4",
+    "env.acc.horizon=50",
+    "ppo.minibatch_size=100",
+    "ppo.epochs=2",
+    "eval.episodes=4",
+    "eval.oracle_episodes=2",
+    "eval.oracle_iterations=3",
+    "run.progress=false",
+    "run.checkpoint_interval=1",
+]
+
+
+def read_rows(run_dir: Path) -> list[dict]:
+    with open(run_dir / "metrics.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_ppo_srpo_smoke(tmp_path):
+    summary = ppo_srpo.main(TINY + ["collector.total_frames=600", f"run.root={tmp_path}", "run.name=smoke"])
+    run_dir = tmp_path / "smoke"
+    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "learning_curve.png", "summary.json"):
+        assert (run_dir / name).is_file(), name
+    rows = read_rows(run_dir)
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)  # the shaping was applied
+    saved = json.loads((run_dir / "summary.json").read_text())
+    assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO"
+    assert "normalized" in summary["final_eval"]
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference"}
+
+
+def test_ppo_baseline_has_no_shaping(tmp_path):
+    summary = ppo_srpo.main(
+        TINY + ["collector.total_frames=200", f"run.root={tmp_path}", "run.name=ppo"],
+        defaults=ROOT / "recipes" / "configs" / "ppo.yaml",
+    )
+    assert summary["method"] == "PPO"
+    rows = read_rows(tmp_path / "ppo")
+    assert "srpo_shaping_abs" not in rows[0]
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("srpo.lamda=1.0", "srpo.lamda"),
+        ("srpo.lam=abc", "srpo.lam"),
+        ("srpo.lam=-0.5", "srpo.lam"),
+        ("collector.total_frames=-10", "collector.total_frames"),
+        ("env.acc.friction=0", "friction"),
+        ("env.name=carla", "env.name"),
+        ("ppo.epochs=0", "ppo.epochs"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        ppo_srpo.main([override, f"run.root={tmp_path}"])
+    assert not any(tmp_path.iterdir())  # nothing was created
+
+
+def test_bad_yaml_file_is_named(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("srpo:\n  lam: [unclosed\n")
+    with pytest.raises(ConfigError, match="bad.yaml"):
+        load_config(PPOTrainConfig, bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(PPOTrainConfig, tmp_path / "missing.yaml")
+
+
+def test_print_config_does_nothing_else(tmp_path, capsys):
+    assert ppo_srpo.main(["print_config=true", "srpo.lam=0.25", f"run.root={tmp_path}"]) is None
+    assert "lam: 0.25" in capsys.readouterr().out
+    assert not any(tmp_path.iterdir())
+
+
+def test_resume_is_deterministic(tmp_path):
+    straight = TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=2000"]
+    ppo_srpo.main(straight)
+    first_half = TINY + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=1000"]
+    ppo_srpo.main(first_half)
+    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=2000"])
+    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
+    assert len(a) == len(b) == 10
+    for row_a, row_b in zip(a, b):
+        row_a.pop("update_s"), row_b.pop("update_s")
+        assert row_a == row_b
+    with pytest.raises(ConfigError, match="already holds a run"):
+        ppo_srpo.main(straight)
+
+
+def test_resume_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not a run directory"):
+        ppo_srpo.main([f"resume={tmp_path / 'nowhere'}"])
+
+
+def test_sigkill_loses_at_most_one_interval(tmp_path):
+    args = [a for a in TINY if not a.startswith("run.checkpoint_interval")] + [
+        "run.checkpoint_interval=3",
+        "collector.total_frames=200000",
+        f"run.root={tmp_path}",
+        "run.name=killed",
+    ]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run_dir = tmp_path / "killed"
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline:
+            if (run_dir / "metrics.csv").is_file() and len(read_rows(run_dir)) >= 8:
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("the run did not get going")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    logged = len(read_rows(run_dir))
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    saved_iteration = checkpoint["progress"]["iteration"]
+    assert logged - saved_iteration <= 3  # at most one checkpoint interval lost
+    frames_per_iteration = 4 * 50
+    ppo_srpo.main([f"resume={run_dir}", f"collector.total_frames={(saved_iteration + 2) * frames_per_iteration}"])
+    rows = read_rows(run_dir)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, saved_iteration + 3))

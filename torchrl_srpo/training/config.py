@@ -1,0 +1,392 @@
+"""Structured OmegaConf configs of the recipes, their loading from YAML + dot-list, and validation.
+
+Each recipe has a dataclass config (the schema, with types and defaults), a YAML file of
+defaults under ``recipes/configs/`` and dot-list overrides from the command line::
+
+    python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
+    python recipes/ppo_srpo.py print_config=true      # print the resolved config and exit
+
+An unknown key, a value of the wrong type or an impossible value stops the run before
+anything starts, with a :class:`ConfigError` naming the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence, TypeVar
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from torchrl_srpo.envs._acc_dynamics import ACCConfig
+from torchrl_srpo.envs._highway_config import HighwayConfig
+
+__all__ = [
+    "CollectorConfig",
+    "ConfigError",
+    "EnvConfig",
+    "EvalConfig",
+    "PPOConfig",
+    "PPOTrainConfig",
+    "RARLConfig",
+    "RARLTrainConfig",
+    "RunConfig",
+    "SACConfig",
+    "SACTrainConfig",
+    "SRPOConfig",
+    "load_config",
+    "validate_config",
+]
+
+ENV_NAMES = ("acc", "highway")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, naming the key (or file) at fault."""
+
+
+@dataclass
+class EnvConfig:
+    """Which task to train on and how many copies to step at once.
+
+    Attributes:
+        name: ``"acc"`` (our batched ACC simulator) or ``"highway"`` (highway-v0).
+        num_envs: ACC: sub-envs of one batched env; highway: ``ParallelEnv`` workers (1 = no
+            subprocess).
+        acc: the ACC task parameters.
+        highway: the highway task parameters.
+    """
+
+    name: str = "acc"
+    num_envs: int = 64
+    acc: ACCConfig = field(default_factory=ACCConfig)
+    highway: HighwayConfig = field(default_factory=HighwayConfig)
+
+
+@dataclass
+class CollectorConfig:
+    """Data collection.
+
+    Each iteration resets every env and collects ``rollout_steps`` steps from each, so a batch
+    is ``[num_envs, rollout_steps]`` of trajectories that all start in it; a trajectory still
+    running at the end is cut (SRPO leaves it unshaped).
+
+    Attributes:
+        total_frames: frames (env steps) to train for.
+        rollout_steps: steps per env per iteration; ``None`` = one full episode (the ACC
+            horizon, or highway's duration x policy frequency).
+    """
+
+    total_frames: int = 1_000_000
+    rollout_steps: Optional[int] = None
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyper-parameters (clipped objective, GAE)."""
+
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    lr: float = 3e-4
+    epochs: int = 4
+    minibatch_size: int = 2048
+    entropy_coef: float = 1e-3
+    critic_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    anneal_lr: bool = False
+    hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    init_log_std: float = -0.5
+
+
+@dataclass
+class SACConfig:
+    """SAC hyper-parameters."""
+
+    gamma: float = 0.99
+    lr: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 200_000
+    utd_ratio: float = 0.25
+    init_random_frames: int = 5_000
+    tau: float = 0.005
+    hidden_sizes: list[int] = field(default_factory=lambda: [128, 128])
+
+
+@dataclass
+class SRPOConfig:
+    """The SRPO shaping (paper Sec. IV) and its reference policy.
+
+    Attributes:
+        enabled: shape the reward with SRPO (``False``: the plain baseline).
+        lam: the reflection coefficient ``lambda >= 0``.
+        g_max: clip of the self-reflection score.
+        eps: epsilon of Eq. 4.
+        proxy: rank proxy: ``reward``, ``return_to_go`` or ``advantage``.
+        power: exponent ``p`` of ``rho(k) = k**p``.
+        credit: ``rank`` or ``uniform`` (trajectory-level shaping ablation).
+        max_shaping: optional clip of ``lambda g w``.
+        reference_mode: ``hard`` (copy every ``update_interval``) or ``ema``.
+        update_interval: ``K``.
+        beta: EMA coefficient of the reference parameters.
+        sigma_beta: EMA coefficient of ``sigma_J``.
+        eval_episodes: evaluation rollouts of the reference at each update (0: use the batch).
+    """
+
+    enabled: bool = True
+    lam: float = 1.0
+    g_max: float = 2.0
+    eps: float = 1e-8
+    proxy: str = "reward"
+    power: float = 1.0
+    credit: str = "rank"
+    max_shaping: Optional[float] = None
+    reference_mode: str = "hard"
+    update_interval: int = 5
+    beta: float = 0.95
+    sigma_beta: float = 0.9
+    eval_episodes: int = 0
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation at the end of training (and by ``recipes/evaluate.py``).
+
+    Attributes:
+        episodes: evaluation episodes per condition.
+        oracle_episodes: initial states the ACC oracle is solved on (0: skip the oracle).
+        oracle_iterations: gradient steps of the oracle's action-sequence optimisation.
+    """
+
+    episodes: int = 64
+    oracle_episodes: int = 32
+    oracle_iterations: int = 200
+
+
+@dataclass
+class RunConfig:
+    """Where outputs go, how often to checkpoint, logging.
+
+    Attributes:
+        root: parent folder of run directories.
+        name: run directory name; ``None`` = ``<recipe>-<env>-seed<seed>-<timestamp>``.
+        checkpoint_interval: iterations between checkpoints (the last iteration always saves).
+        logger: ``csv`` (torchrl's CSVLogger), ``tensorboard`` or ``none`` (``metrics.csv``
+            is always written).
+        progress: show a tqdm progress bar.
+    """
+
+    root: str = "runs"
+    name: Optional[str] = None
+    checkpoint_interval: int = 10
+    logger: str = "csv"
+    progress: bool = True
+
+
+@dataclass
+class PPOTrainConfig:
+    """Config of ``recipes/ppo_srpo.py`` and ``recipes/ppo.py``."""
+
+    recipe: str = "ppo_srpo"
+    seed: int = 0
+    device: str = "cpu"
+    resume: Optional[str] = None
+    print_config: bool = False
+    env: EnvConfig = field(default_factory=EnvConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    srpo: SRPOConfig = field(default_factory=SRPOConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+
+@dataclass
+class SACTrainConfig:
+    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``."""
+
+    recipe: str = "sac_srpo"
+    seed: int = 0
+    device: str = "cpu"
+    resume: Optional[str] = None
+    print_config: bool = False
+    env: EnvConfig = field(default_factory=EnvConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    srpo: SRPOConfig = field(default_factory=SRPOConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+
+@dataclass
+class RARLConfig:
+    """The adversary of RARL (Pinto et al. 2017).
+
+    Attributes:
+        disturbance_scale: bound of the adversary's disturbance (ACC: m/s^2 on the lead's
+            acceleration; generic: added to the ego action).
+        protagonist_iterations: PPO iterations of the protagonist per turn.
+        adversary_iterations: PPO iterations of the adversary per turn.
+    """
+
+    disturbance_scale: float = 1.0
+    protagonist_iterations: int = 1
+    adversary_iterations: int = 1
+
+
+@dataclass
+class RARLTrainConfig:
+    """Config of ``recipes/rarl.py``."""
+
+    recipe: str = "rarl"
+    seed: int = 0
+    device: str = "cpu"
+    resume: Optional[str] = None
+    print_config: bool = False
+    env: EnvConfig = field(default_factory=EnvConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    rarl: RARLConfig = field(default_factory=RARLConfig)
+    srpo: SRPOConfig = field(default_factory=lambda: SRPOConfig(enabled=False))
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+
+T = TypeVar("T")
+
+
+def _check(condition: bool, key: str, value: Any, requirement: str) -> None:
+    if not condition:
+        raise ConfigError(f"config key '{key}' = {value!r}: {requirement}")
+
+
+def validate_config(cfg: Any) -> None:
+    """Checks values that are well typed but impossible, naming the key at fault.
+
+    Raises:
+        ConfigError: for the first invalid value found.
+    """
+    c = cfg
+    _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
+    _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")
+    _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")
+    if c.collector.rollout_steps is not None:
+        _check(c.collector.rollout_steps >= 1, "collector.rollout_steps", c.collector.rollout_steps, "must be >= 1")
+    _check(c.device == "cpu" or c.device.startswith("cuda") or c.device == "mps", "device", c.device,
+           "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
+    acc = OmegaConf.to_object(c.env.acc) if isinstance(c.env.acc, DictConfig) else c.env.acc
+    try:
+        acc.validate()
+    except ValueError as err:
+        raise ConfigError(f"config key 'env.acc': {err}") from None
+    if "ppo" in c:
+        p = c.ppo
+        _check(0 < p.gamma <= 1, "ppo.gamma", p.gamma, "must be in (0, 1]")
+        _check(0 <= p.gae_lambda <= 1, "ppo.gae_lambda", p.gae_lambda, "must be in [0, 1]")
+        _check(p.clip_epsilon > 0, "ppo.clip_epsilon", p.clip_epsilon, "must be > 0")
+        _check(p.lr > 0, "ppo.lr", p.lr, "must be > 0")
+        _check(p.epochs >= 1, "ppo.epochs", p.epochs, "must be >= 1")
+        _check(p.minibatch_size >= 1, "ppo.minibatch_size", p.minibatch_size, "must be >= 1")
+        _check(p.entropy_coef >= 0, "ppo.entropy_coef", p.entropy_coef, "must be >= 0")
+        _check(p.max_grad_norm > 0, "ppo.max_grad_norm", p.max_grad_norm, "must be > 0")
+        _check(len(p.hidden_sizes) >= 1 and all(h >= 1 for h in p.hidden_sizes), "ppo.hidden_sizes",
+               list(p.hidden_sizes), "must be a non-empty list of positive sizes")
+    if "sac" in c:
+        s = c.sac
+        _check(0 < s.gamma <= 1, "sac.gamma", s.gamma, "must be in (0, 1]")
+        _check(s.lr > 0, "sac.lr", s.lr, "must be > 0")
+        _check(s.batch_size >= 1, "sac.batch_size", s.batch_size, "must be >= 1")
+        _check(s.buffer_size >= s.batch_size, "sac.buffer_size", s.buffer_size, "must be >= sac.batch_size")
+        _check(s.utd_ratio > 0, "sac.utd_ratio", s.utd_ratio, "must be > 0")
+        _check(s.init_random_frames >= 0, "sac.init_random_frames", s.init_random_frames, "must be >= 0")
+        _check(0 < s.tau <= 1, "sac.tau", s.tau, "must be in (0, 1]")
+    if "rarl" in c:
+        r = c.rarl
+        _check(r.disturbance_scale > 0, "rarl.disturbance_scale", r.disturbance_scale, "must be > 0")
+        _check(r.protagonist_iterations >= 1, "rarl.protagonist_iterations", r.protagonist_iterations, "must be >= 1")
+        _check(r.adversary_iterations >= 1, "rarl.adversary_iterations", r.adversary_iterations, "must be >= 1")
+    s = c.srpo
+    _check(s.lam >= 0, "srpo.lam", s.lam, "must be >= 0 (lambda)")
+    _check(s.g_max > 0, "srpo.g_max", s.g_max, "must be > 0")
+    _check(s.eps > 0, "srpo.eps", s.eps, "must be > 0")
+    _check(s.proxy in ("reward", "return_to_go", "advantage"), "srpo.proxy", s.proxy,
+           "must be one of reward, return_to_go, advantage")
+    _check(s.power > 0, "srpo.power", s.power, "must be > 0")
+    _check(s.credit in ("rank", "uniform"), "srpo.credit", s.credit, "must be 'rank' or 'uniform'")
+    if s.max_shaping is not None:
+        _check(s.max_shaping > 0, "srpo.max_shaping", s.max_shaping, "must be > 0 or null")
+    _check(s.reference_mode in ("hard", "ema"), "srpo.reference_mode", s.reference_mode, "must be 'hard' or 'ema'")
+    _check(s.update_interval >= 1, "srpo.update_interval", s.update_interval, "must be >= 1")
+    _check(0 < s.beta < 1, "srpo.beta", s.beta, "must be in (0, 1)")
+    _check(0 <= s.sigma_beta < 1, "srpo.sigma_beta", s.sigma_beta, "must be in [0, 1)")
+    _check(s.eval_episodes >= 0, "srpo.eval_episodes", s.eval_episodes, "must be >= 0")
+    _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
+    _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
+    _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")
+    _check(c.run.logger in ("csv", "tensorboard", "none"), "run.logger", c.run.logger,
+           "must be csv, tensorboard or none")
+
+
+def _format_omegaconf_error(err: OmegaConfBaseException, source: str) -> ConfigError:
+    key = getattr(err, "full_key", None) or getattr(err, "key", None)
+    message = str(err).split("\n")[0]
+    where = f"config key '{key}'" if key else "config"
+    return ConfigError(f"{where} ({source}): {message}")
+
+
+def load_config(
+    schema: type[T],
+    defaults_file: str | Path | None = None,
+    overrides: Sequence[str] = (),
+) -> T:
+    """Builds a recipe config: schema defaults <- YAML defaults <- dot-list overrides.
+
+    Args:
+        schema: the recipe's config dataclass (e.g. :class:`PPOTrainConfig`).
+        defaults_file: YAML file of the recipe's defaults.
+        overrides: ``key=value`` strings, e.g. ``["srpo.lam=0.5", "seed=3"]``.
+
+    Returns:
+        The merged config, as a typed OmegaConf ``DictConfig`` backed by ``schema``.
+
+    Raises:
+        ConfigError: unreadable file, malformed override, unknown key, wrong type or an
+            impossible value; the message names the file or the key.
+
+    Examples:
+        >>> cfg = load_config(PPOTrainConfig, overrides=["srpo.lam=0.5", "seed=3"])
+        >>> cfg.srpo.lam, cfg.seed
+        (0.5, 3)
+    """
+    cfg = OmegaConf.structured(schema)
+    OmegaConf.set_struct(cfg, True)
+    if defaults_file is not None:
+        path = Path(defaults_file)
+        if not path.is_file():
+            raise ConfigError(f"config file '{path}' does not exist")
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+        except OmegaConfBaseException as err:
+            raise _format_omegaconf_error(err, f"in {path}") from None
+        except Exception as err:  # YAML syntax errors
+            raise ConfigError(f"config file '{path}' cannot be parsed: {err}") from None
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise ConfigError(f"override {item!r} is not of the form key=value (e.g. srpo.lam=0.5)")
+    try:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    except OmegaConfBaseException as err:
+        raise _format_omegaconf_error(err, "command line") from None
+    validate_config(cfg)
+    return cfg
+
+
+def to_container(cfg: Any) -> dict:
+    """The config as plain Python data (for saving and printing)."""
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def to_dataclass(node: Any) -> Any:
+    """A config node as its dataclass instance (e.g. ``cfg.env.acc`` -> :class:`ACCConfig`)."""
+    obj = OmegaConf.to_object(node) if isinstance(node, DictConfig) else node
+    return dataclasses.replace(obj) if dataclasses.is_dataclass(obj) else obj

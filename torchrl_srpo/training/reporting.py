@@ -1,0 +1,150 @@
+"""What the recipes log, save, restore and print: batch metrics, checkpoints, evaluation, summary."""
+from __future__ import annotations
+
+import time
+from typing import Any, Mapping
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from torchrl_srpo.eval.metrics import complete_episode_returns
+from torchrl_srpo.training.config import to_container as config_dict, to_dataclass
+from torchrl_srpo.training.run import RunDirectory, rng_state, set_rng_state
+
+__all__ = ["batch_metrics", "evaluate_policy", "finish_run", "restore", "resume_rng", "save"]
+
+METHOD_NAMES = {"ppo_srpo": "PPO+SRPO", "ppo": "PPO", "sac_srpo": "SAC+SRPO", "sac": "SAC", "rarl": "RARL"}
+
+
+def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = None) -> dict[str, float]:
+    """Training metrics of one collected batch (complete episodes only)."""
+    returns, discounted, lengths = complete_episode_returns(data, gamma=gamma)
+    nan = float("nan")
+    row = {
+        "episode_return": float(returns.mean()) if returns.numel() else nan,
+        "episode_return_discounted": float(discounted.mean()) if discounted.numel() else nan,
+        "episode_length": float(lengths.float().mean()) if lengths.numel() else nan,
+        "episodes": int(returns.numel()),
+    }
+    if ("next", "collision") in data.keys(True):
+        row["collision_rate"] = float(data["next", "collision"].float().sum() / max(returns.numel(), 1))
+    if reference is not None:
+        row["j_ref"] = float(reference.j_ref)
+        row["sigma_j"] = float(reference.sigma_j)
+    if "srpo_score" in data.keys():
+        valid = data["srpo_valid"]
+        row["srpo_score_mean"] = float(data["srpo_score"][valid].mean()) if valid.any() else nan
+        row["srpo_shaping_abs"] = float((data["next", "shaped_reward"] - data["next", "reward"]).abs().mean())
+    return row
+
+
+def save(run: RunDirectory, state: Mapping[str, Any], progress: Mapping[str, Any]) -> None:
+    """Atomically checkpoints every stateful object, the RNG states and the progress counters."""
+    run.save_checkpoint(
+        {
+            "state": {name: obj.state_dict() for name, obj in state.items() if obj is not None},
+            "rng": rng_state(),
+            "progress": {key: value for key, value in progress.items() if key != "rng"},
+        }
+    )
+
+
+def restore(checkpoint: Mapping[str, Any] | None, state: Mapping[str, Any]) -> dict:
+    """Loads a checkpoint into ``state`` and returns the progress to continue from.
+
+    The RNG states are returned under ``"rng"`` and applied by :func:`resume_rng` right
+    before the training loop, after everything that is built at start-up.
+    """
+    if checkpoint is None:
+        return {"iteration": 0, "frames": 0, "initial_eval": None, "elapsed_s": 0.0, "started": time.time()}
+    for name, obj in state.items():
+        if obj is not None:
+            obj.load_state_dict(checkpoint["state"][name])
+    progress = dict(checkpoint["progress"])
+    progress["rng"] = checkpoint["rng"]
+    progress["started"] = time.time() - progress.get("elapsed_s", 0.0)
+    return progress
+
+
+def resume_rng(progress: dict) -> None:
+    """Restores the RNG states saved with a checkpoint (no-op for a fresh run)."""
+    state = progress.pop("rng", None)
+    if state is not None:
+        set_rng_state(state)
+
+
+def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
+    """Deterministic evaluation on the nominal task (ACC: with the oracle unless ``quick``)."""
+    if cfg.env.name == "acc":
+        from torchrl_srpo.eval.acc import evaluate_acc
+
+        return evaluate_acc(
+            actor,
+            to_dataclass(cfg.env.acc),
+            episodes=cfg.eval.episodes,
+            seed=10_000 + cfg.seed,
+            oracle_episodes=0 if quick else cfg.eval.oracle_episodes,
+            oracle_iterations=cfg.eval.oracle_iterations,
+            device=cfg.device,
+        )["nominal"]
+    from torchrl_srpo.eval.highway_metrics import evaluate_highway
+
+    episodes = 2 if quick else max(1, cfg.eval.episodes // 16)
+    return dict(evaluate_highway(actor, to_dataclass(cfg.env.highway), episodes=episodes, seed=10_000 + cfg.seed))
+
+
+def finish_run(run: RunDirectory, cfg: Any, actor: nn.Module, progress: Mapping[str, Any]) -> dict:
+    """Final evaluation, learning curve, ``summary.json`` and the printed summary."""
+    final = evaluate_policy(actor, cfg)
+    initial = progress["initial_eval"]
+    method = METHOD_NAMES.get(cfg.recipe, cfg.recipe)
+    if cfg.recipe.startswith("ppo") and not cfg.srpo.enabled:
+        method = "PPO"
+    run.plot_curve(ys=("episode_return",), title=f"{method} on {cfg.env.name} (seed {cfg.seed})")
+    summary = {
+        "method": method,
+        "env": cfg.env.name,
+        "seed": cfg.seed,
+        "frames": progress["frames"],
+        "iterations": progress["iteration"],
+        "wall_time_s": time.time() - progress["started"],
+        "initial_eval": initial,
+        "final_eval": final,
+        "run_dir": str(run.path),
+        "config": config_dict(cfg),
+    }
+    run.write_summary(summary)
+    print(format_summary(summary))
+    return summary
+
+
+def format_summary(summary: Mapping[str, Any]) -> str:
+    final, initial = summary["final_eval"], summary["initial_eval"] or {}
+    lines = [
+        f"{summary['method']} on {summary['env']}: {summary['frames']:,} frames, "
+        f"{summary['iterations']} iterations, {summary['wall_time_s']:.0f} s",
+    ]
+    if "return_mean" in final:
+        n = summary["config"]["eval"]["episodes"]
+        lines.append(
+            f"  episode return, nominal task, {n} fixed evaluation episodes, deterministic policy:"
+        )
+        lines.append(f"    untrained policy   {initial.get('return_mean', float('nan')):9.2f}")
+        lines.append(
+            f"    trained policy     {final['return_mean']:9.2f}  (std {final['return_std']:.2f}, "
+            f"collisions {100 * final['collision_rate']:.0f} %)"
+        )
+        lines.append(f"    random policy      {final['random_mean']:9.2f}")
+        if "oracle_mean" in final:
+            lines.append(
+                f"    oracle             {final['oracle_mean']:9.2f}  (on {summary['config']['eval']['oracle_episodes']} "
+                f"of its own episodes, where the trained policy gets {final['oracle_policy_mean']:.2f})"
+            )
+            lines.append(
+                f"  normalised score (0 = random, 1 = oracle): {final['normalized']:.3f}"
+            )
+    else:
+        lines.append(f"  evaluation: {final}")
+    lines.append(f"  run directory: {summary['run_dir']}")
+    return "\n".join(lines)
