@@ -254,3 +254,23 @@ def test_reset_from_given_initial_states():
     torch.testing.assert_close(env.reset(initial_state=states)["state"], states)
     with pytest.raises(TypeError, match="bogus"):
         env.reset(bogus=1)
+
+
+def test_fast_partial_reset_matches_torchrl_generic_reset():
+    from torchrl.envs import EnvBase
+
+    states = torch.tensor([[30.0, 6.0, 5.0, 0.0], [0.5, 10.0, 0.0, 0.0], [0.3, 9.0, 0.0, 0.0], [30.0, 6.0, 5.0, 0.0]])
+    results = []
+    for maybe_reset in (ACCEnv.maybe_reset, EnvBase.maybe_reset):
+        env = ACCEnv(ACCConfig(perception=0.5), batch_size=4, seed=3)
+        td = env.reset(initial_state=states)
+        td["action"] = torch.tensor([[0.1], [0.2], [0.3], [0.4]])
+        td["policy_extra"] = torch.ones(4, 2)
+        following = maybe_reset(env, env.step_mdp(env.step(td)))
+        results.append((following, env.true_state))
+    (fast, fast_state), (generic, generic_state) = results
+    assert set(fast.keys(True, True)) == set(generic.keys(True, True))
+    for key in generic.keys(True, True):
+        torch.testing.assert_close(fast[key], generic[key], msg=f"mismatch on {key!r}")
+    torch.testing.assert_close(fast_state, generic_state)
+    assert fast["policy_extra"][:, 0].tolist() == [1.0, 0.0, 0.0, 1.0]

@@ -150,9 +150,6 @@ class ACCEnv(EnvBase):
         self._step_count = torch.zeros(batch_size, dtype=torch.int64, device=device)
         self._make_specs()
         self.set_seed(seed)
-        # Reset outputs carry zero info terms; allocated once, never written in place.
-        self._zero_column = torch.zeros(*batch_size, 1, device=device)
-        self._false_column = torch.zeros(*batch_size, 1, dtype=torch.bool, device=device)
 
     def _make_specs(self) -> None:
         shape = self.batch_size
@@ -188,6 +185,36 @@ class ACCEnv(EnvBase):
             self._generator.seed()
         else:
             self._generator.manual_seed(int(seed))
+
+    def _false_column(self) -> torch.Tensor:
+        return torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Resets the sub-envs that are done, in place; same result as :meth:`EnvBase.maybe_reset`.
+
+        TorchRL's generic partial reset (select, reset, checks, a ``where`` over the whole
+        tensordict) costs several times our ``_reset`` at large batch, and with any imperfect
+        policy some sub-env finishes almost every step. Here the env's own entries are merged
+        directly: new observation/state where reset, done flags all cleared (only done
+        sub-envs are reset), every other entry zeroed where reset, as TorchRL pads it.
+        """
+        done = tensordict.get("done", None)
+        if done is None:
+            return super().maybe_reset(tensordict)
+        if not bool(done.any()):
+            return tensordict
+        reset_output = self._reset(TensorDict._new_unsafe({"_reset": done}, batch_size=self.batch_size))
+        kept = ~done.reshape(self.batch_size)
+        fresh_keys = (self.observation_key, self.state_key)
+        for key, value in list(tensordict.items(True, True)):
+            if key in fresh_keys:
+                value = torch.where(kept.unsqueeze(-1), value, reset_output.get(key))
+            elif key in _DONE_KEYS:
+                value = torch.zeros_like(value)
+            else:
+                value = value.masked_fill(~kept.reshape(*kept.shape, *(1,) * (value.ndim - 1)), 0)
+            tensordict.set(key, value)
+        return tensordict
 
     def _draw_noise(self, lead: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Standard-normal draws for this step: lead noise ``[N]`` and perception noise ``[N, 2]``.
@@ -232,16 +259,16 @@ class ACCEnv(EnvBase):
             initial = torch.as_tensor(given_state, dtype=self._state.dtype, device=self.device).reshape(self._state.shape)
         else:
             initial = sample_initial_state(self.params, self._generator)
-        fields = {"done": self._false_column, "terminated": self._false_column, "truncated": self._false_column}
+        fields = {key: self._false_column() for key in _DONE_KEYS}
         if reset_mask is None:
             self._state = initial
             self._step_count = torch.zeros_like(self._step_count)
             # Info entries exist from the first reset on; on partial resets TorchRL pads the
             # missing ones with zeros, which is exactly their reset value.
             for key in self.reward_terms_keys:
-                fields[key] = self._zero_column
+                fields[key] = torch.zeros(*self.batch_size, 1, device=self.device)
             if self.collision_key is not None:
-                fields[self.collision_key] = self._false_column
+                fields[self.collision_key] = self._false_column()
         else:
             reset_mask = reset_mask.reshape(self.batch_size)
             self._state = torch.where(reset_mask.unsqueeze(-1), initial, self._state)
