@@ -183,6 +183,11 @@ _RANGE_FIELDS = (
 _GLOBAL_FIELDS = ("normalize_observation",)
 
 
+def component_major(tensor: torch.Tensor) -> torch.Tensor:
+    """The same ``[N, 4]`` values laid out like :func:`stack_state` output (see there)."""
+    return tensor.t().contiguous().t()
+
+
 def _check_positive(name: str, value) -> None:
     tensor = torch.as_tensor(value, dtype=torch.float64)
     if not bool(torch.isfinite(tensor).all()) or bool((tensor <= 0).any()):
@@ -346,10 +351,10 @@ class ACCParameters(NamedTuple):
             efficiency_weight=to(v["efficiency_weight"]),
             comfort_weight=to(v["comfort_weight"]),
             collision_penalty=to(v["collision_penalty"]),
-            obs_center=to(obs_center),
-            obs_scale=to(obs_scale),
-            obs_inv_scale=to(1.0 / obs_scale),
-            obs_bias=to(-obs_center / obs_scale),
+            obs_center=component_major(to(obs_center)),
+            obs_scale=component_major(to(obs_scale)),
+            obs_inv_scale=component_major(to(1.0 / obs_scale)),
+            obs_bias=component_major(to(-obs_center / obs_scale)),
             normalize_observation=bool(config.normalize_observation),
             has_lead_noise=bool((v["lead_noise_variance"] > 0).any()),
             perfect_perception=bool((degradation == 0).all()),
@@ -465,7 +470,7 @@ def step_dynamics(
     next_lead_speed = torch.addcmul(lead_speed, lead_accel, dt).clamp_min_(0.0)
     closing = (lead_speed + next_lead_speed).sub_(speed + next_speed)
     next_gap = torch.addcmul(gap, closing, params.half_dt)
-    next_state = torch.stack([next_gap, next_speed, next_lead_speed, lead_accel], -1)
+    next_state = stack_state(next_gap, next_speed, next_lead_speed, lead_accel)
     safety, efficiency, comfort = reward_terms(next_gap, next_speed, action, params)
     reward = torch.addcmul(safety, params.efficiency_weight, efficiency).addcmul_(params.comfort_weight, comfort)
     collision = next_gap <= 0
@@ -509,7 +514,7 @@ def measure(state: torch.Tensor, noise: torch.Tensor | None, params: ACCParamete
     gap_std = torch.addcmul(params.gap_noise_std, params.gap_noise_relative, gap.abs())
     measured_gap = torch.addcmul(gap, gap_std, noise[:, 0]).clamp_min_(0.0)
     measured_lead_speed = torch.addcmul(lead_speed, params.lead_speed_noise_std, noise[:, 1])
-    return torch.stack([measured_gap, speed, measured_lead_speed, lead_accel], -1)
+    return stack_state(measured_gap, speed, measured_lead_speed, lead_accel)
 
 
 def observe(state: torch.Tensor, noise: torch.Tensor | None, params: ACCParameters) -> torch.Tensor:
@@ -520,16 +525,31 @@ def observe(state: torch.Tensor, noise: torch.Tensor | None, params: ACCParamete
     return measured
 
 
-def sample_initial_state(
-    params: ACCParameters, generator: torch.Generator | None = None
-) -> torch.Tensor:
-    """Draws ``[N, 4]`` initial states uniformly from the configured ranges.
+def stack_state(gap: torch.Tensor, speed: torch.Tensor, lead_speed: torch.Tensor, lead_accel: torch.Tensor) -> torch.Tensor:
+    """Packs four ``[N]`` components into a state ``[N, 4]`` stored component-major.
+
+    The result is the transpose of a contiguous ``[4, N]`` tensor: building it is four plain
+    copies instead of an interleaving ``stack(dim=-1)``, and every later read of a component
+    (``state[:, k]``) is contiguous, which makes the next step's kernels faster.
+    """
+    return torch.stack([gap, speed, lead_speed, lead_accel], 0).t()
+
+
+def initial_state_from_uniform(uniform: torch.Tensor, params: ACCParameters) -> torch.Tensor:
+    """Maps uniform draws ``[N, 3]`` in [0, 1) to initial states ``[N, 4]`` in the configured ranges.
 
     The lead starts with its noiseless controller acceleration.
     """
+    gap_speed_lead = torch.addcmul(params.init_low, uniform, params.init_width)
+    gap, speed, lead_speed = gap_speed_lead.unbind(-1)
+    return stack_state(gap, speed, lead_speed, initial_lead_acceleration(lead_speed, params))
+
+
+def sample_initial_state(
+    params: ACCParameters, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Draws ``[N, 4]`` initial states uniformly from the configured ranges."""
     uniform = torch.rand(
         params.init_low.shape, generator=generator, device=params.init_low.device, dtype=params.init_low.dtype
     )
-    gap_speed_lead = torch.addcmul(params.init_low, uniform, params.init_width)
-    lead_accel = initial_lead_acceleration(gap_speed_lead[:, 2], params)
-    return torch.cat([gap_speed_lead, lead_accel.unsqueeze(-1)], -1)
+    return initial_state_from_uniform(uniform, params)

@@ -60,6 +60,7 @@ from torchrl_srpo.envs._acc_dynamics import (
     ACCConfig,
     ACCParameters,
     ParameterOverride,
+    initial_state_from_uniform,
     observe,
     sample_initial_state,
     step_dynamics,
@@ -204,15 +205,18 @@ class ACCEnv(EnvBase):
         if not bool(done.any()):
             return tensordict
         reset_output = self._reset(TensorDict._new_unsafe({"_reset": done}, batch_size=self.batch_size))
-        kept = ~done.reshape(self.batch_size)
+        reset_mask = done.reshape(self.batch_size)
+        reset_index = reset_mask.nonzero().squeeze(-1)
         fresh_keys = (self.observation_key, self.state_key)
         for key, value in list(tensordict.items(True, True)):
             if key in fresh_keys:
-                value = torch.where(kept.unsqueeze(-1), value, reset_output.get(key))
+                # Copy: the old value may be stored in a rollout already.
+                value = value.clone()
+                value[reset_index] = reset_output.get(key)[reset_index]
             elif key in _DONE_KEYS:
                 value = torch.zeros_like(value)
             else:
-                value = value.masked_fill(~kept.reshape(*kept.shape, *(1,) * (value.ndim - 1)), 0)
+                value = value.masked_fill(reset_mask.reshape(*reset_mask.shape, *(1,) * (value.ndim - 1)), 0)
             tensordict.set(key, value)
         return tensordict
 
@@ -256,12 +260,11 @@ class ACCEnv(EnvBase):
         if given_state is None and set_state and tensordict is not None:
             given_state = tensordict.get(self.state_key, None)
         if given_state is not None:
-            initial = torch.as_tensor(given_state, dtype=self._state.dtype, device=self.device).reshape(self._state.shape)
-        else:
-            initial = sample_initial_state(self.params, self._generator)
+            given_state = torch.as_tensor(given_state, dtype=self._state.dtype, device=self.device)
+            given_state = given_state.reshape(self._state.shape)
         fields = {key: self._false_column() for key in _DONE_KEYS}
         if reset_mask is None:
-            self._state = initial
+            self._state = given_state if given_state is not None else sample_initial_state(self.params, self._generator)
             self._step_count = torch.zeros_like(self._step_count)
             # Info entries exist from the first reset on; on partial resets TorchRL pads the
             # missing ones with zeros, which is exactly their reset value.
@@ -271,7 +274,19 @@ class ACCEnv(EnvBase):
                 fields[self.collision_key] = self._false_column()
         else:
             reset_mask = reset_mask.reshape(self.batch_size)
-            self._state = torch.where(reset_mask.unsqueeze(-1), initial, self._state)
+            reset_index = reset_mask.nonzero().squeeze(-1)
+            if given_state is not None:
+                initial = given_state
+            else:
+                # Draw only for the sub-envs that reset: usually a handful out of thousands.
+                uniform = torch.zeros_like(self.params.init_low)
+                uniform[reset_index] = torch.rand(
+                    (reset_index.numel(), uniform.shape[-1]), generator=self._generator, device=self.device
+                )
+                initial = initial_state_from_uniform(uniform, self.params)
+            state = self._state.clone()
+            state[reset_index] = initial[reset_index]
+            self._state = state
             self._step_count = self._step_count.masked_fill(reset_mask, 0)
         _, perception_noise = self._draw_noise(lead=False)
         return self._output(self._state, perception_noise, fields)
