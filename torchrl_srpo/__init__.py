@@ -1,14 +1,30 @@
-"""torchrl-srpo: Self-Reflection Policy Optimization (SRPO) as TorchRL components."""
+"""torchrl-srpo: Self-Reflection Policy Optimization (SRPO) as TorchRL components.
+
+The SRPO pieces (transforms and the reference policy) and the ACC simulator are importable
+from here; highway-env lives in :mod:`torchrl_srpo.envs.highway` (it imports pygame), the
+recipes' builders in :mod:`torchrl_srpo.training`, evaluation in :mod:`torchrl_srpo.eval`.
+"""
 from __future__ import annotations
 
+from torchrl_srpo.envs import ACC_GYM_ID, ACCConfig, ACCEnv, oracle_return
 from torchrl_srpo.modules import ReferencePolicy
-from torchrl_srpo.transforms import BoundsShaping, RankCreditAssignment, SelfReflectionScore
+from torchrl_srpo.transforms import (
+    AdversarialPerturbation,
+    BoundsShaping,
+    RankCreditAssignment,
+    SelfReflectionScore,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ACC_GYM_ID",
+    "ACCConfig",
+    "ACCEnv",
+    "AdversarialPerturbation",
     "BoundsShaping",
     "RankCreditAssignment",
     "ReferencePolicy",
     "SelfReflectionScore",
+    "oracle_return",
 ]
