@@ -289,7 +289,8 @@ class ACCParameters(NamedTuple):
 
         def value(name: str) -> torch.Tensor:
             raw = overrides.get(name, getattr(config, name))
-            tensor = torch.as_tensor(raw, dtype=torch.float64).flatten()
+            # Built on the CPU in float64 (overrides may come from any device), moved once below.
+            tensor = torch.as_tensor(raw).to(device="cpu", dtype=torch.float64).flatten()
             if tensor.numel() == 1:
                 tensor = tensor.expand(num_envs)
             elif tensor.numel() != num_envs:

@@ -209,6 +209,8 @@ class ACCEnv(EnvBase):
         reset_index = reset_mask.nonzero().squeeze(-1)
         fresh_keys = (self.observation_key, self.state_key)
         for key, value in list(tensordict.items(True, True)):
+            if not isinstance(value, torch.Tensor):
+                continue  # non-tensor data (e.g. strings) has nothing to reset
             if key in fresh_keys:
                 # Copy: the old value may be stored in a rollout already.
                 value = value.clone()
