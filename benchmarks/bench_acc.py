@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -182,8 +183,10 @@ def main() -> None:
             }
         )
 
+    load = ", ".join(f"{value:.1f}" for value in os.getloadavg())
     print(f"# ACC throughput, {datetime.date.today()}, {platform.processor() or platform.machine()}, "
-          f"{torch.get_num_threads()} torch thread(s), torch {torch.__version__}")
+          f"{os.cpu_count()} cores (load average {load}), {torch.get_num_threads()} torch thread(s), "
+          f"torch {torch.__version__}")
     print(f"numpy single-env loop: {numpy_sps:,.0f} steps/s; gymnasium twin: {gym_sps:,.0f} steps/s\n")
     print("| batch | ACCEnv rollout | ACCEnv rollout (no info keys) | ACCEnv step loop | trivial EnvBase rollout "
           "| rollout / numpy | rollout / gym twin |")

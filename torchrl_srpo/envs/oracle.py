@@ -7,13 +7,16 @@ dynamics functions the envs use (:mod:`torchrl_srpo.envs._acc_dynamics`). It see
 state, so perception noise does not affect it. Its return upper-bounds (up to optimisation
 error) what any policy can achieve on those scenarios: our "physical limit" for learning.
 
-**Normalisation.** ACC rewards are <= 0, so a plain ratio is awkward. We report
+**Normalisation.** ACC rewards are costs (<= 0, 0 = perfect), so we report, on batch means,
 
-- ``normalized_return(R) = (R - R_random) / (R_oracle - R_random)``: 0 = uniform random
-  policy, 1 = oracle (recommended; computed on batch means, so it is well-defined whenever the
-  oracle beats random, which it always does in practice);
-- ``oracle_ratio(R) = R_oracle / R``: in (0, 1] for ``R <= R_oracle < 0`` (1 = oracle, 0.5 =
-  twice the oracle's cost); undefined when the oracle's return is 0.
+- ``oracle_ratio(R) = R_oracle / R`` (**recommended** for ACC): the fraction of the oracle's
+  performance in cost terms, in (0, 1] for ``R <= R_oracle < 0`` (1 = oracle, 0.5 = twice the
+  oracle's cost). It resolves differences between good policies: on 64 nominal scenarios the
+  oracle scores -6.4, a tuned feedback controller -7.4 (ratio 0.86), uniform random -350
+  (0.02). It is undefined only if a batch's mean oracle return is 0 (never in practice);
+- ``normalized_return(R) = (R - R_random) / (R_oracle - R_random)``: 0 = uniform random,
+  1 = oracle; affine-invariant and comparable across tasks, but compressed near 1 here
+  because random is so poor (the controller above scores 0.997).
 
 Examples:
     >>> scenario = sample_scenarios(ACCConfig(lead_noise_variance=1.0), num_episodes=8, seed=0)
@@ -346,7 +349,7 @@ def _recorded_actions(scenario: ACCScenario, policy: Policy) -> torch.Tensor:
 def normalized_return(
     returns: torch.Tensor | float, oracle_returns: torch.Tensor | float, random_returns: torch.Tensor | float
 ) -> float:
-    """``(R - R_random) / (R_oracle - R_random)`` on batch means: 0 = random, 1 = oracle (recommended)."""
+    """``(R - R_random) / (R_oracle - R_random)`` on batch means: 0 = random, 1 = oracle."""
     mean = _mean(returns)
     oracle, random = _mean(oracle_returns), _mean(random_returns)
     if oracle <= random:
@@ -355,7 +358,7 @@ def normalized_return(
 
 
 def oracle_ratio(returns: torch.Tensor | float, oracle_returns: torch.Tensor | float) -> float:
-    """``R_oracle / R`` on batch means: 1 = oracle, 0.5 = twice the oracle's cost (rewards <= 0)."""
+    """``R_oracle / R`` on batch means: 1 = oracle, 0.5 = twice the oracle's cost (recommended for ACC)."""
     mean, oracle = _mean(returns), _mean(oracle_returns)
     if mean >= 0 or oracle >= 0:
         raise ValueError(f"oracle_ratio needs negative mean returns, got R={mean:.4g}, R_oracle={oracle:.4g}")
