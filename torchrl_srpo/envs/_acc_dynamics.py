@@ -183,11 +183,6 @@ _RANGE_FIELDS = (
 _GLOBAL_FIELDS = ("normalize_observation",)
 
 
-def component_major(tensor: torch.Tensor) -> torch.Tensor:
-    """The same ``[N, 4]`` values laid out like :func:`stack_state` output (see there)."""
-    return tensor.t().contiguous().t()
-
-
 def _check_positive(name: str, value) -> None:
     tensor = torch.as_tensor(value, dtype=torch.float64)
     if not bool(torch.isfinite(tensor).all()) or bool((tensor <= 0).any()):
@@ -352,10 +347,10 @@ class ACCParameters(NamedTuple):
             efficiency_weight=to(v["efficiency_weight"]),
             comfort_weight=to(v["comfort_weight"]),
             collision_penalty=to(v["collision_penalty"]),
-            obs_center=component_major(to(obs_center)),
-            obs_scale=component_major(to(obs_scale)),
-            obs_inv_scale=component_major(to(1.0 / obs_scale)),
-            obs_bias=component_major(to(-obs_center / obs_scale)),
+            obs_center=to(obs_center),
+            obs_scale=to(obs_scale),
+            obs_inv_scale=to(1.0 / obs_scale),
+            obs_bias=to(-obs_center / obs_scale),
             normalize_observation=bool(config.normalize_observation),
             has_lead_noise=bool((v["lead_noise_variance"] > 0).any()),
             perfect_perception=bool((degradation == 0).all()),
@@ -527,13 +522,13 @@ def observe(state: torch.Tensor, noise: torch.Tensor | None, params: ACCParamete
 
 
 def stack_state(gap: torch.Tensor, speed: torch.Tensor, lead_speed: torch.Tensor, lead_accel: torch.Tensor) -> torch.Tensor:
-    """Packs four ``[N]`` components into a state ``[N, 4]`` stored component-major.
+    """Packs four ``[N]`` components into a contiguous state ``[N, 4]``.
 
-    The result is the transpose of a contiguous ``[4, N]`` tensor: building it is four plain
-    copies instead of an interleaving ``stack(dim=-1)``, and every later read of a component
-    (``state[:, k]``) is contiguous, which makes the next step's kernels faster.
+    Row-major on purpose: a component-major layout makes the per-step column reads cheaper
+    but every downstream ``torch.stack`` of the trajectory (``env.rollout``, collectors)
+    about 3x slower, which costs more.
     """
-    return torch.stack([gap, speed, lead_speed, lead_accel], 0).t()
+    return torch.stack([gap, speed, lead_speed, lead_accel], -1)
 
 
 def initial_state_from_uniform(uniform: torch.Tensor, params: ACCParameters) -> torch.Tensor:
