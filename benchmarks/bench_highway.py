@@ -134,7 +134,7 @@ def component_times(stats: pstats.Stats) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=150, help="agent steps per measurement (per worker for ParallelEnv)")
+    parser.add_argument("--steps", type=int, default=100, help="agent steps per measurement (per worker for ParallelEnv)")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repetitions; the median is reported")
     parser.add_argument("--vehicles", type=int, default=8, help="other vehicles (paper: 8 nominal)")
     parser.add_argument("--adversarial", action="store_true", help="benchmark the perturbed test env (20 vehicles)")

@@ -19,6 +19,7 @@ from torchrl_srpo.envs.oracle import (
     sample_scenarios,
     simulate,
 )
+from torchrl_srpo.envs.highway import HighwayConfig, HighwayEnvFactory, make_highway_env, make_highway_parallel_env
 
 if ACC_GYM_ID not in _gym.registry:
     _gym.register(id=ACC_GYM_ID, entry_point="torchrl_srpo.envs.acc_gym:ACCGymEnv")

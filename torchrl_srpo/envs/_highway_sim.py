@@ -151,8 +151,9 @@ def steering_for_yaw_rate(yaw_rate: float, speed: float, length: float) -> float
         >>> abs(yaw_rate_for_steering(delta, 25.0, 5.0) - 0.2) < 1e-9
         True
     """
-    sin_slip = np.clip(yaw_rate * (length / 2.0) / utils.not_zero(speed), -1.0, 1.0)
-    return float(np.arctan(2.0 * np.tan(np.arcsin(sin_slip))))
+    # math, not numpy: this runs for every vehicle at every frame, on Python floats.
+    sin_slip = min(max(yaw_rate * (length / 2.0) / utils.not_zero(speed), -1.0), 1.0)
+    return math.atan(2.0 * math.tan(math.asin(sin_slip)))
 
 
 def yaw_rate_for_steering(steering: float, speed: float, length: float) -> float:
@@ -162,8 +163,8 @@ def yaw_rate_for_steering(steering: float, speed: float, length: float) -> float
         >>> yaw_rate_for_steering(0.0, 25.0, 5.0)
         0.0
     """
-    slip = np.arctan(0.5 * np.tan(steering))
-    return float(speed * np.sin(slip) / (length / 2.0))
+    slip = math.atan(0.5 * math.tan(steering))
+    return speed * math.sin(slip) / (length / 2.0)
 
 
 class NoisyIDMVehicle(IDMVehicle):
@@ -227,11 +228,10 @@ class NoisyIDMVehicle(IDMVehicle):
         steering = steering_for_yaw_rate(
             nominal_yaw_rate + self.yaw_rate_noise, self.speed, self.LENGTH
         )
+        max_steering = self.MAX_STEERING_ANGLE
         self.action = {
             "acceleration": float(self.action["acceleration"]) + self.acceleration_noise,
-            "steering": float(
-                np.clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
-            ),
+            "steering": min(max(steering, -max_steering), max_steering),
         }
 
 
