@@ -266,9 +266,8 @@ class SRPOHighwayEnv(HighwayEnv):
 
     def define_spaces(self) -> None:
         super().define_spaces()
-        if not isinstance(self.action_type, ContinuousAction) or type(
-            self.action_type
-        ) is not ContinuousAction:
+        # exact type: DiscreteAction subclasses ContinuousAction but takes integer actions
+        if type(self.action_type) is not ContinuousAction:
             raise ValueError(
                 "SRPOHighwayEnv needs config['action']['type'] == 'ContinuousAction', got "
                 f"{self.config['action'].get('type')!r}"

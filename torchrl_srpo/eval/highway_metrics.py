@@ -19,10 +19,14 @@ same whatever its length.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+if TYPE_CHECKING:  # the env module pulls in highway-env; only evaluate_highway needs it
+    from torchrl_srpo.envs.highway import HighwayConfig
 
 HIGHWAY_METRIC_TERMS: dict[str, str] = {
     "velocity_violation": "velocity",
@@ -165,7 +169,7 @@ def highway_violation_metrics(
 
 def evaluate_highway(
     policy: Callable[[TensorDictBase], TensorDictBase],
-    config=None,
+    config: HighwayConfig | None = None,
     episodes: int = 10,
     adversarial: bool = True,
     seed: int | None = 0,
