@@ -6,31 +6,44 @@ bottom like its algorithm (see ``recipes/ppo_srpo.py``).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, EnvBase, InitTracker, Transform, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 
 from torchrl_srpo.envs.acc import ACCEnv
 from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.transforms import RankCreditAssignment, SelfReflectionScore
+from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 
 __all__ = [
+    "ADVERSARY_KEYS",
+    "PlayerKeys",
     "SHAPED_REWARD_KEY",
     "episode_steps",
+    "make_adversary_actor_critic",
+    "make_adversary_env",
     "make_collector",
     "make_env",
     "make_ppo_actor_critic",
     "make_ppo_loss",
+    "make_replay_buffer",
+    "make_sac_loss",
+    "make_sac_models",
     "make_srpo",
     "ppo_update",
+    "rarl_player",
+    "sac_update",
 ]
 
 SHAPED_REWARD_KEY = "shaped_reward"
@@ -160,8 +173,14 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, eval_env: EnvBase |
     return shaping, reference
 
 
-def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, shaped: bool) -> ClipPPOLoss:
-    """``ClipPPOLoss`` with GAE; with ``shaped=True`` GAE reads ``("next", "shaped_reward")``."""
+def make_ppo_loss(
+    actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, shaped: bool, keys: PlayerKeys | None = None
+) -> ClipPPOLoss:
+    """``ClipPPOLoss`` with GAE; with ``shaped=True`` GAE reads ``("next", "shaped_reward")``.
+
+    ``keys`` (e.g. :data:`ADVERSARY_KEYS`) points the loss and its GAE at another player's
+    action, log-prob, reward, value, advantage and value-target entries.
+    """
     loss = ClipPPOLoss(
         actor,
         critic,
@@ -171,6 +190,9 @@ def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, shaped: 
         critic_coeff=ppo_cfg.critic_coef,
         normalize_advantage=True,
     )
+    if keys is not None:
+        loss.set_keys(action=keys.action, sample_log_prob=keys.log_prob, reward=keys.reward, value=keys.value,
+                      advantage=keys.advantage, value_target=keys.value_target)
     if shaped:
         loss.set_keys(reward=SHAPED_REWARD_KEY)
     loss.make_value_estimator(gamma=ppo_cfg.gamma, lmbda=ppo_cfg.gae_lambda)
@@ -240,5 +262,203 @@ def ppo_update(
                     totals[key] = totals.get(key, 0.0) + float(terms[key].detach().mean())
             count += 1
     stats = {key: value / max(count, 1) for key, value in totals.items()}
-    stats["advantage_mean"] = float(data["advantage"].mean())
+    stats["advantage_mean"] = float(data[loss.tensor_keys.advantage].mean())
     return stats
+
+
+# ---------------------------------------------------------------------------------------- SAC
+def make_sac_models(
+    env: EnvBase,
+    sac_cfg: Any,
+    device: str | torch.device = "cpu",
+    *,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+):
+    """SAC's TanhNormal actor (state-dependent scale) and a Q-value network ``Q(s, a)``.
+
+    Returns:
+        ``(actor, qvalue)``: a :class:`~torchrl.modules.ProbabilisticActor` writing
+        ``action_key``, and a :class:`~torchrl.modules.ValueOperator` reading
+        ``(observation_key, action_key)`` and writing ``"state_action_value"``. ``SACLoss``
+        makes its own twin copies of ``qvalue``.
+    """
+    obs_dim = env.observation_spec[observation_key].shape[-1]
+    action_spec = env.action_spec_unbatched
+    action_dim = action_spec.shape[-1]
+    actor_net = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=list(sac_cfg.hidden_sizes),
+            activation_class=nn.ReLU, device=device),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[observation_key], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        out_keys=[action_key],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        spec=action_spec,
+    )
+    qvalue_net = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(sac_cfg.hidden_sizes),
+                     activation_class=nn.ReLU, device=device)  # MLP concatenates its inputs
+    qvalue = ValueOperator(qvalue_net, in_keys=[observation_key, action_key])
+    return actor, qvalue
+
+
+def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any, *, shaped: bool) -> SACLoss:
+    """``SACLoss`` (v2, twin Q, learned temperature); ``shaped=True`` reads ``("next", "shaped_reward")``."""
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=sac_cfg.alpha_init, loss_function="l2")
+    if shaped:
+        loss.set_keys(reward=SHAPED_REWARD_KEY)
+    loss.make_value_estimator(gamma=sac_cfg.gamma)
+    return loss
+
+
+def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None) -> TensorDictReplayBuffer:
+    """A uniform replay buffer of ``sac.buffer_size`` transitions, sampling ``sac.batch_size``.
+
+    With ``shaping`` (the SRPO chain of :func:`make_srpo`), the chain runs when a batch is
+    *written* (``append_transform(..., invert=True)``): it scores the whole on-policy
+    trajectories just collected, and the stored ``("next", "shaped_reward")`` is never
+    recomputed on sampled minibatches (the paper's off-policy note). Extend it with whole
+    trajectories: a flattened ``[num_envs * rollout_steps]`` collector batch.
+    """
+    replay_buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(int(sac_cfg.buffer_size)),
+        batch_size=int(sac_cfg.batch_size),
+    )
+    if shaping is not None:
+        replay_buffer.append_transform(shaping, invert=True)
+    return replay_buffer
+
+
+def sac_update(
+    loss: SACLoss,
+    optimizer: torch.optim.Optimizer,
+    target_updater: SoftUpdate,
+    replay_buffer: TensorDictReplayBuffer,
+    sac_cfg: Any,
+    num_steps: int,
+) -> dict[str, float]:
+    """``num_steps`` SAC gradient steps on uniform minibatches, each followed by the target soft update.
+
+    The actor, critic and temperature losses are summed under one optimizer: ``SACLoss``
+    detaches what each term must not move (the critics in the actor loss, the log-prob in
+    the temperature loss), so the sum gives each parameter its own loss's gradient.
+
+    Returns:
+        Mean of each loss term over the update (NaN when ``num_steps`` is 0, e.g. in warm-up).
+    """
+    params = list(loss.parameters())
+    logged = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+    history: dict[str, list[torch.Tensor]] = {key: [] for key in logged}
+    for _ in range(int(num_steps)):
+        terms = loss(replay_buffer.sample())
+        total = terms["loss_actor"] + terms["loss_qvalue"] + terms["loss_alpha"]
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if sac_cfg.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(params, sac_cfg.max_grad_norm)
+        optimizer.step()
+        target_updater.step()
+        for key in logged:
+            history[key].append(terms[key].detach())
+    return {key: float(torch.stack(values).mean()) if values else float("nan") for key, values in history.items()}
+
+
+# --------------------------------------------------------------------------------------- RARL
+@dataclass(frozen=True)
+class PlayerKeys:
+    """Where one player of the two-player game reads and writes in a batch.
+
+    The protagonist uses TorchRL's defaults; the adversary (:data:`ADVERSARY_KEYS`) has its own
+    entries, so both actors, critics and PPO losses work on the same collected batch.
+    """
+
+    action: NestedKey = "action"
+    log_prob: NestedKey = "action_log_prob"
+    reward: NestedKey = "reward"
+    value: NestedKey = "state_value"
+    advantage: NestedKey = "advantage"
+    value_target: NestedKey = "value_target"
+    loc: NestedKey = "loc"
+    scale: NestedKey = "scale"
+
+
+ADVERSARY_KEYS = PlayerKeys(
+    action=("adversary", "action"),
+    log_prob=("adversary", "action_log_prob"),
+    reward=("adversary", "reward"),
+    value=("adversary", "state_value"),
+    advantage=("adversary", "advantage"),
+    value_target=("adversary", "value_target"),
+    loc=("adversary", "loc"),
+    scale=("adversary", "scale"),
+)
+
+
+def make_adversary_env(env: EnvBase, env_cfg: Any, rarl_cfg: Any, keys: PlayerKeys = ADVERSARY_KEYS) -> EnvBase:
+    """Appends the RARL adversary's :class:`AdversarialPerturbation` to ``env``.
+
+    ACC: the adversary adds up to ``rarl.disturbance_scale`` m/s^2 to the lead vehicle's
+    acceleration (``mode="lead"``); highway: it adds up to that much to the ego action
+    (generic ``mode="action"``). Its reward, ``-reward``, is written at
+    ``("next", keys.reward)``. Without an adversary in the policy its action stays at the
+    reset value 0, i.e. the nominal task.
+    """
+    env.append_transform(
+        AdversarialPerturbation(
+            rarl_cfg.disturbance_scale,
+            mode="lead" if env_cfg.name == "acc" else "action",
+            adversary_action_key=keys.action,
+            adversary_reward_key=keys.reward,
+        )
+    )
+    return env
+
+
+def make_adversary_actor_critic(
+    env: EnvBase,
+    ppo_cfg: Any,
+    rarl_cfg: Any,
+    device: str | torch.device = "cpu",
+    keys: PlayerKeys = ADVERSARY_KEYS,
+    observation_key: NestedKey = "observation",
+):
+    """The adversary's Gaussian actor on ``[-1, 1]`` and its own value critic (PPO networks).
+
+    Returns:
+        ``(actor, critic)``: a :class:`~torchrl.modules.ProbabilisticActor` writing
+        ``keys.action`` and ``keys.log_prob``, and a :class:`~torchrl.modules.ValueOperator`
+        writing ``keys.value``, both reading the protagonist's observation.
+    """
+    obs_dim = env.observation_spec[observation_key].shape[-1]
+    action_spec = env.full_state_spec_unbatched[keys.action]
+    action_dim = action_spec.shape[-1]
+    loc_net = _mlp(obs_dim, action_dim, ppo_cfg.hidden_sizes, device)
+    with torch.no_grad():  # start near "no disturbance"
+        loc_net[-1].weight.mul_(0.01)
+        loc_net[-1].bias.zero_()
+    policy_net = _StateIndependentScale(loc_net, action_dim, rarl_cfg.adversary_init_log_std).to(device)
+    actor = ProbabilisticActor(
+        TensorDictModule(policy_net, in_keys=[observation_key], out_keys=[keys.loc, keys.scale]),
+        in_keys={"loc": keys.loc, "scale": keys.scale},
+        out_keys=[keys.action],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        spec=action_spec,
+        return_log_prob=True,
+        log_prob_key=keys.log_prob,
+    )
+    critic = ValueOperator(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), in_keys=[observation_key],
+                           out_keys=[keys.value])
+    return actor, critic
+
+
+def rarl_player(iteration: int, rarl_cfg: Any) -> str:
+    """Whose turn iteration ``iteration`` (0-based) is: ``"protagonist"`` or ``"adversary"``.
+
+    Turns repeat with period ``protagonist_iterations + adversary_iterations``, protagonist first.
+    """
+    period = int(rarl_cfg.protagonist_iterations) + int(rarl_cfg.adversary_iterations)
+    return "protagonist" if iteration % period < int(rarl_cfg.protagonist_iterations) else "adversary"

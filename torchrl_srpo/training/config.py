@@ -102,15 +102,39 @@ class PPOConfig:
 
 @dataclass
 class SACConfig:
-    """SAC hyper-parameters."""
+    """SAC hyper-parameters (torchrl's ``SACLoss`` v2: twin Q critics, learned temperature).
+
+    Every iteration collects ``env.num_envs x rollout_steps`` frames (all written to the replay
+    buffer at once, shaped there when SRPO is on), then takes ``round(utd_ratio x frames)``
+    gradient steps. With a batched env the frames arrive many at a time, so the update-to-data
+    ratio is counted in gradient steps per frame rather than one step per env step.
+
+    Attributes:
+        gamma: discount factor.
+        lr: Adam learning rate of the actor, the critics and the temperature.
+        batch_size: transitions per gradient step.
+        buffer_size: replay buffer capacity (transitions).
+        utd_ratio: gradient steps per collected frame. The default, 1/8 with batches of 1024,
+            replays every transition ~128 times on average, close to SAC's usual 1 step of
+            256 per frame, at an eighth of the (overhead-bound) CPU cost.
+        warmup_frames: frames collected, by the initial stochastic policy, before the first
+            gradient step (not uniform random actions, so SRPO's first ``J_ref`` is that of
+            ``pi_0``, as Algorithm 1 prescribes).
+        tau: soft-update coefficient of the target critics.
+        alpha_init: initial entropy temperature.
+        max_grad_norm: gradient-norm clip of each step (``None``: no clip).
+        hidden_sizes: hidden layers of the actor and of each critic.
+    """
 
     gamma: float = 0.99
-    lr: float = 3e-4
-    batch_size: int = 256
+    lr: float = 1e-3
+    batch_size: int = 1024
     buffer_size: int = 200_000
-    utd_ratio: float = 0.25
-    init_random_frames: int = 5_000
-    tau: float = 0.005
+    utd_ratio: float = 0.125
+    warmup_frames: int = 3_200
+    tau: float = 0.01
+    alpha_init: float = 0.2
+    max_grad_norm: Optional[float] = 10.0
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 128])
 
 
@@ -220,18 +244,26 @@ class SACTrainConfig:
 
 @dataclass
 class RARLConfig:
-    """The adversary of RARL (Pinto et al. 2017).
+    """The adversary of RARL (Pinto et al. 2017), trained by PPO on ``-reward``.
+
+    The players take turns: ``protagonist_iterations`` PPO iterations of the protagonist (the
+    adversary acts but is frozen), then ``adversary_iterations`` of the adversary (the
+    protagonist frozen). Both players act in every collected batch; each batch updates one.
 
     Attributes:
-        disturbance_scale: bound of the adversary's disturbance (ACC: m/s^2 on the lead's
-            acceleration; generic: added to the ego action).
+        disturbance_scale: bound of the adversary's disturbance (ACC: m/s^2 added to the lead's
+            acceleration; highway: added to the ego action, generic mode).
         protagonist_iterations: PPO iterations of the protagonist per turn.
         adversary_iterations: PPO iterations of the adversary per turn.
+        adversary_init_log_std: initial log standard deviation of the adversary's Gaussian.
+        eval_episodes: episodes of the final evaluation with and without the adversary.
     """
 
     disturbance_scale: float = 1.0
     protagonist_iterations: int = 1
     adversary_iterations: int = 1
+    adversary_init_log_std: float = -0.5
+    eval_episodes: int = 64
 
 
 @dataclass
@@ -297,14 +329,21 @@ def validate_config(cfg: Any) -> None:
         _check(s.lr > 0, "sac.lr", s.lr, "must be > 0")
         _check(s.batch_size >= 1, "sac.batch_size", s.batch_size, "must be >= 1")
         _check(s.buffer_size >= s.batch_size, "sac.buffer_size", s.buffer_size, "must be >= sac.batch_size")
-        _check(s.utd_ratio > 0, "sac.utd_ratio", s.utd_ratio, "must be > 0")
-        _check(s.init_random_frames >= 0, "sac.init_random_frames", s.init_random_frames, "must be >= 0")
+        _check(s.utd_ratio > 0, "sac.utd_ratio", s.utd_ratio, "must be > 0 (gradient steps per frame)")
+        _check(s.warmup_frames >= 0, "sac.warmup_frames", s.warmup_frames, "must be >= 0")
+        _check(s.warmup_frames <= s.buffer_size, "sac.warmup_frames", s.warmup_frames, "must be <= sac.buffer_size")
         _check(0 < s.tau <= 1, "sac.tau", s.tau, "must be in (0, 1]")
+        _check(s.alpha_init > 0, "sac.alpha_init", s.alpha_init, "must be > 0")
+        if s.max_grad_norm is not None:
+            _check(s.max_grad_norm > 0, "sac.max_grad_norm", s.max_grad_norm, "must be > 0 or null")
+        _check(len(s.hidden_sizes) >= 1 and all(h >= 1 for h in s.hidden_sizes), "sac.hidden_sizes",
+               list(s.hidden_sizes), "must be a non-empty list of positive sizes")
     if "rarl" in c:
         r = c.rarl
         _check(r.disturbance_scale > 0, "rarl.disturbance_scale", r.disturbance_scale, "must be > 0")
         _check(r.protagonist_iterations >= 1, "rarl.protagonist_iterations", r.protagonist_iterations, "must be >= 1")
         _check(r.adversary_iterations >= 1, "rarl.adversary_iterations", r.adversary_iterations, "must be >= 1")
+        _check(r.eval_episodes >= 1, "rarl.eval_episodes", r.eval_episodes, "must be >= 1")
     s = c.srpo
     _check(s.lam >= 0, "srpo.lam", s.lam, "must be >= 0 (lambda)")
     _check(s.g_max > 0, "srpo.g_max", s.g_max, "must be > 0")

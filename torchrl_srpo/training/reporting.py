@@ -6,13 +6,23 @@ from typing import Any, Mapping
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_srpo.eval.metrics import complete_episode_returns
 from torchrl_srpo.training.config import to_container as config_dict, to_dataclass
 from torchrl_srpo.training.run import RunDirectory, rng_state, set_rng_state
 
-__all__ = ["batch_metrics", "evaluate_policy", "finish_run", "restore", "resume_rng", "save"]
+__all__ = [
+    "batch_metrics",
+    "evaluate_against_adversary",
+    "evaluate_policy",
+    "finish_run",
+    "restore",
+    "resume_rng",
+    "save",
+]
 
 METHOD_NAMES = {"ppo_srpo": "PPO+SRPO", "ppo": "PPO", "sac_srpo": "SAC+SRPO", "sac": "SAC", "rarl": "RARL"}
 
@@ -94,13 +104,69 @@ def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
     return dict(evaluate_highway(actor, to_dataclass(cfg.env.highway), episodes=episodes, seed=10_000 + cfg.seed))
 
 
-def finish_run(run: RunDirectory, cfg: Any, actor: nn.Module, progress: Mapping[str, Any]) -> dict:
-    """Final evaluation, learning curve, ``summary.json`` and the printed summary."""
+@torch.no_grad()
+def evaluate_against_adversary(actor: nn.Module, adversary: nn.Module, cfg: Any) -> dict:
+    """Deterministic returns of ``actor`` with and without the RARL adversary, on the same episodes.
+
+    Both conditions run the training task with the adversary's transform (see
+    :func:`~torchrl_srpo.training.builders.make_adversary_env`) from the same seed; "without"
+    leaves the adversary's action at 0, i.e. the nominal task. ``rarl.eval_episodes`` episodes
+    (ACC: one batched rollout; highway: rollouts of ``env.num_envs`` workers).
+
+    Returns:
+        ``{"without_adversary": {...}, "with_adversary": {...}}``, each with ``return_mean``,
+        ``return_std``, ``episodes`` and (where the env reports it) ``collision_rate``.
+    """
+    from torchrl_srpo.training import builders  # builders imports the env stack: load it lazily
+
+    episodes = int(cfg.rarl.eval_episodes)
+    num_envs = episodes if cfg.env.name == "acc" else int(cfg.env.num_envs)
+    env = builders.make_adversary_env(
+        builders.make_env(cfg.env, seed=20_000 + cfg.seed, device=cfg.device, num_envs=num_envs), cfg.env, cfg.rarl
+    )
+    steps = builders.episode_steps(cfg.env)
+    rollouts = -(-episodes // max(1, env.batch_size.numel()))
+    results = {}
+    for condition, policy in (("without_adversary", actor), ("with_adversary", TensorDictSequential(actor, adversary))):
+        env.set_seed(20_000 + cfg.seed)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            batches = [env.rollout(steps, policy, break_when_any_done=False) for _ in range(rollouts)]
+        returns = torch.cat([complete_episode_returns(batch)[0] for batch in batches])[:episodes]
+        collisions = [batch["next", "collision"].any(-2).float() for batch in batches
+                      if ("next", "collision") in batch.keys(True)]
+        row = {
+            "return_mean": float(returns.mean()) if returns.numel() else float("nan"),
+            "return_std": float(returns.std()) if returns.numel() > 1 else 0.0,
+            "episodes": int(returns.numel()),
+        }
+        if collisions:
+            row["collision_rate"] = float(torch.cat([c.reshape(-1) for c in collisions])[:episodes].mean())
+        results[condition] = row
+    env.close()
+    return results
+
+
+def finish_run(
+    run: RunDirectory,
+    cfg: Any,
+    actor: nn.Module,
+    progress: Mapping[str, Any],
+    *,
+    adversary: nn.Module | None = None,
+) -> dict:
+    """Final evaluation, learning curve, ``summary.json`` and the printed summary.
+
+    Args:
+        adversary: RARL's adversary; the protagonist is then also evaluated with and without it
+            (:func:`evaluate_against_adversary`, under ``"adversarial_eval"``).
+    """
     final = evaluate_policy(actor, cfg)
     initial = progress["initial_eval"]
     method = METHOD_NAMES.get(cfg.recipe, cfg.recipe)
-    if cfg.recipe.startswith("ppo") and not cfg.srpo.enabled:
-        method = "PPO"
+    if not cfg.srpo.enabled and cfg.recipe.endswith("_srpo"):
+        method = METHOD_NAMES.get(cfg.recipe.removesuffix("_srpo"), method)
+    elif cfg.srpo.enabled and cfg.recipe == "rarl":
+        method = "RARL+SRPO"
     run.plot_curve(ys=("episode_return",), title=f"{method} on {cfg.env.name} (seed {cfg.seed})")
     summary = {
         "method": method,
@@ -114,6 +180,8 @@ def finish_run(run: RunDirectory, cfg: Any, actor: nn.Module, progress: Mapping[
         "run_dir": str(run.path),
         "config": config_dict(cfg),
     }
+    if adversary is not None:
+        summary["adversarial_eval"] = evaluate_against_adversary(actor, adversary, cfg)
     run.write_summary(summary)
     print(format_summary(summary))
     return summary
@@ -146,5 +214,11 @@ def format_summary(summary: Mapping[str, Any]) -> str:
             )
     else:
         lines.append(f"  evaluation: {final}")
+    if "adversarial_eval" in summary:
+        without, with_ = summary["adversarial_eval"]["without_adversary"], summary["adversarial_eval"]["with_adversary"]
+        lines.append(f"  trained policy against the trained adversary ({with_['episodes']} episodes, both deterministic):")
+        for name, row in (("without adversary", without), ("with adversary", with_)):
+            collisions = f", collisions {100 * row['collision_rate']:.0f} %" if "collision_rate" in row else ""
+            lines.append(f"    {name:18s} {row['return_mean']:9.2f}  (std {row['return_std']:.2f}{collisions})")
     lines.append(f"  run directory: {summary['run_dir']}")
     return "\n".join(lines)

@@ -1,0 +1,26 @@
+# Defaults of recipes/rarl.py (RARL: PPO protagonist vs PPO adversary, in alternation). Every
+# key is documented in torchrl_srpo/training/config.py (RARLTrainConfig, RARLConfig); override
+# any of them on the command line.
+#
+# ACC: the adversary adds up to 1 m/s^2 to the lead's acceleration (the lead's own controller
+# uses up to 1 m/s^2, so it can at most double the lead's braking or acceleration). One PPO
+# iteration per turn (64 sub-envs x 200 steps = 12,800 frames): the protagonist gets half of
+# the 1M frames, the adversary the other half; same PPO hyper-parameters as recipes/ppo.py.
+recipe: rarl
+seed: 0
+env:
+  name: acc
+  num_envs: 64
+collector:
+  total_frames: 1_000_000
+ppo:
+  lr: 3.0e-4
+  epochs: 4
+  minibatch_size: 2048
+rarl:
+  disturbance_scale: 1.0
+  protagonist_iterations: 1
+  adversary_iterations: 1
+  eval_episodes: 64
+srpo:
+  enabled: false

@@ -1,0 +1,30 @@
+# Defaults of recipes/sac.py (SAC baseline: the SAC+SRPO recipe with SRPO off). Every key is
+# documented in torchrl_srpo/training/config.py (SACTrainConfig, SACConfig); override any of
+# them on the command line.
+#
+# ACC budget: 16 sub-envs x 200 steps (one full episode each, so SRPO scores every
+# trajectory) = 3,200 frames per iteration, 30 iterations. UTD 1/8 gradient steps per frame =
+# 400 steps of 1024 transitions per iteration: each stored transition is replayed ~128 times,
+# as with SAC's usual 1 step of 256 per frame, at 1/8 of the (overhead-bound) CPU time.
+recipe: sac
+seed: 0
+env:
+  name: acc
+  num_envs: 16
+collector:
+  total_frames: 96_000
+sac:
+  gamma: 0.99
+  lr: 1.0e-3
+  batch_size: 1024
+  buffer_size: 200_000
+  utd_ratio: 0.125
+  warmup_frames: 3_200
+  tau: 0.01
+  alpha_init: 0.2
+srpo:
+  enabled: false
+  lam: 1.0
+  credit: rank
+  reference_mode: hard
+  update_interval: 5

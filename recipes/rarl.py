@@ -1,0 +1,93 @@
+"""RARL (robust adversarial RL, Pinto et al. 2017) with PPO, on the ACC simulator by default.
+
+    python recipes/rarl.py                                      # ~3 min on 2 cores
+    python recipes/rarl.py env.name=highway rarl.disturbance_scale=0.3 seed=3
+    python recipes/rarl.py rarl.protagonist_iterations=2        # longer protagonist turns
+    python recipes/rarl.py print_config=true                    # show the resolved config
+    python recipes/rarl.py resume=runs/<run dir>                # continue from the last checkpoint
+
+A zero-sum game between the protagonist (the driving policy) and an adversary that injects a
+bounded disturbance through the ``AdversarialPerturbation`` transform (ACC: the lead vehicle's
+acceleration, up to ``rarl.disturbance_scale`` m/s^2; highway: added to the ego action):
+  1. every iteration: collect a batch in which both players act (each writes its own action
+     and log-prob; the adversary's reward is -reward, under its own key)
+  2.   the player whose turn it is takes a clipped-PPO update with its own critic and GAE:
+       protagonist on the reward (SRPO-shaped if srpo.enabled), adversary on -reward;
+       the other player is frozen
+  3. turns alternate: rarl.protagonist_iterations, then rarl.adversary_iterations
+The protagonist is evaluated on the nominal task and, at the end, with and without the adversary.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictSequential
+from tqdm import tqdm
+
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import RARLTrainConfig
+from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.run import start_run
+
+DEFAULTS = Path(__file__).parent / "configs" / "rarl.yaml"
+
+
+def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | None:
+    cfg, run, checkpoint = start_run(RARLTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
+    if run is None:
+        return None
+    torch.manual_seed(cfg.seed)
+
+    env = builders.make_adversary_env(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl)
+    actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
+    adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device)
+    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+    players = {
+        "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),
+        "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,
+                                           keys=builders.ADVERSARY_KEYS),
+    }
+    optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr) for name, loss in players.items()}
+    state = {"actor": actor, "critic": critic, "adversary": adversary, "adversary_critic": adversary_critic,
+             "optimizer": optimizers["protagonist"], "adversary_optimizer": optimizers["adversary"],
+             "reference": reference}
+
+    progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
+    if progress["initial_eval"] is None:
+        progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
+    both_players = TensorDictSequential(actor, adversary)
+    collector = builders.make_collector(env, both_players, cfg.collector, cfg.env, cfg.device,
+                                        frames_done=progress["frames"])
+    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
+               disable=not cfg.run.progress, dynamic_ncols=True)
+
+    resume_rng(progress)
+    env.set_seed(cfg.seed + progress["iteration"])
+    for data in collector:
+        t0 = time.perf_counter()
+        player = builders.rarl_player(progress["iteration"], cfg.rarl)
+        if player == "protagonist" and shaping is not None:
+            data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
+        losses = builders.ppo_update(players[player], optimizers[player], data, cfg.ppo)
+        if player == "protagonist" and reference is not None:
+            reference.step()
+        progress["iteration"] += 1
+        progress["frames"] += data.numel()
+        row = {**batch_metrics(data, cfg.ppo.gamma, reference), "adversary_turn": int(player == "adversary"),
+               **losses, "update_s": time.perf_counter() - t0}
+        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
+        bar.update(data.numel())
+        bar.set_postfix(ret=f"{row['episode_return']:.1f}", turn=player)
+        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
+            save(run, state, progress)
+        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
+    bar.close()
+    collector.shutdown()
+    return finish_run(run, cfg, actor, progress, adversary=adversary)
+
+
+if __name__ == "__main__":
+    main()

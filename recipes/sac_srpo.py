@@ -1,0 +1,87 @@
+"""SAC + SRPO (Self-Reflection Policy Optimization, off-policy), on the ACC simulator by default.
+
+    python recipes/sac_srpo.py                                  # ~3 min on 2 cores
+    python recipes/sac_srpo.py env.name=highway srpo.lam=0.5 seed=3
+    python recipes/sac_srpo.py sac.utd_ratio=0.25               # more gradient steps per frame
+    python recipes/sac_srpo.py print_config=true                # show the resolved config
+    python recipes/sac_srpo.py resume=runs/<run dir>            # continue from the last checkpoint
+
+Algorithm 1 of the paper with an off-policy learner (the paper's practical note (ii)):
+  1. pi_ref <- pi_0; J_ref from the first batch (done by SelfReflectionScore on first use)
+  2. for each iteration: collect a batch of whole trajectories with the stochastic policy pi
+  3.   write it to the replay buffer; the SRPO chain runs at write time, on these on-policy
+       trajectories: ("next", "shaped_reward") = r + lambda g w is stored with each transition
+       and never recomputed on replayed minibatches
+  4.   utd_ratio x frames SAC gradient steps on uniform minibatches, on the stored shaped reward
+  5.   every K iterations: pi_ref <- pi, J_ref <- returns of the batch that made it
+
+The replay buffer is checkpointed with the networks, so ``resume=`` continues exactly.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchrl.objectives import SoftUpdate
+from tqdm import tqdm
+
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import SACTrainConfig
+from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.run import start_run
+
+DEFAULTS = Path(__file__).parent / "configs" / "sac_srpo.yaml"
+
+
+def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | None:
+    cfg, run, checkpoint = start_run(SACTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
+    if run is None:
+        return None
+    torch.manual_seed(cfg.seed)
+
+    env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
+    actor, qvalue = builders.make_sac_models(env, cfg.sac, cfg.device)
+    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
+    replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)  # shaping runs when data is written
+    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
+    target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr)
+    state = {"actor": actor, "loss": loss, "optimizer": optimizer, "replay_buffer": replay_buffer,
+             "reference": reference}
+
+    progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
+    if progress["initial_eval"] is None:
+        progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
+    collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=progress["frames"])
+    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
+               disable=not cfg.run.progress, dynamic_ncols=True)
+
+    resume_rng(progress)
+    env.set_seed(cfg.seed + progress["iteration"])
+    for data in collector:
+        t0 = time.perf_counter()
+        # Whole trajectories, one after another; what comes back is what was stored (shaped).
+        stored = replay_buffer[replay_buffer.extend(data.reshape(-1))]
+        gradient_steps = round(cfg.sac.utd_ratio * data.numel()) if len(replay_buffer) >= cfg.sac.warmup_frames else 0
+        losses = builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
+        if reference is not None:
+            reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
+        progress["iteration"] += 1
+        progress["frames"] += data.numel()
+        row = {**batch_metrics(stored, cfg.sac.gamma, reference), **losses, "gradient_steps": gradient_steps,
+               "update_s": time.perf_counter() - t0}
+        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
+        bar.update(data.numel())
+        bar.set_postfix(ret=f"{row['episode_return']:.1f}")
+        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
+            save(run, state, progress)
+        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
+    bar.close()
+    collector.shutdown()
+    return finish_run(run, cfg, actor, progress)
+
+
+if __name__ == "__main__":
+    main()
