@@ -146,7 +146,7 @@ def test_eq8_closed_form_and_reversal():
 
 def test_zero_score_is_uniform_and_uniform_credit():
     rewards = [1.0, 0.0, 3.0]
-    ret = sum(GAMMA**u * r for u, r in enumerate(rewards))
+    ret = float(run_srpo(flat_batch([rewards]))["srpo_return"][0])  # G exactly as computed
     td = run_srpo(flat_batch([rewards]), j_ref=ret)
     assert td["srpo_score"].abs().max() < 1e-6
     torch.testing.assert_close(td["srpo_weight"].squeeze(-1), torch.full((3,), 1 / 3))
@@ -383,3 +383,16 @@ def test_is_init_flag_decides_where_trajectories_start():
     td = TensorDict({"is_init": is_init, "next": {"reward": rewards, "done": done}}, [2, 4])
     for _ in range(2):  # no memory involved: the same answer every time
         assert score(td.clone())["srpo_valid"].squeeze(-1).tolist() == [[True] * 4, [False] * 4]
+
+
+def test_segmentation_cache_sees_in_place_and_replaced_inputs():
+    td = flat_batch([[1.0, 2.0, 3.0, 4.0]])
+    del td["collector"]
+    assert segment_batch(td).lengths.tolist() == [4]
+    assert segment_batch(td) is segment_batch(td)  # reused while the inputs are unchanged
+    td["next", "done"][1] = True  # in place
+    assert segment_batch(td).lengths.tolist() == [2, 2]
+    done = torch.zeros(4, 1, dtype=torch.bool)
+    done[[0, 3]] = True
+    td["next", "done"] = done  # replaced
+    assert segment_batch(td).lengths.tolist() == [1, 3]

@@ -15,7 +15,9 @@ The batch is flattened row-major, so every trajectory becomes a contiguous run o
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -33,7 +35,6 @@ class TrajectorySegments:
         segment_ids: ``[M]`` segment index of every flat step, non-decreasing.
         starts: ``[S]`` flat index of each segment's first step.
         lengths: ``[S]`` number of steps of each segment.
-        position: ``[M]`` index of each step within its segment (0 at the first step).
         ends_with_done: ``[S]`` whether the segment's last step is done (or truncated).
         starts_row: ``[S]`` whether the segment begins at the first step of a batch row, i.e.
             it may continue a trajectory that began in an earlier batch.
@@ -48,13 +49,21 @@ class TrajectorySegments:
     segment_ids: torch.Tensor
     starts: torch.Tensor
     lengths: torch.Tensor
-    position: torch.Tensor
     ends_with_done: torch.Tensor
     starts_row: torch.Tensor
     ends_row: torch.Tensor
     traj_ids: torch.Tensor | None
     row_ids: torch.Tensor
     padding: torch.Tensor
+    _position: torch.Tensor | None = field(default=None, repr=False)
+
+    @property
+    def position(self) -> torch.Tensor:
+        """``[M]`` index of each step within its segment (0 at the first step)."""
+        if self._position is None:
+            flat_index = torch.arange(self.num_steps, device=self.segment_ids.device)
+            self._position = flat_index - self.starts[self.segment_ids]
+        return self._position
 
     @property
     def num_segments(self) -> int:
@@ -79,23 +88,13 @@ class TrajectorySegments:
         return per_segment[self.segment_ids]
 
     def discounted_returns(self, rewards: torch.Tensor, gamma: float) -> torch.Tensor:
-        """``[S]`` discounted return ``sum_u gamma**u r_u`` of each segment (Eq. 2).
-
-        Accumulated in float64 so long trajectories keep their precision.
-        """
+        """``[S]`` discounted return ``sum_u gamma**u r_u`` of each segment (Eq. 2)."""
+        if gamma == 1.0:
+            return self.segment_sum(rewards)
         discounts = torch.pow(
-            torch.as_tensor(gamma, dtype=torch.float64, device=rewards.device),
-            self.position.to(torch.float64),
+            torch.as_tensor(gamma, dtype=rewards.dtype, device=rewards.device), self.position.to(rewards.dtype)
         )
-        return self.segment_sum(rewards.to(torch.float64) * discounts).to(rewards.dtype)
-
-
-def _flat_bool(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor | None:
-    value = tensordict.get(key, None)
-    if value is None:
-        return None
-    value = value.reshape(*tensordict.batch_size, -1)
-    return value.any(-1).reshape(-1)
+        return self.segment_sum(rewards * discounts)
 
 
 def segment_batch(
@@ -141,40 +140,57 @@ def segment_batch(
             f"and keys {list(tensordict.keys(True, True))[:8]}. Pass a batch of shape [*B, T] "
             "(time last) or a flat batch of whole trajectories with ('collector', 'traj_ids')."
         )
-    num_steps = batch_shape.numel()
-    time_len = batch_shape[-1]
-    device = tensordict.device
-    flat_index = torch.arange(num_steps, device=device)
-    row_start = (flat_index % time_len) == 0 if time_len > 0 else flat_index.bool()
-
     step_traj_ids = tensordict.get(traj_key, None) if traj_key is not None else None
-    done = None
-    for key in done_keys:
-        flag = _flat_bool(tensordict, key)
-        if flag is not None:
-            done = flag if done is None else done | flag
-    if step_traj_ids is None and done is None:
+    flags = {key: tensordict.get(key, None) for key in done_keys}
+    mask = tensordict.get(mask_key, None) if mask_key is not None else None
+    if step_traj_ids is None and all(flag is None for flag in flags.values()):
         raise ValueError(
             f"Cannot find trajectory boundaries: none of the done keys {list(done_keys)} nor the "
             f"trajectory-id key {traj_key!r} is in the batch."
         )
+    sources = (step_traj_ids, mask, *flags.values())
+    cached = _CACHE.lookup(batch_shape, sources)
+    if cached is not None:
+        return cached
+    segments = _segment(batch_shape, tensordict.device, step_traj_ids, mask, list(flags.values()))
+    _CACHE.store(batch_shape, sources, segments)
+    return segments
+
+
+def _segment(
+    batch_shape: torch.Size,
+    device: torch.device | None,
+    step_traj_ids: torch.Tensor | None,
+    mask: torch.Tensor | None,
+    flags: list[torch.Tensor | None],
+) -> TrajectorySegments:
+    num_steps = batch_shape.numel()
+    time_len = batch_shape[-1]
+    num_rows = num_steps // time_len if time_len else 0
+    row_start = torch.zeros(num_rows, time_len, dtype=torch.bool, device=device)
+    row_start[:, 0] = True
+    row_start = row_start.reshape(-1)
+
+    done = None
+    for flag in flags:
+        if flag is not None:
+            flag = flag.reshape(num_steps, -1).any(-1)
+            done = flag if done is None else done | flag
+    new_segment = row_start
     if step_traj_ids is not None:
         step_traj_ids = step_traj_ids.reshape(-1)
-        new_segment = row_start.clone()
         new_segment[1:] |= step_traj_ids[1:] != step_traj_ids[:-1]
     else:
-        new_segment = row_start.clone()
         new_segment[1:] |= done[:-1]
     if done is None:
         done = torch.zeros(num_steps, dtype=torch.bool, device=device)
-    mask = _flat_bool(tensordict, mask_key) if mask_key is not None else None
     if mask is not None:
+        mask = mask.reshape(num_steps, -1).any(-1)
         new_segment[1:] |= mask[1:] != mask[:-1]
 
-    segment_ids = torch.cumsum(new_segment.long(), 0) - 1
-    starts = flat_index[new_segment]
-    lengths = torch.diff(starts, append=torch.tensor([num_steps], device=device))
-    position = flat_index - starts[segment_ids]
+    segment_ids = torch.cumsum(new_segment, 0) - 1
+    starts = new_segment.nonzero().squeeze(-1)
+    lengths = torch.diff(starts, append=starts.new_tensor([num_steps]))
     ends = starts + lengths - 1
     padding = ~mask[starts] if mask is not None else torch.zeros_like(starts, dtype=torch.bool)
     return TrajectorySegments(
@@ -182,14 +198,50 @@ def segment_batch(
         segment_ids=segment_ids,
         starts=starts,
         lengths=lengths,
-        position=position,
         ends_with_done=done[ends] & ~padding,
-        starts_row=row_start[starts],
+        starts_row=(starts % time_len) == 0,
         ends_row=(ends % time_len) == time_len - 1,
         traj_ids=step_traj_ids[starts] if step_traj_ids is not None else None,
         row_ids=starts // time_len,
         padding=padding,
     )
+
+
+class _SegmentCache:
+    """Remembers the last few segmentations, keyed by the identity and version of their inputs.
+
+    The SRPO transforms run one after the other on the same batch; this spares the second one
+    the segmentation. An entry is reused only while every input tensor is the same object at
+    the same in-place version (so a modified or replaced done/id tensor is segmented anew).
+    """
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = size
+        self._entries: OrderedDict = OrderedDict()
+
+    @staticmethod
+    def _key(batch_shape, sources):
+        return (tuple(batch_shape),) + tuple(
+            None if t is None else (id(t), t._version, t.data_ptr(), tuple(t.shape)) for t in sources
+        )
+
+    def lookup(self, batch_shape, sources) -> TrajectorySegments | None:
+        entry = self._entries.get(self._key(batch_shape, sources))
+        if entry is None:
+            return None
+        refs, segments = entry
+        if any((ref is None) != (t is None) or (ref is not None and ref() is not t) for ref, t in zip(refs, sources)):
+            return None
+        return segments
+
+    def store(self, batch_shape, sources, segments: TrajectorySegments) -> None:
+        refs = tuple(None if t is None else weakref.ref(t) for t in sources)
+        self._entries[self._key(batch_shape, sources)] = (refs, segments)
+        while len(self._entries) > self.size:
+            self._entries.popitem(last=False)
+
+
+_CACHE = _SegmentCache()
 
 
 def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite: bool = True) -> torch.Tensor:
@@ -212,7 +264,8 @@ def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite
             f"or {tuple(tensordict.batch_size) + (1,)}), got shape {tuple(value.shape)}."
         )
     flat = value.reshape(-1)
-    if check_finite and flat.is_floating_point() and not torch.isfinite(flat).all():
+    # A finite sum proves every value finite; only otherwise (NaN/inf, or overflow) look closer.
+    if check_finite and flat.is_floating_point() and not torch.isfinite(flat.sum()) and not torch.isfinite(flat).all():
         bad = (~torch.isfinite(flat)).sum().item()
         raise ValueError(f"SRPO: key {key!r} holds {bad} non-finite value(s) (NaN or inf).")
     return flat

@@ -81,9 +81,8 @@ def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.T
     group_sizes = torch.diff(group_starts, append=group_starts.new_tensor([num_steps]))
     group_first = group_starts - segments.starts[sorted_segments[group_starts]]
     tied_rank = group_first.to(values.dtype) + (group_sizes.to(values.dtype) + 1) / 2
-    ranks = torch.empty_like(values)
-    ranks[order] = torch.repeat_interleave(tied_rank, group_sizes, output_size=num_steps)
-    return ranks
+    group_ids = torch.cumsum(new_group, 0) - 1
+    return torch.empty_like(values).scatter_(0, order, tied_rank[group_ids])
 
 
 def rank_weights(
@@ -102,7 +101,7 @@ def rank_weights(
     """
     lengths = segments.broadcast(segments.lengths).to(ranks.dtype)
     emphasised = torch.where(scores < 0, lengths - ranks + 1, ranks)
-    rho = emphasised.pow(power)
+    rho = emphasised if power == 1.0 else emphasised.pow(power)
     weights = rho / segments.broadcast(segments.segment_sum(rho))
     return torch.where(scores == 0, 1.0 / lengths, weights)
 
