@@ -7,8 +7,8 @@ Measures, in one run and interleaved (so background load hits every variant alik
 * ``gym SRPOHighwayEnv``: our gymnasium subclass (same scene, the paper's reward);
 * ``torchrl env``: :func:`make_highway_env` driven by ``env.rollout``;
 * ``ParallelEnv(2)``: :func:`make_highway_parallel_env` with 2 workers (pipes,
-  our default), and ``ParallelEnv(2) shm`` with TorchRL's shared-memory buffers
-  (``use_buffers=True``, whose parent process spin-polls the workers).
+  our default), and with ``--shm`` also ``ParallelEnv(2) shm`` with TorchRL's shared-memory
+  buffers (``use_buffers=True``, whose parent process spin-polls the workers).
 
 The wrapper overhead is ``1 - torchrl / gym highway-v0`` (goal <= 10 %), the
 scaling is ``ParallelEnv(2) / torchrl env`` (goal >= 1.8x). All variants drive a
@@ -140,6 +140,7 @@ def main() -> None:
     parser.add_argument("--adversarial", action="store_true", help="benchmark the perturbed test env (20 vehicles)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile-top", type=int, default=25, help="functions listed in the profile")
+    parser.add_argument("--shm", action="store_true", help="also time ParallelEnv with use_buffers=True")
     parser.add_argument("--no-profile", action="store_true")
     parser.add_argument("--profile-only", action="store_true", help="skip the throughput runs")
     parser.add_argument("--json", type=str, default=None, help="also write the numbers to this file")
@@ -160,11 +161,13 @@ def main() -> None:
     ours_gym = SRPOHighwayEnv(gym_config)
     ours_torchrl = make_highway_env(config, adversarial=args.adversarial, seed=args.seed)
     parallel = make_highway_parallel_env(2, config, adversarial=args.adversarial, seed=args.seed)
-    parallel_shm = make_highway_parallel_env(
-        2, config, adversarial=args.adversarial, seed=args.seed, use_buffers=True
-    )
     parallel.reset()  # start the workers outside the timed region
-    parallel_shm.reset()
+    parallel_shm = None
+    if args.shm:
+        parallel_shm = make_highway_parallel_env(
+            2, config, adversarial=args.adversarial, seed=args.seed, use_buffers=True
+        )
+        parallel_shm.reset()
 
     # Each variant is timed on the wall clock and, for the single-process ones, on the
     # process CPU clock too: on a machine shared with other jobs the CPU clock is the
@@ -174,8 +177,11 @@ def main() -> None:
         "gym SRPOHighwayEnv": lambda seed: gym_steps_per_second(ours_gym, args.steps, seed),
         "torchrl env": lambda seed: torchrl_steps_per_second(ours_torchrl, args.steps, seed),
         "ParallelEnv(2)": lambda seed: torchrl_steps_per_second(parallel, args.steps, seed),
-        "ParallelEnv(2) shm": lambda seed: torchrl_steps_per_second(parallel_shm, args.steps, seed),
     }
+    if parallel_shm is not None:
+        variants["ParallelEnv(2) shm"] = lambda seed: torchrl_steps_per_second(
+            parallel_shm, args.steps, seed
+        )
     wall: dict[str, list[float]] = defaultdict(list)
     cpu: dict[str, list[float]] = defaultdict(list)
     for repeat in range(args.repeats):
@@ -184,7 +190,8 @@ def main() -> None:
             wall[name].append(wall_sps)
             cpu[name].append(cpu_sps)
     parallel.close()
-    parallel_shm.close()
+    if parallel_shm is not None:
+        parallel_shm.close()
 
     median = {name: statistics.median(values) for name, values in wall.items()}
     median_cpu = {name: statistics.median(cpu[name]) for name in list(variants)[:3]}
@@ -192,7 +199,7 @@ def main() -> None:
     overhead_cpu = 1.0 - median_cpu["torchrl env"] / median_cpu["gym highway-v0"]
     wrapper_only_cpu = 1.0 - median_cpu["torchrl env"] / median_cpu["gym SRPOHighwayEnv"]
     scaling = median["ParallelEnv(2)"] / median["torchrl env"]
-    scaling_shm = median["ParallelEnv(2) shm"] / median["torchrl env"]
+    scaling_shm = median["ParallelEnv(2) shm"] / median["torchrl env"] if args.shm else None
     print(
         f"# bench_highway  {datetime.datetime.now().isoformat(timespec='minutes')}  "
         f"{platform.processor() or platform.machine()}  cpus={os.cpu_count()}  "
@@ -208,7 +215,8 @@ def main() -> None:
     print(f"overhead vs stock highway-v0 : {100 * overhead_cpu:5.1f} % cpu, {100 * overhead:5.1f} % wall  (goal <= 10 %: {verdict} on cpu time)")
     print(f"  of which the TorchRL layer : {100 * wrapper_only_cpu:5.1f} % cpu  (vs our gymnasium env)")
     print(f"ParallelEnv(2) scaling       : {scaling:5.2f}x wall  (goal >= 1.8x: {'met' if scaling >= 1.8 else 'MISSED'})")
-    print(f"ParallelEnv(2) shm scaling   : {scaling_shm:5.2f}x wall  (use_buffers=True)")
+    if scaling_shm is not None:
+        print(f"ParallelEnv(2) shm scaling   : {scaling_shm:5.2f}x wall  (use_buffers=True)")
 
     profile = None
     if not args.no_profile:
