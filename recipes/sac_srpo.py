@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     torch.manual_seed(cfg.seed)
 
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
-    actor, qvalue = builders.make_sac_models(env, cfg.sac, cfg.device)
+    actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)
     shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
     replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)  # shaping runs when data is written
     loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)

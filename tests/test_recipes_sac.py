@@ -70,7 +70,7 @@ def test_sac_baseline_has_no_shaping(tmp_path):
 def _tiny_sac_pieces(lam: float):
     cfg = load_config(SACTrainConfig, ROOT / "recipes" / "configs" / "sac_srpo.yaml", TINY + [f"srpo.lam={lam}"])
     env = builders.make_env(cfg.env, seed=0)
-    actor, qvalue = builders.make_sac_models(env, cfg.sac)
+    actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac)
     shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
     replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)
     loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=True)

@@ -3,7 +3,7 @@
 # them on the command line.
 #
 # ACC budget: 16 sub-envs x 200 steps (one full episode each, so SRPO scores every
-# trajectory) = 3,200 frames per iteration, 30 iterations. UTD 1/8 gradient steps per frame =
+# trajectory) = 3,200 frames per iteration, 15 iterations. UTD 1/8 gradient steps per frame =
 # 400 steps of 1024 transitions per iteration: each stored transition is replayed ~128 times,
 # as with SAC's usual 1 step of 256 per frame, at 1/8 of the (overhead-bound) CPU time.
 recipe: sac
@@ -12,7 +12,7 @@ env:
   name: acc
   num_envs: 16
 collector:
-  total_frames: 96_000
+  total_frames: 48_000
 sac:
   gamma: 0.99
   lr: 1.0e-3

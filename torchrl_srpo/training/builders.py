@@ -38,8 +38,8 @@ __all__ = [
     "make_ppo_actor_critic",
     "make_ppo_loss",
     "make_replay_buffer",
+    "make_sac_actor_critic",
     "make_sac_loss",
-    "make_sac_models",
     "make_srpo",
     "ppo_update",
     "rarl_player",
@@ -267,7 +267,7 @@ def ppo_update(
 
 
 # ---------------------------------------------------------------------------------------- SAC
-def make_sac_models(
+def make_sac_actor_critic(
     env: EnvBase,
     sac_cfg: Any,
     device: str | torch.device = "cpu",

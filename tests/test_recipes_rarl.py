@@ -1,0 +1,149 @@
+"""The RARL recipe: smoke run, alternation of the two players, the adversary's effect, resume, config errors."""
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import ExplorationType, set_exploration_type
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import rarl  # noqa: E402
+
+from torchrl_srpo.training import builders  # noqa: E402
+from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config  # noqa: E402
+from torchrl_srpo.training.reporting import evaluate_against_adversary  # noqa: E402
+
+torch.set_num_threads(1)  # tiny networks: extra threads only contend with each other
+
+TINY = [
+    "env.num_envs=4",
+    "env.acc.horizon=50",
+    "ppo.minibatch_size=100",
+    "ppo.epochs=2",
+    "ppo.hidden_sizes=[32,32]",
+    "rarl.eval_episodes=8",
+    "eval.episodes=4",
+    "eval.oracle_episodes=2",
+    "eval.oracle_iterations=3",
+    "run.progress=false",
+    "run.checkpoint_interval=1",
+]
+
+
+def read_rows(run_dir: Path) -> list[dict]:
+    with open(run_dir / "metrics.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_rarl_smoke(tmp_path):
+    summary = rarl.main(TINY + ["collector.total_frames=800", f"run.root={tmp_path}", "run.name=smoke"])
+    run_dir = tmp_path / "smoke"
+    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "learning_curve.png", "summary.json"):
+        assert (run_dir / name).is_file(), name
+    rows = read_rows(run_dir)
+    assert [int(r["adversary_turn"]) for r in rows] == [0, 1, 0, 1]
+    assert summary["method"] == "RARL" and "normalized" in summary["final_eval"]
+    for condition in ("without_adversary", "with_adversary"):
+        assert summary["adversarial_eval"][condition]["episodes"] == 8
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert set(checkpoint["state"]) == {"actor", "critic", "adversary", "adversary_critic", "optimizer",
+                                        "adversary_optimizer"}
+
+
+def _flat_parameters(*modules: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([p.detach().reshape(-1) for m in modules for p in m.parameters()]).clone()
+
+
+def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeypatch):
+    built = {}
+
+    def capture(name, make):
+        def wrapped(*args, **kwargs):
+            built[name] = make(*args, **kwargs)
+            return built[name]
+        monkeypatch.setattr(builders, f"make_{name}_actor_critic", wrapped)
+
+    capture("ppo", builders.make_ppo_actor_critic)
+    capture("adversary", builders.make_adversary_actor_critic)
+    real_update = builders.ppo_update
+    turns = []
+
+    def recording_update(loss, optimizer, data, ppo_cfg):
+        before = {name: _flat_parameters(*built[name]) for name in built}
+        stats = real_update(loss, optimizer, data, ppo_cfg)
+        changed = {name: not torch.equal(before[name], _flat_parameters(*built[name])) for name in built}
+        trained = "adversary" if loss.tensor_keys.action == builders.ADVERSARY_KEYS.action else "ppo"
+        turns.append((trained, changed))
+        return stats
+
+    monkeypatch.setattr(builders, "ppo_update", recording_update)
+    rarl.main(TINY + ["rarl.protagonist_iterations=2", "rarl.adversary_iterations=1", "collector.total_frames=800",
+                      f"run.root={tmp_path}", "run.name=alternation"])
+    assert [trained for trained, _ in turns] == ["ppo", "ppo", "adversary", "ppo"]
+    for trained, changed in turns:  # the player on turn (actor and critic) moves, the other does not
+        assert changed == {"ppo": trained == "ppo", "adversary": trained == "adversary"}
+    assert [int(r["adversary_turn"]) for r in read_rows(tmp_path / "alternation")] == [0, 0, 1, 0]
+
+
+def test_adversary_writes_its_own_keys_and_disturbs_the_lead():
+    cfg = load_config(RARLTrainConfig, ROOT / "recipes" / "configs" / "rarl.yaml", TINY)
+    env = builders.make_adversary_env(builders.make_env(cfg.env, seed=0), cfg.env, cfg.rarl)
+    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
+    adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl)
+    with torch.no_grad():
+        td = env.rollout(5, TensorDictSequential(actor, adversary, adversary_critic))
+    keys = builders.ADVERSARY_KEYS
+    for key in (keys.action, keys.log_prob, keys.value, ("next", *keys.reward)):
+        assert key in td.keys(True), key
+    torch.testing.assert_close(td["next", *keys.reward], -td["next", "reward"])
+
+    with torch.no_grad():  # an adversary that always brakes the lead as hard as it may
+        adversary.module[0].module.loc_net[-1].bias.fill_(-10.0)
+    lead_speeds = []
+    for policy in (actor, TensorDictSequential(actor, adversary)):
+        env.set_seed(0)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            lead_speeds.append(env.rollout(20, policy)["next", "state"][..., 2])
+    disturbed = lead_speeds[1] - lead_speeds[0]
+    steps = torch.arange(1, 21) * cfg.env.acc.dt
+    # at most (and, before the lead's own controller saturates, exactly) 1 m/s^2 less acceleration
+    assert (disturbed <= 1e-5).all() and (disturbed >= -cfg.rarl.disturbance_scale * steps - 1e-4).all()
+    assert (disturbed[:, -1] < -0.5).all()
+
+    results = evaluate_against_adversary(actor, adversary, cfg)
+    assert results["with_adversary"]["return_mean"] != results["without_adversary"]["return_mean"]
+
+
+def test_resume_is_deterministic(tmp_path):
+    straight = TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=800"]
+    rarl.main(straight)
+    rarl.main(TINY + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=400"])
+    rarl.main([f"resume={tmp_path / 'split'}", "collector.total_frames=800"])
+    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
+    assert len(a) == len(b) == 4
+    for row_a, row_b in zip(a, b):
+        row_a.pop("update_s"), row_b.pop("update_s")
+        assert row_a == row_b
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("rarl.disturbance_scale=0", "rarl.disturbance_scale"),
+        ("rarl.protagonist_iterations=0", "rarl.protagonist_iterations"),
+        ("rarl.adversary_iterations=-1", "rarl.adversary_iterations"),
+        ("rarl.eval_episodes=0", "rarl.eval_episodes"),
+        ("rarl.disturbance=1.0", "rarl.disturbance"),
+        ("rarl.disturbance_scale=strong", "rarl.disturbance_scale"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        rarl.main([override, f"run.root={tmp_path}"])
+    assert not any(tmp_path.iterdir())  # nothing was created
