@@ -5,8 +5,9 @@
 # ACC budget: 16 sub-envs x 200 steps (one full episode each, so SRPO scores every
 # trajectory) = 3,200 frames per iteration, 15 iterations. UTD 1/8 gradient steps per frame =
 # 400 steps of 1024 transitions per iteration: each transition is sampled ~128 times (SAC's
-# usual one 256-transition step per env step: 256) with 1/8 of the gradient steps, which cost ~10-30 ms
-# each on CPU whatever their batch (torchrl overhead). Returns plateau after ~35k frames.
+# usual one step of 256 per env step: 256) with 1/8 of the gradient steps, which cost
+# ~10-30 ms each on CPU whatever their batch (torchrl overhead). Returns plateau after ~35k
+# frames.
 recipe: sac
 seed: 0
 env:

@@ -115,9 +115,9 @@ class SACConfig:
         batch_size: transitions per gradient step.
         buffer_size: replay buffer capacity (transitions).
         utd_ratio: gradient steps per collected frame. The default, 1/8 with batches of 1024,
-            samples every transition ~128 times on average (SAC's usual one 256-step per env
-            step: 256) with an eighth of the gradient steps, whose CPU cost is mostly fixed
-            overhead.
+            samples every transition ~128 times on average (SAC's usual one step of 256 per
+            env step: 256) with an eighth of the gradient steps, whose CPU cost is mostly
+            fixed overhead.
         warmup_frames: frames collected, by the initial stochastic policy, before the first
             gradient step (not uniform random actions, so SRPO's first ``J_ref`` is that of
             ``pi_0``, as Algorithm 1 prescribes).
