@@ -1,0 +1,268 @@
+"""Evaluates trained checkpoints on the paper's test conditions, one column per method.
+
+    python recipes/evaluate.py runs/<run dir>                       # one run
+    python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
+    python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
+
+ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
+environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the
+nominal and the adversarial test env with the Table I violation metrics. The policy is
+deterministic and every run is scored on the same scenarios (``seed=``), so columns are
+comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
+``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
+``oracle_episodes`` scenarios per condition.
+
+Runs are grouped by method (``PPO+SRPO``, ``PPO``, ``PPO+traj. shaping``, ``SAC``, ...): with
+several runs (seeds) of a method a cell is the mean ± std over runs of their mean; with one
+run, ± the std over episodes. ``out`` gets one row per run and condition, and
+``<out>_summary.csv`` the table.
+
+Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
+``oracle_iterations`` (200), ``highway_episodes`` (10), ``seed`` (10000, of the evaluation
+scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
+``progress`` (true).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import statistics
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from tqdm import tqdm
+
+from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
+from torchrl_srpo.eval.checkpoints import LoadedRun, load_run
+from torchrl_srpo.training.config import ConfigError, to_dataclass
+
+OPTIONS: dict[str, Any] = {
+    "episodes": 64,
+    "oracle_episodes": 16,
+    "oracle_iterations": 200,
+    "highway_episodes": 10,
+    "seed": 10_000,
+    "conditions": "all",
+    "out": "eval.csv",
+    "progress": True,
+}
+CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
+HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
+
+
+def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
+    """Splits the command line into run directories and ``key=value`` options (typed, checked).
+
+    Raises:
+        ConfigError: no run directory, an unknown option or a bad value, naming it.
+
+    Examples:
+        >>> parse_arguments(["runs/a", "episodes=8"])[1]["episodes"]
+        8
+    """
+    run_dirs, options = [], dict(OPTIONS)
+    for item in argv:
+        if "=" not in item:
+            run_dirs.append(Path(item))
+            continue
+        key, value = item.split("=", 1)
+        if key not in OPTIONS:
+            raise ConfigError(f"option '{key}' is unknown; known options: {', '.join(OPTIONS)}")
+        default = OPTIONS[key]
+        if isinstance(default, bool):
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ConfigError(f"option '{key}' = {value!r}: must be true or false")
+            options[key] = value.lower() in ("true", "1")
+        elif isinstance(default, int):
+            try:
+                options[key] = int(value.replace("_", ""))
+            except ValueError:
+                raise ConfigError(f"option '{key}' = {value!r}: must be an integer") from None
+        else:
+            options[key] = value
+    if not run_dirs:
+        raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
+    for key in ("episodes", "highway_episodes"):
+        if options[key] < 1:
+            raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
+    for key in ("oracle_episodes", "oracle_iterations"):
+        if options[key] < 0:
+            raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
+    if options["conditions"] not in CONDITION_SETS:
+        raise ConfigError(f"option 'conditions' = {options['conditions']!r}: must be one of {list(CONDITION_SETS)}")
+    return run_dirs, options
+
+
+# ---------------------------------------------------------------------------------------- evaluation
+def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
+    """Rows ``{run, method, seed, env, condition, <ACC metrics>}`` of every ACC run on every condition."""
+    from torchrl_srpo.eval.acc_suite import ACCTestSuite
+
+    conditions = CONDITION_SETS[options["conditions"]]
+    suites: dict[tuple, ACCTestSuite] = {}  # one per distinct base task: the oracle is solved once
+    suite_keys = []
+    for run in runs:
+        base = to_dataclass(run.cfg.env.acc)
+        key = dataclasses.astuple(base)
+        suite_keys.append(key)
+        if key not in suites:
+            with tqdm(total=len(conditions), desc="ACC: scenarios + oracle", unit="condition",
+                      disable=not progress, dynamic_ncols=True) as bar:
+                suites[key] = ACCTestSuite(
+                    base, conditions, episodes=options["episodes"], seed=options["seed"],
+                    oracle_episodes=options["oracle_episodes"], oracle_iterations=options["oracle_iterations"],
+                    progress=lambda name: bar.update(1),
+                )
+    rows = []
+    for run, key in tqdm(list(zip(runs, suite_keys)), desc="ACC: evaluating runs", unit="run", disable=not progress,
+                         dynamic_ncols=True):
+        for condition, metrics in suites[key].score(run.actor).items():
+            rows.append({**_run_columns(run), "condition": condition, **metrics})
+    return rows
+
+
+def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
+    """Rows of every highway run on the nominal and the adversarial test env (Table I metrics)."""
+    from torchrl_srpo.eval.highway_metrics import evaluate_highway
+
+    rows = []
+    jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
+    for run, adversarial in tqdm(jobs, desc="highway: evaluating runs", unit="env", disable=not progress,
+                                 dynamic_ncols=True):
+        metrics = evaluate_highway(run.actor, to_dataclass(run.cfg.env.highway), episodes=options["highway_episodes"],
+                                   adversarial=adversarial, seed=options["seed"])
+        rows.append({**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **metrics})
+    return rows
+
+
+def _run_columns(run: LoadedRun) -> dict:
+    return {"run": str(run.path), "method": run.method, "seed": run.seed, "env": run.env_name,
+            "frames": run.progress.get("frames", "")}
+
+
+# ---------------------------------------------------------------------------------------- tables
+def _cell(rows: list[dict], mean_key: str, std_key: str | None, digits: int) -> str:
+    values = [row[mean_key] for row in rows if mean_key in row and not _is_nan(row[mean_key])]
+    if not values:
+        return "-"
+    if len(values) > 1:  # several runs: spread over runs
+        return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+    if std_key is not None and std_key in rows[0]:  # one run: spread over episodes
+        return f"{values[0]:.{digits}f} ± {rows[0][std_key]:.{digits}f}"
+    return f"{values[0]:.{digits}f}"
+
+
+def _is_nan(value: Any) -> bool:
+    return isinstance(value, float) and math.isnan(value)
+
+
+def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """``[(title, header, body rows)]``: one ACC return table, one normalised-score table, one highway table."""
+    methods = list(dict.fromkeys(row["method"] for row in rows))
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["env"], row["condition"], row["method"]), []).append(row)
+    runs_per_method = {m: len({r["run"] for r in rows if r["method"] == m}) for m in methods}
+    header_of = lambda env: ["condition"] + [  # noqa: E731
+        f"{m} ({runs_per_method[m]} runs)" if runs_per_method[m] > 1 else m
+        for m in methods if any(r["method"] == m and r["env"] == env for r in rows)
+    ]
+    tables = []
+    acc_conditions = list(dict.fromkeys(r["condition"] for r in rows if r["env"] == "acc"))
+    if acc_conditions:
+        acc_methods = [m for m in methods if any(r["method"] == m and r["env"] == "acc" for r in rows)]
+        body = [[c] + [_cell(groups.get(("acc", c, m), []), "return_mean", "return_std", 2) for m in acc_methods]
+                for c in acc_conditions]
+        tables.append(("ACC: episode return, deterministic policy (mean ± std over runs; one run: over episodes)",
+                       header_of("acc"), body))
+        if any("normalized" in r for r in rows if r["env"] == "acc"):
+            body = [[c] + [_cell(groups.get(("acc", c, m), []), "normalized", None, 3) for m in acc_methods]
+                    for c in acc_conditions]
+            tables.append(("ACC: fraction of the oracle's return, (R - R_random) / (R_oracle - R_random) "
+                           "(0 = random, 1 = oracle; mean ± std over runs)", header_of("acc"), body))
+    highway_conditions = [c for c in ("nominal", "adversarial") if any(
+        r["env"] == "highway" and r["condition"] == c for r in rows)]
+    if highway_conditions:
+        hw_methods = [m for m in methods if any(r["method"] == m and r["env"] == "highway" for r in rows)]
+        body = []
+        for metric in HIGHWAY_METRICS + ("crash_rate",):
+            std_key = None if metric == "crash_rate" else f"{metric}_std"
+            mean_key = metric if metric == "crash_rate" else f"{metric}_mean"
+            for c in highway_conditions:
+                body.append([f"{metric} ({c})"] + [_cell(groups.get(("highway", c, m), []), mean_key, std_key, 3)
+                                                   for m in hw_methods])
+        tables.append(("highway: Table I per-step violation metrics, lower is better (mean ± std over episodes; "
+                       "several runs: over runs)", ["metric (env)"] + header_of("highway")[1:], body))
+    return tables
+
+
+def format_table(title: str, header: list[str], body: list[list[str]]) -> str:
+    widths = [max(len(str(row[i])) for row in [header] + body) for i in range(len(header))]
+    line = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths))  # noqa: E731
+    return "\n".join([title, line(header), line(["-" * w for w in widths])] + [line(r) for r in body])
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_summary_csv(path: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        for title, header, body in tables:
+            writer.writerow([title])
+            writer.writerow(header)
+            writer.writerows(body)
+            writer.writerow([])
+
+
+# ---------------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Evaluates the run directories of ``argv``; returns the per-run, per-condition rows.
+
+    Raises:
+        ConfigError: a bad option, or a run directory that cannot be loaded (all are checked
+            before any evaluation).
+
+    Examples:
+        >>> main(["runs/none"])
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: run directory 'runs/none' does not exist
+    """
+    run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
+    runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
+    progress = bool(options["progress"])
+    acc_runs = [run for run in runs if run.env_name == "acc"]
+    highway_runs = [run for run in runs if run.env_name == "highway"]
+    rows = []
+    if acc_runs:
+        rows += evaluate_acc_runs(acc_runs, options, progress)
+    if highway_runs:
+        rows += evaluate_highway_runs(highway_runs, options, progress)
+    out = Path(options["out"])
+    write_csv(out, rows)
+    tables = summary_tables(rows)
+    summary_path = out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}")
+    write_summary_csv(summary_path, tables)
+    print(f"{len(runs)} run(s): " + ", ".join(f"{run.method} seed {run.seed}" for run in runs))
+    print(f"evaluation scenarios: seed {options['seed']}, {options['episodes']} episodes per ACC condition, "
+          f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes\n")
+    print("\n\n".join(format_table(*table) for table in tables))
+    print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
+    return rows
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ConfigError as err:
+        sys.exit(f"error: {err}")

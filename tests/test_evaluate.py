@@ -1,0 +1,171 @@
+"""recipes/evaluate.py and torchrl_srpo.eval.checkpoints: loading runs, the ACC / highway tables, errors."""
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import evaluate  # noqa: E402
+import ppo_srpo  # noqa: E402
+
+from torchrl_srpo.eval.acc_suite import ACCTestSuite  # noqa: E402
+from torchrl_srpo.eval.checkpoints import load_run  # noqa: E402
+from torchrl_srpo.training import builders  # noqa: E402
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass  # noqa: E402
+from torchrl_srpo.training.run import RunDirectory  # noqa: E402
+
+TINY = [
+    "env.num_envs=4",
+    "env.acc.horizon=50",
+    "ppo.minibatch_size=100",
+    "ppo.epochs=1",
+    "eval.episodes=4",
+    "eval.oracle_episodes=0",
+    "run.progress=false",
+    "collector.total_frames=200",
+]
+FAST = ["episodes=4", "oracle_episodes=2", "oracle_iterations=3", "progress=false"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """Two PPO+SRPO seeds and one PPO run, trained for one tiny iteration each."""
+    root = tmp_path_factory.mktemp("runs")
+    ppo_srpo.main(TINY + [f"run.root={root}", "run.name=srpo0", "seed=0"])
+    ppo_srpo.main(TINY + [f"run.root={root}", "run.name=srpo1", "seed=1"])
+    ppo_srpo.main(TINY + [f"run.root={root}", "run.name=ppo0", "seed=0"],
+                  defaults=ROOT / "recipes" / "configs" / "ppo.yaml")
+    return {name: root / name for name in ("srpo0", "srpo1", "ppo0")}
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_load_run_rebuilds_the_trained_actor(runs):
+    run = load_run(runs["srpo0"])
+    assert run.method == "PPO+SRPO" and run.seed == 0 and run.env_name == "acc"
+    assert run.progress["frames"] == 200
+    # The recipe's own final evaluation (same scenarios: seed 10_000 + seed) is reproduced exactly.
+    summary = json.loads((runs["srpo0"] / "summary.json").read_text())
+    suite = ACCTestSuite(to_dataclass(run.cfg.env.acc), episodes=4, seed=10_000, oracle_episodes=0)
+    assert suite.score(run.actor)["nominal"]["return_mean"] == pytest.approx(summary["final_eval"]["return_mean"])
+    assert load_run(runs["ppo0"]).method == "PPO"
+
+
+def test_acc_table_one_column_per_method(runs, tmp_path, capsys):
+    out = tmp_path / "eval.csv"
+    rows = evaluate.main([str(runs["srpo0"]), str(runs["srpo1"]), str(runs["ppo0"]), *FAST, f"out={out}"])
+    assert len(rows) == 3 * 7  # 3 runs x (4 noise levels + 3 OOD envs)
+    saved = read_csv(out)
+    assert {r["condition"] for r in saved} == {
+        "noise_var_0", "noise_var_1", "noise_var_2", "noise_var_4",
+        "env1_low_friction", "env2_low_perception", "env3_high_friction",
+    }
+    assert {"return_mean", "return_std", "oracle_mean", "normalized", "oracle_ratio"} <= set(saved[0])
+    # noise_var_0 is the nominal task: its normalised score is defined and matches its definition.
+    nominal = next(r for r in rows if r["condition"] == "noise_var_0" and r["run"] == str(runs["ppo0"]))
+    random = nominal["oracle_random_mean"]
+    expected = (nominal["oracle_policy_mean"] - random) / (nominal["oracle_mean"] - random)
+    assert nominal["normalized"] == pytest.approx(expected)
+    assert nominal["oracle_ratio"] == pytest.approx(nominal["oracle_mean"] / nominal["oracle_policy_mean"])
+    printed = capsys.readouterr().out
+    assert "PPO+SRPO (2 runs)" in printed and "fraction of the oracle's return" in printed
+    summary = (tmp_path / "eval_summary.csv").read_text()
+    assert "PPO+SRPO (2 runs)" in summary and "noise_var_4" in summary
+    # Mean over the two seeds, in the table.
+    srpo = [r for r in rows if r["method"] == "PPO+SRPO" and r["condition"] == "noise_var_4"]
+    mean = sum(r["return_mean"] for r in srpo) / 2
+    assert f"{mean:.2f} ±" in printed
+
+
+def test_condition_subset_and_no_oracle(runs, tmp_path):
+    rows = evaluate.main([str(runs["ppo0"]), "conditions=ood", "oracle_episodes=0", "episodes=2", "progress=false",
+                          f"out={tmp_path / 'ood.csv'}"])
+    assert [r["condition"] for r in rows] == ["env1_low_friction", "env2_low_perception", "env3_high_friction"]
+    assert "normalized" not in rows[0]
+
+
+def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
+    cfg = load_config(PPOTrainConfig, ROOT / "recipes" / "configs" / "ppo_srpo.yaml",
+                      ["env.name=highway", "env.num_envs=1", "env.highway.duration=2", "seed=3"])
+    env = builders.make_env(cfg.env, seed=0, num_envs=1)
+    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
+    env.close()
+    run = RunDirectory(tmp_path / "highway-run")
+    run.save_config(cfg)
+    run.save_checkpoint({"state": {"actor": actor.state_dict()}, "progress": {"frames": 0}})
+    rows = evaluate.main([str(run.path), "highway_episodes=1", "progress=false", f"out={tmp_path / 'hw.csv'}"])
+    assert [r["condition"] for r in rows] == ["nominal", "adversarial"]
+    for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
+        assert rows[0][f"{metric}_mean"] >= 0
+    assert "impulsivity (adversarial)" in capsys.readouterr().out
+
+
+def test_errors_name_the_file_before_any_work(runs, tmp_path):
+    out = tmp_path / "never.csv"
+    no_checkpoint = tmp_path / "no-checkpoint"
+    no_checkpoint.mkdir()
+    shutil.copy(runs["ppo0"] / "config.yaml", no_checkpoint / "config.yaml")
+    with pytest.raises(ConfigError, match="no-checkpoint.*has no checkpoint.pt"):
+        evaluate.main([str(runs["ppo0"]), str(no_checkpoint), f"out={out}"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        evaluate.main([str(tmp_path / "nowhere"), f"out={out}"])
+    with pytest.raises(ConfigError, match="no config.yaml"):
+        evaluate.main([str(tmp_path), f"out={out}"])
+
+    unknown = tmp_path / "unknown-recipe"
+    shutil.copytree(runs["ppo0"], unknown)
+    text = (unknown / "config.yaml").read_text().replace("recipe: ppo", "recipe: dqn")
+    (unknown / "config.yaml").write_text(text)
+    with pytest.raises(ConfigError, match="recipe 'dqn' is unknown"):
+        evaluate.main([str(unknown), f"out={out}"])
+
+    no_actor = tmp_path / "no-actor"
+    shutil.copytree(runs["ppo0"], no_actor)
+    checkpoint = torch.load(no_actor / "checkpoint.pt", weights_only=False)
+    del checkpoint["state"]["actor"]
+    torch.save(checkpoint, no_actor / "checkpoint.pt")
+    with pytest.raises(ConfigError, match="no actor weights"):
+        evaluate.main([str(no_actor), f"out={out}"])
+
+    with pytest.raises(ConfigError, match="option 'episode' is unknown"):
+        evaluate.main([str(runs["ppo0"]), "episode=3"])
+    with pytest.raises(ConfigError, match="option 'episodes'.*integer"):
+        evaluate.main([str(runs["ppo0"]), "episodes=many"])
+    with pytest.raises(ConfigError, match="no run directory"):
+        evaluate.main(["episodes=3"])
+    assert not out.exists()
+
+
+def test_sac_and_rarl_runs_are_rebuilt_by_their_builders(tmp_path):
+    import rarl
+    import sac_srpo
+
+    sac_srpo.main(["env.num_envs=4", "env.acc.horizon=50", "sac.batch_size=64", "sac.utd_ratio=0.05",
+                   "sac.warmup_frames=100", "sac.hidden_sizes=[32,32]", "eval.episodes=2", "eval.oracle_episodes=0",
+                   "run.progress=false", "collector.total_frames=200", f"run.root={tmp_path}", "run.name=sac"])
+    rarl.main(["env.num_envs=4", "env.acc.horizon=50", "ppo.minibatch_size=100", "ppo.epochs=1",
+               "ppo.hidden_sizes=[32,32]", "eval.episodes=2", "eval.oracle_episodes=0", "run.progress=false",
+               "collector.total_frames=400", f"run.root={tmp_path}", "run.name=rarl"])
+    rows = evaluate.main([str(tmp_path / "sac"), str(tmp_path / "rarl"), "conditions=noise", "episodes=2",
+                          "oracle_episodes=0", "progress=false", f"out={tmp_path / 'eval.csv'}"])
+    assert {r["method"] for r in rows} == {"SAC+SRPO", "RARL"}
+    assert len(rows) == 2 * 4
+
+
+def test_command_line_error_is_one_line(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(tmp_path / "missing")],
+                            capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert result.returncode != 0
+    assert result.stderr.strip().startswith("error: run directory") and "Traceback" not in result.stderr
