@@ -52,7 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "recipes" / "configs"
 
 from torchrl_srpo.envs._acc_dynamics import ACCConfig  # noqa: E402
-from torchrl_srpo.eval.acc_suite import ACCTestSuite  # noqa: E402
+from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
 from torchrl_srpo.training import builders  # noqa: E402
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass  # noqa: E402
 

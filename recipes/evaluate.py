@@ -98,7 +98,7 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
 # ---------------------------------------------------------------------------------------- evaluation
 def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
     """Rows ``{run, method, seed, env, condition, <ACC metrics>}`` of every ACC run on every condition."""
-    from torchrl_srpo.eval.acc_suite import ACCTestSuite
+    from torchrl_srpo.eval.acc import ACCTestSuite
 
     conditions = CONDITION_SETS[options["conditions"]]
     suites: dict[tuple, ACCTestSuite] = {}  # one per distinct base task: the oracle is solved once

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import evaluate  # noqa: E402
 import ppo_srpo  # noqa: E402
 
-from torchrl_srpo.eval.acc_suite import ACCTestSuite  # noqa: E402
+from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
 from torchrl_srpo.eval.checkpoints import load_run  # noqa: E402
 from torchrl_srpo.training import builders  # noqa: E402
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass  # noqa: E402

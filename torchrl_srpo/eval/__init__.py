@@ -1,7 +1,14 @@
 """Evaluation: ACC test conditions against the oracle, highway Table I metrics, episode statistics."""
 from __future__ import annotations
 
-from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS, actor_as_policy, evaluate_acc
+from torchrl_srpo.eval.acc import (
+    ACC_CONDITIONS,
+    ACC_NOISE_CONDITIONS,
+    ACC_OOD_CONDITIONS,
+    ACCTestSuite,
+    actor_as_policy,
+    evaluate_acc,
+)
 from torchrl_srpo.eval.highway_metrics import (
     HIGHWAY_METRIC_TERMS,
     evaluate_highway,
@@ -14,6 +21,7 @@ __all__ = [
     "ACC_CONDITIONS",
     "ACC_NOISE_CONDITIONS",
     "ACC_OOD_CONDITIONS",
+    "ACCTestSuite",
     "HIGHWAY_METRIC_TERMS",
     "actor_as_policy",
     "complete_episode_returns",

@@ -2,10 +2,23 @@
 
 Every policy is scored on the same scenarios (initial states and noise drawn up front by
 :func:`~torchrl_srpo.envs.oracle.sample_scenarios`), so differences between policies, the
-random baseline and the oracle are not sampling noise.
+random baseline and the oracle are not sampling noise. :class:`ACCTestSuite` draws each
+condition's scenarios and solves the random baseline and the oracle once, then scores any
+number of policies on exactly those scenarios (``recipes/evaluate.py`` compares checkpoints,
+``benchmarks/bench_learning.py`` scores a policy every iteration); :func:`evaluate_acc` is a
+one-off suite.
+
+Scores, per condition (ACC rewards are <= 0):
+
+- ``normalized`` = ``(R - R_random) / (R_oracle - R_random)`` on the oracle's scenario set
+  (0 = uniform random policy, 1 = oracle): "the fraction of the oracle's return";
+- ``oracle_ratio`` = ``R_oracle / R`` on the same set (1 = oracle, 0.5 = twice its cost).
+
+Either is NaN where it is undefined (the oracle not beating the random policy; a return >= 0).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import torch
@@ -15,17 +28,23 @@ from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_srpo.envs._acc_dynamics import ACCConfig
 from torchrl_srpo.envs.oracle import (
+    ACCScenario,
     normalized_return,
+    oracle_ratio,
     oracle_return,
     policy_return,
     random_policy_return,
     sample_scenarios,
 )
 
+Policy = Callable[[torch.Tensor], torch.Tensor]
+
 __all__ = [
     "ACC_NOISE_CONDITIONS",
     "ACC_OOD_CONDITIONS",
     "ACC_CONDITIONS",
+    "ACCConditionReference",
+    "ACCTestSuite",
     "actor_as_policy",
     "evaluate_acc",
 ]
@@ -71,7 +90,7 @@ def evaluate_acc(
     oracle_iterations: int = 200,
     device: str | torch.device = "cpu",
 ) -> dict[str, dict[str, float]]:
-    """Undiscounted episode returns of ``policy`` on each condition.
+    """Undiscounted episode returns of ``policy`` on each condition (a one-off :class:`ACCTestSuite`).
 
     Args:
         policy: an actor module (run deterministically) or an observation -> action callable.
@@ -87,36 +106,145 @@ def evaluate_acc(
 
     Returns:
         ``{condition: {"return_mean", "return_std", "collision_rate", "random_mean"[,
-        "oracle_mean", "oracle_policy_mean", "normalized"]}}``.
+        "oracle_mean", "oracle_policy_mean", "oracle_random_mean", "normalized", "oracle_ratio"]}}``.
 
     Examples:
         >>> results = evaluate_acc(lambda obs: torch.zeros(obs.shape[0], 1), episodes=4)
         >>> sorted(results["nominal"])[:2]
         ['collision_rate', 'random_mean']
     """
-    config = config if config is not None else ACCConfig()
-    conditions = conditions if conditions is not None else {"nominal": {}}
-    act = actor_as_policy(policy) if isinstance(policy, nn.Module) else policy
-    results: dict[str, dict[str, float]] = {}
-    for name, changes in conditions.items():
-        scenario = sample_scenarios(config.replace(**changes), episodes, seed=seed, device=device)
-        ours = policy_return(scenario, act)
-        random = random_policy_return(scenario, seed=seed)
-        row = {
-            "return_mean": float(ours.returns.mean()),
-            "return_std": float(ours.returns.std()) if episodes > 1 else 0.0,
-            "collision_rate": float(ours.collided.float().mean()),
-            "random_mean": float(random.returns.mean()),
-        }
-        if oracle_episodes > 0:
-            # The oracle costs ~50 ms per episode: it is solved on a smaller scenario set, on
-            # which the policy and the random baseline are scored again for the normalisation.
-            subset = sample_scenarios(config.replace(**changes), oracle_episodes, seed=seed + 1, device=device)
-            best = oracle_return(subset, iterations=oracle_iterations)
-            ours_subset = policy_return(subset, act).returns
-            random_subset = random_policy_return(subset, seed=seed).returns
-            row["oracle_mean"] = float(best.returns.mean())
-            row["oracle_policy_mean"] = float(ours_subset.mean())
-            row["normalized"] = float(normalized_return(ours_subset, best.returns, random_subset))
-        results[name] = row
-    return results
+    suite = ACCTestSuite(
+        config,
+        conditions,
+        episodes=episodes,
+        seed=seed,
+        oracle_episodes=oracle_episodes,
+        oracle_iterations=oracle_iterations,
+        device=device,
+    )
+    return suite.score(policy)
+
+
+@dataclass
+class ACCConditionReference:
+    """The fixed scenarios of one test condition and the baselines' returns on them.
+
+    Attributes:
+        scenario: the evaluation episodes (``episodes`` of them).
+        random_mean: mean return of the uniform random policy on ``scenario``.
+        oracle_scenario: the (smaller) set the oracle is solved on, or ``None``.
+        oracle_returns: the oracle's per-episode returns on ``oracle_scenario``.
+        oracle_random_mean: mean return of the random policy on ``oracle_scenario``.
+    """
+
+    scenario: ACCScenario
+    random_mean: float
+    oracle_scenario: ACCScenario | None = None
+    oracle_returns: torch.Tensor | None = None
+    oracle_random_mean: float | None = None
+
+
+class ACCTestSuite:
+    """ACC test conditions with their scenarios, random baseline and oracle solved once.
+
+    Args:
+        config: the base task; each condition's fields replace its values.
+        conditions: name -> ACC config changes (e.g.
+            :data:`~torchrl_srpo.eval.acc.ACC_CONDITIONS`); default ``{"nominal": {}}``.
+        episodes: evaluation episodes per condition.
+        seed: seed of the scenarios (the oracle's set uses ``seed + 1``, as ``evaluate_acc``).
+        oracle_episodes: episodes the oracle is solved on per condition (0: no oracle, no
+            normalised score).
+        oracle_iterations: Adam steps of the oracle.
+        device: device of the simulation.
+        progress: a callable called with each condition name as its oracle is solved
+            (e.g. a tqdm bar's ``update``), or ``None``.
+
+    Examples:
+        >>> suite = ACCTestSuite(episodes=4, oracle_episodes=2, oracle_iterations=5)
+        >>> row = suite.score(lambda obs: torch.zeros(obs.shape[0], 1))["nominal"]
+        >>> 0.0 < row["normalized"] < 1.0
+        True
+    """
+
+    def __init__(
+        self,
+        config: ACCConfig | None = None,
+        conditions: Mapping[str, Mapping[str, float]] | None = None,
+        *,
+        episodes: int = 64,
+        seed: int = 10_000,
+        oracle_episodes: int = 16,
+        oracle_iterations: int = 200,
+        device: str | torch.device = "cpu",
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        if episodes < 1:
+            raise ValueError(f"ACCTestSuite: episodes must be >= 1, got {episodes}")
+        if oracle_episodes < 0:
+            raise ValueError(f"ACCTestSuite: oracle_episodes must be >= 0, got {oracle_episodes}")
+        self.config = config if config is not None else ACCConfig()
+        self.conditions = dict(conditions) if conditions is not None else {"nominal": {}}
+        self.episodes, self.seed, self.oracle_episodes = int(episodes), int(seed), int(oracle_episodes)
+        self.references: dict[str, ACCConditionReference] = {}
+        for name, changes in self.conditions.items():
+            condition_config = self.config.replace(**changes)
+            scenario = sample_scenarios(condition_config, self.episodes, seed=self.seed, device=device)
+            reference = ACCConditionReference(
+                scenario, float(random_policy_return(scenario, seed=self.seed).returns.mean())
+            )
+            if self.oracle_episodes > 0:
+                subset = sample_scenarios(condition_config, self.oracle_episodes, seed=self.seed + 1, device=device)
+                reference.oracle_scenario = subset
+                reference.oracle_returns = oracle_return(subset, iterations=oracle_iterations).returns
+                reference.oracle_random_mean = float(random_policy_return(subset, seed=self.seed).returns.mean())
+            self.references[name] = reference
+            if progress is not None:
+                progress(name)
+
+    def score(self, policy: nn.Module | Policy, conditions: list[str] | None = None) -> dict[str, dict[str, float]]:
+        """Deterministic returns of ``policy`` on every (or the named) condition.
+
+        Args:
+            policy: a TensorDict actor (run deterministically) or an observation -> action callable.
+            conditions: a subset of the suite's condition names; default all.
+
+        Returns:
+            ``{condition: {"return_mean", "return_std", "collision_rate", "random_mean"[,
+            "oracle_mean", "oracle_policy_mean", "oracle_random_mean", "normalized",
+            "oracle_ratio"]}}``; the ``oracle_*`` returns are on the oracle's scenario set.
+        """
+        act = actor_as_policy(policy) if isinstance(policy, nn.Module) else policy
+        names = list(self.references) if conditions is None else conditions
+        unknown = [name for name in names if name not in self.references]
+        if unknown:
+            raise KeyError(f"ACCTestSuite.score: unknown condition(s) {unknown}; known: {list(self.references)}")
+        results: dict[str, dict[str, float]] = {}
+        for name in names:
+            reference = self.references[name]
+            ours = policy_return(reference.scenario, act)
+            row = {
+                "return_mean": float(ours.returns.mean()),
+                "return_std": float(ours.returns.std()) if self.episodes > 1 else 0.0,
+                "collision_rate": float(ours.collided.float().mean()),
+                "random_mean": reference.random_mean,
+            }
+            if reference.oracle_scenario is not None:
+                ours_subset = policy_return(reference.oracle_scenario, act).returns
+                row["oracle_mean"] = float(reference.oracle_returns.mean())
+                row["oracle_policy_mean"] = float(ours_subset.mean())
+                row["oracle_random_mean"] = reference.oracle_random_mean
+                # Undefined (NaN) where the oracle does not beat the random policy, e.g. a short
+                # horizon on which crashing early costs less than driving on.
+                row["normalized"] = (
+                    normalized_return(ours_subset, reference.oracle_returns, reference.oracle_random_mean)
+                    if row["oracle_mean"] > reference.oracle_random_mean
+                    else float("nan")
+                )
+                row["oracle_ratio"] = (
+                    oracle_ratio(ours_subset, reference.oracle_returns)
+                    if row["oracle_policy_mean"] < 0 and row["oracle_mean"] < 0
+                    else float("nan")
+                )
+            results[name] = row
+        return results
