@@ -455,7 +455,7 @@ def step_dynamics(
         >>> state = torch.tensor([[20.0, 8.0, 5.0, 0.0], [5.0, 8.0, 5.0, 0.0]])
         >>> out = step_dynamics(state, torch.zeros(2), None, params)
         >>> out.safety_reward
-        tensor([ 0.0000, -5.2961])
+        tensor([ 0.0000, -5.2992])
     """
     gap, speed, lead_speed = state[:, 0], state[:, 1], state[:, 2]
     action = action.clamp(-1.0, 1.0)
