@@ -1,6 +1,6 @@
 """RARL (robust adversarial RL, Pinto et al. 2017) with PPO, on the ACC simulator by default.
 
-    python recipes/rarl.py                                      # ~3 min on 2 cores
+    python recipes/rarl.py                                      # ~1-2 min on 2 cores
     python recipes/rarl.py env.name=highway rarl.disturbance_scale=0.3 seed=3
     python recipes/rarl.py rarl.protagonist_iterations=2        # longer protagonist turns
     python recipes/rarl.py print_config=true                    # show the resolved config
@@ -40,6 +40,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     if run is None:
         return None
     torch.manual_seed(cfg.seed)
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
 
     env = builders.make_adversary_env(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl)
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)

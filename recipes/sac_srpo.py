@@ -40,6 +40,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     if run is None:
         return None
     torch.manual_seed(cfg.seed)
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
 
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)

@@ -141,6 +141,7 @@ def test_resume_is_deterministic(tmp_path):
         ("rarl.eval_episodes=0", "rarl.eval_episodes"),
         ("rarl.disturbance=1.0", "rarl.disturbance"),
         ("rarl.disturbance_scale=strong", "rarl.disturbance_scale"),
+        ("num_threads=-2", "num_threads"),
     ],
 )
 def test_config_errors_name_the_key(tmp_path, override, key):

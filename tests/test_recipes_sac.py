@@ -140,6 +140,7 @@ def test_resume_is_deterministic(tmp_path):
         ("sac.hidden_sizes=[]", "sac.hidden_sizes"),
         ("sac.init_random_frames=5", "sac.init_random_frames"),
         ("sac.batch_size=many", "sac.batch_size"),
+        ("num_threads=0", "num_threads"),
     ],
 )
 def test_config_errors_name_the_key(tmp_path, override, key):

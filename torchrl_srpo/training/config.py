@@ -228,11 +228,19 @@ class PPOTrainConfig:
 
 @dataclass
 class SACTrainConfig:
-    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``."""
+    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``.
+
+    Attributes:
+        num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps
+            torch's default. The networks are tiny: on a shared CPU extra threads mostly
+            spin against each other (SAC gradient steps measured ~20x slower with 2
+            threads than with 1 on a loaded 2-core machine).
+    """
 
     recipe: str = "sac_srpo"
     seed: int = 0
     device: str = "cpu"
+    num_threads: Optional[int] = 1
     resume: Optional[str] = None
     print_config: bool = False
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -269,11 +277,19 @@ class RARLConfig:
 
 @dataclass
 class RARLTrainConfig:
-    """Config of ``recipes/rarl.py``."""
+    """Config of ``recipes/rarl.py``.
+
+    Attributes:
+        num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps
+            torch's default. The networks are tiny: on a shared CPU extra threads mostly
+            spin against each other (SAC gradient steps measured ~20x slower with 2
+            threads than with 1 on a loaded 2-core machine).
+    """
 
     recipe: str = "rarl"
     seed: int = 0
     device: str = "cpu"
+    num_threads: Optional[int] = 1
     resume: Optional[str] = None
     print_config: bool = False
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -324,6 +340,8 @@ def validate_config(cfg: Any) -> None:
         _check(p.max_grad_norm > 0, "ppo.max_grad_norm", p.max_grad_norm, "must be > 0")
         _check(len(p.hidden_sizes) >= 1 and all(h >= 1 for h in p.hidden_sizes), "ppo.hidden_sizes",
                list(p.hidden_sizes), "must be a non-empty list of positive sizes")
+    if c.get("num_threads") is not None:
+        _check(c.num_threads >= 1, "num_threads", c.num_threads, "must be >= 1 or null (torch's default)")
     if "sac" in c:
         s = c.sac
         _check(0 < s.gamma <= 1, "sac.gamma", s.gamma, "must be in (0, 1]")
