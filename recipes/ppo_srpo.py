@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     cfg, run, checkpoint = start_run(PPOTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
     if run is None:
         return None
-    torch.manual_seed(cfg.seed)
+    builders.setup_torch(cfg)
 
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)

@@ -39,9 +39,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     cfg, run, checkpoint = start_run(RARLTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
     if run is None:
         return None
-    torch.manual_seed(cfg.seed)
-    if cfg.num_threads is not None:
-        torch.set_num_threads(cfg.num_threads)
+    builders.setup_torch(cfg)
 
     env = builders.make_adversary_env(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl)
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)

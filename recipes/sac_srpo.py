@@ -39,9 +39,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     cfg, run, checkpoint = start_run(SACTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
     if run is None:
         return None
-    torch.manual_seed(cfg.seed)
-    if cfg.num_threads is not None:
-        torch.set_num_threads(cfg.num_threads)
+    builders.setup_torch(cfg)
 
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)

@@ -4,13 +4,13 @@ recipe: ppo_srpo
 seed: 0
 env:
   name: acc
-  num_envs: 64
+  num_envs: 16
 collector:
-  total_frames: 1_000_000
+  total_frames: 300_000
 ppo:
   lr: 3.0e-4
-  epochs: 4
-  minibatch_size: 2048
+  epochs: 10
+  minibatch_size: 256
 srpo:
   enabled: true
   lam: 1.0

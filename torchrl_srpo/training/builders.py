@@ -31,6 +31,7 @@ __all__ = [
     "PlayerKeys",
     "SHAPED_REWARD_KEY",
     "episode_steps",
+    "setup_torch",
     "make_adversary_actor_critic",
     "make_adversary_env",
     "make_collector",
@@ -47,6 +48,13 @@ __all__ = [
 ]
 
 SHAPED_REWARD_KEY = "shaped_reward"
+
+
+def setup_torch(cfg: Any) -> None:
+    """Seeds torch and sets its thread count from a recipe config (``seed``, ``num_threads``)."""
+    torch.manual_seed(cfg.seed)
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
 
 
 def episode_steps(env_cfg: Any) -> int:

@@ -35,6 +35,7 @@ __all__ = [
     "SACConfig",
     "SACTrainConfig",
     "SRPOConfig",
+    "TrainConfig",
     "load_config",
     "validate_config",
 ]
@@ -90,8 +91,8 @@ class PPOConfig:
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
     lr: float = 3e-4
-    epochs: int = 4
-    minibatch_size: int = 2048
+    epochs: int = 10
+    minibatch_size: int = 256
     entropy_coef: float = 1e-3
     critic_coef: float = 0.5
     max_grad_norm: float = 0.5
@@ -210,34 +211,22 @@ class RunConfig:
 
 
 @dataclass
-class PPOTrainConfig:
-    """Config of ``recipes/ppo_srpo.py`` and ``recipes/ppo.py``."""
-
-    recipe: str = "ppo_srpo"
-    seed: int = 0
-    device: str = "cpu"
-    resume: Optional[str] = None
-    print_config: bool = False
-    env: EnvConfig = field(default_factory=EnvConfig)
-    collector: CollectorConfig = field(default_factory=CollectorConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    srpo: SRPOConfig = field(default_factory=SRPOConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    run: RunConfig = field(default_factory=RunConfig)
-
-
-@dataclass
-class SACTrainConfig:
-    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``.
+class TrainConfig:
+    """What every recipe's config has: the run, the task, collection, SRPO, evaluation.
 
     Attributes:
-        num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps
-            torch's default. The networks are tiny: on a shared CPU extra threads mostly
-            spin against each other (SAC gradient steps measured ~20x slower with 2
-            threads than with 1 on a loaded 2-core machine).
+        recipe: the recipe's name (``ppo_srpo``, ``ppo``, ``sac_srpo``, ``sac``, ``rarl``).
+        seed: seed of torch, the envs and the evaluation scenarios.
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``.
+        num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps torch's
+            default. The networks are tiny: on a shared CPU extra threads mostly spin against
+            each other (gradient steps measured up to ~20x slower with 2 threads than with 1 on
+            a loaded 2-core machine).
+        resume: a run directory to continue from its last checkpoint.
+        print_config: print the resolved config and exit.
     """
 
-    recipe: str = "sac_srpo"
+    recipe: str = "ppo_srpo"
     seed: int = 0
     device: str = "cpu"
     num_threads: Optional[int] = 1
@@ -245,10 +234,24 @@ class SACTrainConfig:
     print_config: bool = False
     env: EnvConfig = field(default_factory=EnvConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
-    sac: SACConfig = field(default_factory=SACConfig)
     srpo: SRPOConfig = field(default_factory=SRPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     run: RunConfig = field(default_factory=RunConfig)
+
+
+@dataclass
+class PPOTrainConfig(TrainConfig):
+    """Config of ``recipes/ppo_srpo.py`` and ``recipes/ppo.py``."""
+
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+@dataclass
+class SACTrainConfig(TrainConfig):
+    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``."""
+
+    recipe: str = "sac_srpo"
+    sac: SACConfig = field(default_factory=SACConfig)
 
 
 @dataclass
@@ -276,29 +279,13 @@ class RARLConfig:
 
 
 @dataclass
-class RARLTrainConfig:
-    """Config of ``recipes/rarl.py``.
-
-    Attributes:
-        num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps
-            torch's default. The networks are tiny: on a shared CPU extra threads mostly
-            spin against each other (SAC gradient steps measured ~20x slower with 2
-            threads than with 1 on a loaded 2-core machine).
-    """
+class RARLTrainConfig(TrainConfig):
+    """Config of ``recipes/rarl.py`` (SRPO off by default: RARL is a baseline)."""
 
     recipe: str = "rarl"
-    seed: int = 0
-    device: str = "cpu"
-    num_threads: Optional[int] = 1
-    resume: Optional[str] = None
-    print_config: bool = False
-    env: EnvConfig = field(default_factory=EnvConfig)
-    collector: CollectorConfig = field(default_factory=CollectorConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     rarl: RARLConfig = field(default_factory=RARLConfig)
     srpo: SRPOConfig = field(default_factory=lambda: SRPOConfig(enabled=False))
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    run: RunConfig = field(default_factory=RunConfig)
 
 
 T = TypeVar("T")
