@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import PPOTrainConfig
-from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
 from torchrl_srpo.training.run import start_run
 
 DEFAULTS = Path(__file__).parent / "configs" / "ppo_srpo.yaml"
@@ -48,29 +47,17 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     if progress["initial_eval"] is None:
         progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
     collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=progress["frames"])
-    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
-               disable=not cfg.run.progress, dynamic_ncols=True)
 
-    resume_rng(progress)
-    env.set_seed(cfg.seed + progress["iteration"])
-    for data in collector:
+    loop = TrainingLoop(run, cfg, env, collector, state, progress)  # resumable batches, logs, checkpoints
+    for data in loop:
         t0 = time.perf_counter()
         if shaping is not None:
             data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
         losses = builders.ppo_update(loss, optimizer, data, cfg.ppo)
         if reference is not None:
             reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
-        progress["iteration"] += 1
-        progress["frames"] += data.numel()
-        row = {**batch_metrics(data, cfg.ppo.gamma, reference), **losses, "update_s": time.perf_counter() - t0}
-        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
-        bar.update(data.numel())
-        bar.set_postfix(ret=f"{row['episode_return']:.1f}")
-        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
-            save(run, state, progress)
-        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
-    bar.close()
-    collector.shutdown()
+        loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,
+                                "update_s": time.perf_counter() - t0})
     return finish_run(run, cfg, actor, progress)
 
 

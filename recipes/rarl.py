@@ -25,11 +25,10 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictSequential
-from tqdm import tqdm
 
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import RARLTrainConfig
-from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
 from torchrl_srpo.training.run import start_run
 
 DEFAULTS = Path(__file__).parent / "configs" / "rarl.yaml"
@@ -61,12 +60,9 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     both_players = TensorDictSequential(actor, adversary)
     collector = builders.make_collector(env, both_players, cfg.collector, cfg.env, cfg.device,
                                         frames_done=progress["frames"])
-    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
-               disable=not cfg.run.progress, dynamic_ncols=True)
 
-    resume_rng(progress)
-    env.set_seed(cfg.seed + progress["iteration"])
-    for data in collector:
+    loop = TrainingLoop(run, cfg, env, collector, state, progress)  # resumable batches, logs, checkpoints
+    for data in loop:
         t0 = time.perf_counter()
         player = builders.rarl_player(progress["iteration"], cfg.rarl)
         if player == "protagonist" and shaping is not None:
@@ -74,18 +70,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         losses = builders.ppo_update(players[player], optimizers[player], data, cfg.ppo)
         if player == "protagonist" and reference is not None:
             reference.step()
-        progress["iteration"] += 1
-        progress["frames"] += data.numel()
-        row = {**batch_metrics(data, cfg.ppo.gamma, reference), "adversary_turn": int(player == "adversary"),
-               **losses, "update_s": time.perf_counter() - t0}
-        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
-        bar.update(data.numel())
-        bar.set_postfix(ret=f"{row['episode_return']:.1f}", turn=player)
-        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
-            save(run, state, progress)
-        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
-    bar.close()
-    collector.shutdown()
+        loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), "adversary_turn": int(player == "adversary"),
+                                **losses, "update_s": time.perf_counter() - t0}, turn=player)
     return finish_run(run, cfg, actor, progress, adversary=adversary)
 
 

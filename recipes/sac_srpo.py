@@ -25,11 +25,10 @@ from pathlib import Path
 
 import torch
 from torchrl.objectives import SoftUpdate
-from tqdm import tqdm
 
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import SACTrainConfig
-from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run, restore, resume_rng, save
+from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
 from torchrl_srpo.training.run import start_run
 
 DEFAULTS = Path(__file__).parent / "configs" / "sac_srpo.yaml"
@@ -55,12 +54,9 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     if progress["initial_eval"] is None:
         progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
     collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=progress["frames"])
-    bar = tqdm(total=collector.total_frames + progress["frames"], initial=progress["frames"], unit="frames",
-               disable=not cfg.run.progress, dynamic_ncols=True)
 
-    resume_rng(progress)
-    env.set_seed(cfg.seed + progress["iteration"])
-    for data in collector:
+    loop = TrainingLoop(run, cfg, env, collector, state, progress)  # resumable batches, logs, checkpoints
+    for data in loop:
         t0 = time.perf_counter()
         # Whole trajectories, one after another; what comes back is what was stored (shaped).
         stored = replay_buffer[replay_buffer.extend(data.reshape(-1))]
@@ -68,18 +64,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         losses = builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
         if reference is not None:
             reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
-        progress["iteration"] += 1
-        progress["frames"] += data.numel()
-        row = {**batch_metrics(stored, cfg.sac.gamma, reference), **losses, "gradient_steps": gradient_steps,
-               "update_s": time.perf_counter() - t0}
-        run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
-        bar.update(data.numel())
-        bar.set_postfix(ret=f"{row['episode_return']:.1f}")
-        if progress["iteration"] % cfg.run.checkpoint_interval == 0 or progress["frames"] >= bar.total:
-            save(run, state, progress)
-        env.set_seed(cfg.seed + progress["iteration"])  # the next batch's resets: resumable
-    bar.close()
-    collector.shutdown()
+        loop.log(data.numel(), {**batch_metrics(stored, cfg.sac.gamma, reference), **losses,
+                                "gradient_steps": gradient_steps, "update_s": time.perf_counter() - t0})
     return finish_run(run, cfg, actor, progress)
 
 

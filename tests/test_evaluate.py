@@ -11,26 +11,20 @@ from pathlib import Path
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
+import evaluate
+import ppo_srpo
+from recipe_helpers import ROOT, TINY_COMMON
 
-import evaluate  # noqa: E402
-import ppo_srpo  # noqa: E402
+from torchrl_srpo.eval.acc import ACCTestSuite
+from torchrl_srpo.eval.checkpoints import load_run
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass
+from torchrl_srpo.training.run import RunDirectory
 
-from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
-from torchrl_srpo.eval.checkpoints import load_run  # noqa: E402
-from torchrl_srpo.training import builders  # noqa: E402
-from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass  # noqa: E402
-from torchrl_srpo.training.run import RunDirectory  # noqa: E402
-
-TINY = [
-    "env.num_envs=4",
-    "env.acc.horizon=50",
+TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
     "ppo.epochs=1",
-    "eval.episodes=4",
     "eval.oracle_episodes=0",
-    "run.progress=false",
     "collector.total_frames=200",
 ]
 FAST = ["episodes=4", "oracle_episodes=2", "oracle_iterations=3", "progress=false"]

@@ -1,7 +1,6 @@
 """The PPO / PPO+SRPO recipes: smoke runs, config errors, resume determinism, SIGKILL safety."""
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -13,35 +12,21 @@ from pathlib import Path
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
+import ppo_srpo
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
-import ppo_srpo  # noqa: E402
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
 
-from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config  # noqa: E402
-
-TINY = [
-    "env.num_envs=4",
-    "env.acc.horizon=50",
+TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
     "ppo.epochs=2",
-    "eval.episodes=4",
-    "eval.oracle_episodes=2",
-    "eval.oracle_iterations=3",
-    "run.progress=false",
-    "run.checkpoint_interval=1",
 ]
-
-
-def read_rows(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 def test_ppo_srpo_smoke(tmp_path):
     summary = ppo_srpo.main(TINY + ["collector.total_frames=600", f"run.root={tmp_path}", "run.name=smoke"])
     run_dir = tmp_path / "smoke"
-    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "learning_curve.png", "summary.json"):
+    for name in RUN_FILES:
         assert (run_dir / name).is_file(), name
     rows = read_rows(run_dir)
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]

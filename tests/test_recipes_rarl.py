@@ -1,8 +1,6 @@
 """The RARL recipe: smoke run, alternation of the two players, the adversary's effect, resume, config errors."""
 from __future__ import annotations
 
-import csv
-import sys
 from pathlib import Path
 
 import pytest
@@ -10,41 +8,25 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
+import rarl
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
-import rarl  # noqa: E402
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config
+from torchrl_srpo.training.reporting import evaluate_against_adversary
 
-from torchrl_srpo.training import builders  # noqa: E402
-from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config  # noqa: E402
-from torchrl_srpo.training.reporting import evaluate_against_adversary  # noqa: E402
-
-torch.set_num_threads(1)  # tiny networks: extra threads only contend with each other
-
-TINY = [
-    "env.num_envs=4",
-    "env.acc.horizon=50",
+TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
     "ppo.epochs=2",
     "ppo.hidden_sizes=[32,32]",
     "rarl.eval_episodes=8",
-    "eval.episodes=4",
-    "eval.oracle_episodes=2",
-    "eval.oracle_iterations=3",
-    "run.progress=false",
-    "run.checkpoint_interval=1",
 ]
-
-
-def read_rows(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 def test_rarl_smoke(tmp_path):
     summary = rarl.main(TINY + ["collector.total_frames=800", f"run.root={tmp_path}", "run.name=smoke"])
     run_dir = tmp_path / "smoke"
-    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "learning_curve.png", "summary.json"):
+    for name in RUN_FILES:
         assert (run_dir / name).is_file(), name
     rows = read_rows(run_dir)
     assert [int(r["adversary_turn"]) for r in rows] == [0, 1, 0, 1]

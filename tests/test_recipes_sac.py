@@ -1,48 +1,30 @@
 """The SAC / SAC+SRPO recipes: smoke runs, write-time SRPO shaping, resume determinism, config errors."""
 from __future__ import annotations
 
-import csv
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
+import sac_srpo
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
-import sac_srpo  # noqa: E402
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
 
-from torchrl_srpo.training import builders  # noqa: E402
-from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config  # noqa: E402
-
-torch.set_num_threads(1)  # tiny networks: extra threads only contend with each other
-
-TINY = [
-    "env.num_envs=4",
-    "env.acc.horizon=50",
+TINY = TINY_COMMON + [
     "sac.batch_size=64",
     "sac.utd_ratio=0.05",
     "sac.warmup_frames=200",
     "sac.hidden_sizes=[32,32]",
-    "eval.episodes=4",
-    "eval.oracle_episodes=2",
-    "eval.oracle_iterations=3",
-    "run.progress=false",
-    "run.checkpoint_interval=1",
 ]
-
-
-def read_rows(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv", newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 def test_sac_srpo_smoke(tmp_path):
     summary = sac_srpo.main(TINY + ["collector.total_frames=600", f"run.root={tmp_path}", "run.name=smoke"])
     run_dir = tmp_path / "smoke"
-    for name in ("config.yaml", "metrics.csv", "checkpoint.pt", "learning_curve.png", "summary.json"):
+    for name in RUN_FILES:
         assert (run_dir / name).is_file(), name
     rows = read_rows(run_dir)
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]

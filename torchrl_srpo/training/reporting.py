@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
+from tqdm import tqdm
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_srpo.eval.metrics import complete_episode_returns
@@ -82,6 +83,56 @@ def resume_rng(progress: dict) -> None:
     state = progress.pop("rng", None)
     if state is not None:
         set_rng_state(state)
+
+
+class TrainingLoop:
+    """The bookkeeping every recipe's loop shares: resumable batches, logging, progress, checkpoints.
+
+    Iterating yields the collector's batches. Before each batch the env is re-seeded with
+    ``seed + iteration`` (the collector resets every env at each batch), and the RNG states of
+    a resumed run are restored right before the first one, so a run continued from a
+    checkpoint collects exactly what the uninterrupted run would have. :meth:`log` counts the
+    batch, appends its metrics row, advances the tqdm bar and checkpoints every
+    ``run.checkpoint_interval`` iterations and at the end.
+
+    Args:
+        run: the run directory.
+        cfg: the recipe config (``seed``, ``run``).
+        env: the collector's env (re-seeded before each batch).
+        collector: a collector from :func:`~torchrl_srpo.training.builders.make_collector`.
+        state: the objects to checkpoint (name -> object with ``state_dict``).
+        progress: the counters from :func:`restore`.
+    """
+
+    def __init__(self, run: RunDirectory, cfg: Any, env: Any, collector: Any, state: Mapping[str, Any],
+                 progress: dict) -> None:
+        self.run, self.cfg, self.env, self.collector = run, cfg, env, collector
+        self.state, self.progress = state, progress
+        self.total_frames = collector.total_frames + progress["frames"]
+        self.bar = tqdm(total=self.total_frames, initial=progress["frames"], unit="frames",
+                        disable=not cfg.run.progress, dynamic_ncols=True)
+
+    def __iter__(self):
+        resume_rng(self.progress)
+        self.env.set_seed(self.cfg.seed + self.progress["iteration"])
+        try:
+            for data in self.collector:
+                yield data
+                self.env.set_seed(self.cfg.seed + self.progress["iteration"])
+        finally:
+            self.bar.close()
+            self.collector.shutdown()
+
+    def log(self, frames: int, row: Mapping[str, Any], **postfix: Any) -> None:
+        """Counts a batch of ``frames`` frames, logs ``row`` and checkpoints when due."""
+        progress = self.progress
+        progress["iteration"] += 1
+        progress["frames"] += int(frames)
+        self.run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
+        self.bar.update(int(frames))
+        self.bar.set_postfix(ret=f"{row.get('episode_return', float('nan')):.1f}", **postfix)
+        if progress["iteration"] % self.cfg.run.checkpoint_interval == 0 or progress["frames"] >= self.total_frames:
+            save(self.run, self.state, progress)
 
 
 def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
