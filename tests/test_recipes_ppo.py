@@ -66,6 +66,18 @@ def test_config_errors_name_the_key(tmp_path, override, key):
     assert not any(tmp_path.iterdir())  # nothing was created
 
 
+def test_tensorboard_logger_needs_its_package(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        with pytest.raises(ConfigError, match="run.logger.*tensorboard package"):
+            ppo_srpo.main(["run.logger=tensorboard", f"run.root={tmp_path}"])
+        assert not any(tmp_path.iterdir())
+    else:
+        cfg = load_config(PPOTrainConfig, overrides=["run.logger=tensorboard"])
+        assert cfg.run.logger == "tensorboard"
+
+
 def test_bad_yaml_file_is_named(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("srpo:\n  lam: [unclosed\n")

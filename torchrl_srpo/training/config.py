@@ -12,6 +12,7 @@ anything starts, with a :class:`ConfigError` naming the key.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence, TypeVar
@@ -370,6 +371,9 @@ def validate_config(cfg: Any) -> None:
     _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")
     _check(c.run.logger in ("csv", "tensorboard", "none"), "run.logger", c.run.logger,
            "must be csv, tensorboard or none")
+    if c.run.logger == "tensorboard":
+        _check(importlib.util.find_spec("tensorboard") is not None, "run.logger", c.run.logger,
+               "needs the tensorboard package (pip install 'torchrl-srpo[tensorboard]')")
 
 
 def _format_omegaconf_error(err: OmegaConfBaseException, source: str) -> ConfigError:
