@@ -155,12 +155,12 @@ class RunDirectory:
         rows = self.read_metrics()
         if not rows:
             return None
-        import matplotlib
+        # A bare Figure (no pyplot): draws off-screen without touching the caller's backend,
+        # e.g. a notebook's inline one.
+        from matplotlib.figure import Figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig = Figure(figsize=(6, 3.5))
+        ax = fig.subplots()
         xs = [float(row[x]) for row in rows]
         for y in ys:
             values = [float(row[y]) if row.get(y) not in (None, "", "nan") else float("nan") for row in rows]
@@ -172,7 +172,6 @@ class RunDirectory:
         ax.legend()
         fig.tight_layout()
         fig.savefig(self.curve_path, dpi=100)
-        plt.close(fig)
         return self.curve_path
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
