@@ -33,7 +33,9 @@ class ReferencePolicy(nn.Module):
       given, every ``update_interval`` steps the buffer is refreshed by ``eval_episodes``
       rollouts of the reference itself, which makes the estimate exact for the copied weights.
     * ``sigma_J`` is an EMA (coefficient ``sigma_beta``) of the standard deviation of the last
-      ``window`` observed returns, floored at ``min_sigma``.
+      ``window`` observed returns, floored at ``min_sigma``. (torchrl's normalisation statistics,
+      e.g. ``VecNorm``, track per-step observations and rewards, not per-trajectory returns, so
+      they do not fit here.)
     * The first :meth:`observe` initialises ``J_ref`` and ``sigma_J`` from that batch
       (Algorithm 1, line 1). :class:`~torchrl_srpo.SelfReflectionScore` does so itself when it
       meets an uninitialised reference.
