@@ -27,7 +27,7 @@ once, and an interrupted benchmark rerun with the same command skips what is alr
 
 Usage::
 
-    python benchmarks/bench_learning.py                        # 3 seeds, all methods (~25 min on 2 cores)
+    python benchmarks/bench_learning.py                        # 3 seeds, all methods (~4 min on 2 idle cores)
     python benchmarks/bench_learning.py --seeds 0 --methods ppo_srpo --max-frames 200000
     python benchmarks/bench_learning.py --quick                # smoke run (under a minute)
     python benchmarks/bench_learning.py --report               # print the table of --out and exit
@@ -209,8 +209,9 @@ def _mean_std(values: list[float]) -> str:
     return f"{mean:,.0f} ± {std:,.0f}" if mean >= 100 else f"{mean:.1f} ± {std:.1f}"
 
 
-def summarize(results: list[dict], target: float) -> tuple[str, dict[str, Any]]:
-    """The markdown table and the goal checks of a set of results."""
+def summarize(results: list[dict], target: float, override: list[str] | None = None) -> tuple[str, dict[str, Any]]:
+    """The markdown table and the goal checks of a set of results (``override``: labels our methods' rows)."""
+    suffix = f" [{' '.join(override)}]" if override else ""
     by_method: dict[str, list[dict]] = {}
     for row in results:
         by_method.setdefault(row["method"], []).append(row)
@@ -232,8 +233,9 @@ def summarize(results: list[dict], target: float) -> tuple[str, dict[str, Any]]:
         cpus = [r["cpu_s"] for r in rows if "cpu_s" in r]
         censored = len(hit) < len(rows)
         prefix = "≥ " if censored else ""
+        label = METHODS[method] + ("" if method == "sb3_ppo" else suffix)
         lines.append(
-            f"| {METHODS[method]} | {len(hit)}/{len(rows)} | {prefix}{_mean_std(frames)} | {prefix}{_mean_std(walls)} "
+            f"| {label} | {len(hit)}/{len(rows)} | {prefix}{_mean_std(frames)} | {prefix}{_mean_std(walls)} "
             f"| {prefix if cpus else ''}{_mean_std(cpus)} | {per_seed} |"
         )
         stats[method] = {"frames": statistics.mean(frames), "wall_s": statistics.mean(walls), "censored": censored,
@@ -314,7 +316,9 @@ def load_results(args: argparse.Namespace) -> list[dict]:
         saved = json.loads(args.out.read_text())
     except json.JSONDecodeError as err:
         raise SystemExit(f"error: results file '{args.out}' is not valid JSON ({err}); pass --fresh to overwrite it")
-    if not args.report and saved.get("settings") != settings_of(args):
+    if args.report:  # label the table with the saved run's overrides
+        args.override = saved.get("settings", {}).get("override", args.override)
+    elif saved.get("settings") != settings_of(args):
         raise SystemExit(
             f"error: '{args.out}' holds results of other settings ({saved.get('settings')}); "
             "pass --fresh to overwrite it or --out to write elsewhere"
@@ -333,7 +337,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(argv)
     results = load_results(args)
     if args.report:
-        print(summarize(results, args.target)[0])
+        print(summarize(results, args.target, args.override)[0])
         return results
     if "sb3_ppo" in args.methods:
         try:
@@ -372,7 +376,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         status = "reached" if row["reached"] else f"NOT reached within {cap:,} frames (best {row['best_score']:.3f})"
         tqdm.write(f"{METHODS[method]} seed {seed}: {status}: {row['frames']:,} frames, {row['wall_s']:.1f} s train "
                    f"(+{row['eval_s']:.1f} s evaluation)")
-    table, _ = summarize(results, args.target)
+    table, _ = summarize(results, args.target, args.override)
     print(f"\nACC, target: normalised score >= {args.target} on {args.eval_episodes} fixed nominal scenarios "
           f"(deterministic policy); wall time excludes evaluations; torch threads = {args.threads}.")
     print(table)
