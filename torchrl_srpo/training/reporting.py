@@ -261,7 +261,8 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                 f"of its own episodes, where the trained policy gets {final['oracle_policy_mean']:.2f})"
             )
             lines.append(
-                f"  normalised score (0 = random, 1 = oracle): {final['normalized']:.3f}"
+                f"  normalised score (0 = random, 1 = oracle): {final['normalized']:.3f};  "
+                f"cost ratio R_oracle / R: {final.get('oracle_ratio', float('nan')):.3f}"
             )
     else:
         lines.append(f"  evaluation: {final}")
