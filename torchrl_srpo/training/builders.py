@@ -209,21 +209,19 @@ def make_ppo_loss(
 
 def make_collector(
     env: EnvBase, policy: nn.Module, collector_cfg: Any, env_cfg: Any, device, frames_done: int = 0
-) -> Collector:
+) -> Collector | None:
     """A ``Collector`` whose every batch is ``[num_envs, rollout_steps]`` of freshly reset envs.
 
     Resetting at each batch makes every trajectory start inside its batch (SRPO scores whole
     trajectories) and makes a run resumable from any iteration boundary. ``frames_done`` frames
-    (of a resumed run) are deducted from ``collector_cfg.total_frames``.
+    (of a resumed run) are deducted from ``collector_cfg.total_frames``; ``None`` is returned
+    when none are left.
     """
     rollout_steps = collector_cfg.rollout_steps or episode_steps(env_cfg)
     frames_per_batch = rollout_steps * max(1, env.batch_size.numel())
     iterations = math.ceil(collector_cfg.total_frames / frames_per_batch) - frames_done // frames_per_batch
     if iterations < 1:
-        raise ValueError(
-            f"collector.total_frames={collector_cfg.total_frames} is already reached ({frames_done} frames done); "
-            "raise it to continue the run"
-        )
+        return None  # a resumed run that has trained all its frames: nothing left to collect
     total_frames = iterations * frames_per_batch
     return Collector(
         env,

@@ -99,7 +99,8 @@ class TrainingLoop:
         run: the run directory.
         cfg: the recipe config (``seed``, ``run``).
         env: the collector's env (re-seeded before each batch).
-        collector: a collector from :func:`~torchrl_srpo.training.builders.make_collector`.
+        collector: a collector from :func:`~torchrl_srpo.training.builders.make_collector`, or
+            ``None`` when a resumed run has no frames left (the loop then yields nothing).
         state: the objects to checkpoint (name -> object with ``state_dict``).
         progress: the counters from :func:`restore`.
     """
@@ -108,7 +109,11 @@ class TrainingLoop:
                  progress: dict) -> None:
         self.run, self.cfg, self.env, self.collector = run, cfg, env, collector
         self.state, self.progress = state, progress
-        self.total_frames = collector.total_frames + progress["frames"]
+        remaining = collector.total_frames if collector is not None else 0
+        if collector is None:
+            print(f"{cfg.recipe}: collector.total_frames={cfg.collector.total_frames} already trained "
+                  f"({progress['frames']} frames); finishing the run")
+        self.total_frames = remaining + progress["frames"]
         self.bar = tqdm(total=self.total_frames, initial=progress["frames"], unit="frames",
                         disable=not cfg.run.progress, dynamic_ncols=True)
 
@@ -116,12 +121,13 @@ class TrainingLoop:
         resume_rng(self.progress)
         self.env.set_seed(self.cfg.seed + self.progress["iteration"])
         try:
-            for data in self.collector:
+            for data in self.collector if self.collector is not None else ():
                 yield data
                 self.env.set_seed(self.cfg.seed + self.progress["iteration"])
         finally:
             self.bar.close()
-            self.collector.shutdown()
+            if self.collector is not None:
+                self.collector.shutdown()
 
     def log(self, frames: int, row: Mapping[str, Any], **postfix: Any) -> None:
         """Counts a batch of ``frames`` frames, logs ``row`` and checkpoints when due."""

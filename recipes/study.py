@@ -1,0 +1,116 @@
+"""Reruns one of the paper's studies from one command: every method, several seeds, one evaluation.
+
+    python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II (~10 min / seed)
+    python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I (hours: run it in the background)
+    python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
+    python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
+
+Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
+``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
+defaults (``recipes/configs/``). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
+skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
+the study. Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
+``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
+to ``training_curves.png`` (mean ± std over seeds).
+
+Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all),
+``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16); any
+dotted ``key=value`` is passed to every recipe (it must exist in every method's config).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from tqdm import tqdm
+
+import evaluate
+import ppo_srpo
+import rarl
+import sac_srpo
+from torchrl_srpo.eval.studies import METHODS, STUDIES, clear_stale, plan_runs, plot_training_curves
+from torchrl_srpo.training.config import (
+    ConfigError,
+    PPOTrainConfig,
+    RARLTrainConfig,
+    SACTrainConfig,
+    load_config,
+)
+
+CONFIGS = Path(__file__).parent / "configs"
+RECIPES = {  # recipe -> (training entry point, defaults file, config schema)
+    "ppo_srpo": (ppo_srpo.main, CONFIGS / "ppo_srpo.yaml", PPOTrainConfig),
+    "ppo": (ppo_srpo.main, CONFIGS / "ppo.yaml", PPOTrainConfig),
+    "sac_srpo": (sac_srpo.main, CONFIGS / "sac_srpo.yaml", SACTrainConfig),
+    "sac": (sac_srpo.main, CONFIGS / "sac.yaml", SACTrainConfig),
+    "rarl": (rarl.main, CONFIGS / "rarl.yaml", RARLTrainConfig),
+}
+OPTIONS = {"seeds": "0,1,2", "methods": ",".join(METHODS), "root": "studies", "episodes": "64", "oracle_episodes": "16"}
+
+
+def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]]:
+    """Splits the command line into the study name, the study's options and the recipes' overrides."""
+    names = [a for a in argv if "=" not in a]
+    if len(names) != 1 or names[0] not in STUDIES:
+        raise ConfigError(f"name one study, one of {sorted(STUDIES)} (got {names or 'none'})")
+    options, extra = dict(OPTIONS), []
+    for item in argv:
+        if "=" not in item:
+            continue
+        key, value = item.split("=", 1)
+        if "." in key:
+            extra.append(item)
+        elif key in options:
+            options[key] = value
+        else:
+            raise ConfigError(f"unknown option '{key}'; options: {sorted(OPTIONS)} or dotted recipe keys")
+    try:
+        options["seeds"] = [int(s) for s in options["seeds"].split(",")]
+        int(options["episodes"]), int(options["oracle_episodes"])
+    except ValueError as err:
+        raise ConfigError(f"seeds, episodes and oracle_episodes take integers: {err}") from None
+    options["methods"] = options["methods"].split(",")
+    unknown = [m for m in options["methods"] if m not in METHODS]
+    if unknown:
+        raise ConfigError(f"option 'methods': unknown method(s) {unknown}; known: {list(METHODS)}")
+    return names[0], options, extra
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    name, options, extra = parse_arguments(sys.argv[1:] if argv is None else argv)
+    study = STUDIES[name]
+    root = Path(options["root"]) / name
+    plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
+    for plan in plans:  # every config is checked before any training starts
+        if plan.action == "train":
+            _, defaults, schema = RECIPES[METHODS[plan.method].recipe]
+            load_config(schema, defaults, plan.argv)
+    print(f"study '{name}': {study.description}")
+    print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
+
+    for plan in tqdm(plans, desc=f"study {name}", unit="run"):
+        if plan.action == "skip":
+            continue
+        train, defaults, _ = RECIPES[METHODS[plan.method].recipe]
+        clear_stale(plan)
+        train(plan.argv, defaults=defaults)
+
+    by_method: dict[str, list[Path]] = {}
+    for plan in plans:
+        by_method.setdefault(plan.method, []).append(plan.run_dir)
+    curves = plot_training_curves(by_method, root / "training_curves.png", f"{name}: training episode return")
+    rows = evaluate.main(
+        [str(p.run_dir) for p in plans]
+        + [f"out={root / 'eval.csv'}", f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}"]
+        + list(study.evaluation)
+    )
+    print(f"training curves: {curves}")
+    return rows
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ConfigError as err:
+        sys.exit(f"error: {err}")

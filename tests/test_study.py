@@ -1,0 +1,54 @@
+"""recipes/study.py: every method and seed trained, skipped when done, resumed, then evaluated."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import study
+
+from torchrl_srpo.training.config import ConfigError
+
+TINY = [
+    "seeds=0",
+    "methods=srpo,ppo",
+    "episodes=4",
+    "oracle_episodes=2",
+    "env.num_envs=4",
+    "env.acc.horizon=50",
+    "collector.total_frames=400",
+    "eval.episodes=4",
+    "eval.oracle_episodes=0",
+]
+
+
+def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
+    argv = ["acc", f"root={tmp_path}", *TINY]
+    rows = study.main(argv)
+    root = tmp_path / "acc"
+    assert {row["method"] for row in rows} == {"PPO+SRPO", "PPO"}
+    assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
+    for name in ("eval.csv", "eval_summary.csv", "training_curves.png"):
+        assert (root / name).is_file(), name
+    summary = json.loads((root / "srpo-seed0" / "summary.json").read_text())
+
+    # done runs are skipped; a run without summary resumes from its checkpoint and finishes
+    (root / "ppo-seed0" / "summary.json").unlink()
+    capsys.readouterr()
+    study.main(argv)
+    out = capsys.readouterr().out
+    assert "srpo-seed0 (skip)" in out and "ppo-seed0 (resume)" in out
+    assert json.loads((root / "srpo-seed0" / "summary.json").read_text()) == summary
+    assert (root / "ppo-seed0" / "summary.json").is_file()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["carla"], "one study"),
+    (["acc", "methods=srpo,dqn"], "dqn"),
+    (["acc", "seeds=a"], "integers"),
+    (["acc", "budget=3"], "unknown option 'budget'"),
+    (["acc", "srpo.lamda=2"], "srpo.lamda"),
+])
+def test_study_errors_before_training(tmp_path, argv, match):
+    with pytest.raises(ConfigError, match=match):
+        study.main([*argv, f"root={tmp_path}"])
+    assert not any(tmp_path.rglob("checkpoint.pt"))

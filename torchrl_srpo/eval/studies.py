@@ -1,0 +1,170 @@
+"""The paper's studies as data: which methods, which task, which test conditions.
+
+A study trains every method for several seeds and then evaluates all of them on the same
+scenarios (``recipes/study.py`` runs one from one command). Runs live in
+``<root>/<study>/<method>-seed<k>``; a finished run (``summary.json``) is skipped and an
+interrupted one resumes from its checkpoint, so rerunning the command continues the study.
+"""
+from __future__ import annotations
+
+import csv
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves"]
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One compared method: the recipe that trains it and its config overrides.
+
+    Attributes:
+        recipe: ``ppo_srpo``, ``ppo``, ``sac``, ``sac_srpo`` or ``rarl`` (the recipe's defaults file).
+        overrides: ``key=value`` changes on top of the recipe's defaults.
+    """
+
+    recipe: str
+    overrides: tuple[str, ...] = ()
+
+
+# The methods of the paper's comparisons (Sec. VI): SRPO, its trajectory-level shaping ablation,
+# and the PPO, SAC and RARL baselines.
+METHODS: dict[str, MethodSpec] = {
+    "srpo": MethodSpec("ppo_srpo"),
+    "traj_shaping": MethodSpec("ppo_srpo", ("srpo.credit=uniform",)),
+    "ppo": MethodSpec("ppo"),
+    "sac": MethodSpec("sac"),
+    "rarl": MethodSpec("rarl"),
+}
+
+
+@dataclass(frozen=True)
+class Study:
+    """A study of the paper.
+
+    Attributes:
+        description: what it reproduces.
+        env: ``acc`` or ``highway``.
+        methods: names in :data:`METHODS`.
+        overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
+        evaluation: options of ``recipes/evaluate.py``.
+    """
+
+    description: str
+    env: str
+    methods: tuple[str, ...] = tuple(METHODS)
+    overrides: tuple[str, ...] = ()
+    evaluation: tuple[str, ...] = ()
+
+
+STUDIES: dict[str, Study] = {
+    "acc": Study(
+        "Sec. VI-B (ACC, our simulator instead of CARLA): training curves (Fig. 5), returns at "
+        "lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD environments (Table II)",
+        env="acc",
+        evaluation=("conditions=all",),
+    ),
+    "highway": Study(
+        "Sec. VI-A (highway-v0): training curves (Fig. 3) and the Table I violation metrics on the "
+        "nominal and the adversarial test env",
+        env="highway",
+        # highway-v0 steps ~25-70 times a second: 2 worker processes, 40-step episodes.
+        overrides=("env.num_envs=2", "collector.total_frames=20000"),
+    ),
+}
+
+
+@dataclass
+class RunPlan:
+    """What to do for one (method, seed) of a study.
+
+    Attributes:
+        method: the method's name.
+        seed: the seed.
+        run_dir: where the run lives.
+        action: ``"skip"`` (finished), ``"resume"`` (has a checkpoint) or ``"train"``.
+        argv: the recipe's command line.
+    """
+
+    method: str
+    seed: int
+    run_dir: Path
+    action: str
+    argv: list[str] = field(default_factory=list)
+
+
+def plan_runs(
+    study: Study, root: Path, seeds: Sequence[int], methods: Sequence[str], extra: Sequence[str] = ()
+) -> list[RunPlan]:
+    """The runs of a study and whether each is to be trained, resumed or skipped.
+
+    A run directory without a checkpoint holds nothing resumable (the run died before its
+    first checkpoint): it is cleared and trained again.
+
+    Args:
+        study: the study.
+        root: the study's folder (``<root>/<study name>``).
+        seeds: the seeds.
+        methods: names in :data:`METHODS`.
+        extra: ``key=value`` overrides for every method, after the study's own.
+    """
+    plans = []
+    for method in methods:
+        spec = METHODS[method]
+        for seed in seeds:
+            run_dir = root / f"{method}-seed{seed}"
+            if (run_dir / "summary.json").is_file():
+                plans.append(RunPlan(method, seed, run_dir, "skip"))
+            elif (run_dir / "checkpoint.pt").is_file():
+                plans.append(RunPlan(method, seed, run_dir, "resume", [f"resume={run_dir}", "run.progress=false"]))
+            else:
+                argv = [
+                    f"env.name={study.env}",
+                    f"seed={seed}",
+                    f"run.root={root}",
+                    f"run.name={run_dir.name}",
+                    "run.progress=false",
+                    *spec.overrides,
+                    *study.overrides,
+                    *extra,
+                ]
+                plans.append(RunPlan(method, seed, run_dir, "train", argv))
+    return plans
+
+
+def clear_stale(plan: RunPlan) -> None:
+    """Removes the leftovers of a run that died before its first checkpoint."""
+    if plan.action == "train" and plan.run_dir.exists():
+        shutil.rmtree(plan.run_dir)
+
+
+def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, title: str) -> Path:
+    """Mean training episode return over frames per method, ± its std over seeds (Figs. 3 and 5)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    for method, dirs in run_dirs.items():
+        curves = []
+        for run_dir in dirs:
+            with open(Path(run_dir) / "metrics.csv", newline="") as handle:
+                rows = list(csv.DictReader(handle))
+            curves.append(([float(r["frames"]) for r in rows], [float(r["episode_return"]) for r in rows]))
+        length = min(len(frames) for frames, _ in curves)
+        frames = np.array(curves[0][0][:length])
+        returns = np.array([values[:length] for _, values in curves])
+        mean, std = np.nanmean(returns, 0), np.nanstd(returns, 0)
+        ax.plot(frames, mean, label=f"{method} ({len(dirs)} seeds)")
+        ax.fill_between(frames, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="frames", ylabel="training episode return", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return path
+
+
+TrainFn = Callable[[list[str]], object]
