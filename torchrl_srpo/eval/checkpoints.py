@@ -34,7 +34,7 @@ from torchrl_srpo.training.config import (
     SACTrainConfig,
     load_config,
 )
-from torchrl_srpo.training.reporting import METHOD_NAMES
+from torchrl_srpo.training.reporting import method_label
 
 __all__ = ["LoadedRun", "RECIPES", "load_run", "method_label"]
 
@@ -73,27 +73,6 @@ RECIPES: dict[str, RecipeSpec] = {
     "sac_srpo": RecipeSpec(SACTrainConfig, _sac_actor),
 }
 """Recipe name (the ``recipe`` field of ``config.yaml``) -> how to rebuild its actor."""
-
-
-def method_label(cfg: Any) -> str:
-    """The method a run's config trains, as the paper names it (e.g. ``"PPO+SRPO"``, ``"PPO"``).
-
-    The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
-    ``"<base>+traj. shaping"``.
-
-    Examples:
-        >>> from torchrl_srpo.training.config import load_config
-        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.credit=uniform"]))
-        'PPO+traj. shaping'
-    """
-    recipe = str(cfg.recipe)
-    base = {"ppo": "PPO", "ppo_srpo": "PPO", "sac": "SAC", "sac_srpo": "SAC"}.get(recipe)
-    srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
-    if base is None:
-        return METHOD_NAMES.get(recipe, recipe)
-    if srpo is None or not srpo.enabled:
-        return base
-    return f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
 
 
 @dataclass

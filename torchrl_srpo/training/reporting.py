@@ -25,7 +25,26 @@ __all__ = [
     "save",
 ]
 
-METHOD_NAMES = {"ppo_srpo": "PPO+SRPO", "ppo": "PPO", "sac_srpo": "SAC+SRPO", "sac": "SAC", "rarl": "RARL"}
+BASE_ALGORITHMS = {"ppo_srpo": "PPO", "ppo": "PPO", "sac_srpo": "SAC", "sac": "SAC", "rarl": "RARL"}
+
+
+def method_label(cfg: Any) -> str:
+    """The method a run's config trains, as the paper names it (e.g. ``"PPO+SRPO"``, ``"PPO"``).
+
+    The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
+    ``"<base>+traj. shaping"``.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
+        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.credit=uniform"]))
+        'PPO+traj. shaping'
+    """
+    recipe = str(cfg.recipe)
+    base = BASE_ALGORITHMS.get(recipe, recipe)
+    srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
+    if srpo is None or not srpo.enabled:
+        return base
+    return f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
 
 
 def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = None) -> dict[str, float]:
@@ -219,11 +238,7 @@ def finish_run(
     """
     final = evaluate_policy(actor, cfg)
     initial = progress["initial_eval"]
-    method = METHOD_NAMES.get(cfg.recipe, cfg.recipe)
-    if not cfg.srpo.enabled and cfg.recipe.endswith("_srpo"):
-        method = METHOD_NAMES.get(cfg.recipe.removesuffix("_srpo"), method)
-    elif cfg.srpo.enabled and cfg.recipe == "rarl":
-        method = "RARL+SRPO"
+    method = method_label(cfg)
     run.plot_curve(ys=("episode_return",), title=f"{method} on {cfg.env.name} (seed {cfg.seed})")
     summary = {
         "method": method,
