@@ -37,6 +37,7 @@ from tqdm import tqdm
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, to_dataclass
+from torchrl_srpo.training.run import run_cli
 
 OPTIONS: dict[str, Any] = {
     "episodes": 64,
@@ -262,7 +263,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except ConfigError as err:
-        sys.exit(f"error: {err}")
+    run_cli(main)

@@ -8,5 +8,7 @@ from pathlib import Path
 
 from ppo_srpo import main
 
+from torchrl_srpo.training.run import run_cli
+
 if __name__ == "__main__":
-    main(defaults=Path(__file__).parent / "configs" / "ppo.yaml")
+    run_cli(main, defaults=Path(__file__).parent / "configs" / "ppo.yaml")

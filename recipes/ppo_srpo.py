@@ -25,7 +25,7 @@ import torch
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import PPOTrainConfig
 from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
-from torchrl_srpo.training.run import start_run
+from torchrl_srpo.training.run import run_cli, start_run
 
 DEFAULTS = Path(__file__).parent / "configs" / "ppo_srpo.yaml"
 
@@ -62,4 +62,4 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

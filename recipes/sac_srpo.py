@@ -29,7 +29,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import SACTrainConfig
 from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
-from torchrl_srpo.training.run import start_run
+from torchrl_srpo.training.run import run_cli, start_run
 
 DEFAULTS = Path(__file__).parent / "configs" / "sac_srpo.yaml"
 
@@ -70,4 +70,4 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

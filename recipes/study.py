@@ -37,6 +37,7 @@ from torchrl_srpo.training.config import (
     SACTrainConfig,
     load_config,
 )
+from torchrl_srpo.training.run import run_cli
 
 CONFIGS = Path(__file__).parent / "configs"
 RECIPES = {  # recipe -> (training entry point, defaults file, config schema)
@@ -110,7 +111,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except ConfigError as err:
-        sys.exit(f"error: {err}")
+    run_cli(main)

@@ -15,9 +15,10 @@ import csv
 import json
 import os
 import random
+import sys
 import time
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from omegaconf import OmegaConf
 
 from torchrl_srpo.training.config import ConfigError, load_config, to_container
 
-__all__ = ["RunDirectory", "start_run", "rng_state", "set_rng_state"]
+__all__ = ["RunDirectory", "run_cli", "start_run", "rng_state", "set_rng_state"]
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -230,6 +231,14 @@ def start_run(schema: type, defaults_file: str | Path, argv: Sequence[str]) -> t
         run = RunDirectory(path, logger=cfg.run.logger)
     run.save_config(cfg)
     return cfg, run, checkpoint
+
+
+def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
+    """Runs a recipe's ``main`` as a command: a :class:`ConfigError` prints one line and exits 1."""
+    try:
+        main(**kwargs)
+    except ConfigError as err:
+        sys.exit(f"error: {err}")
 
 
 def config_dict(cfg: Any) -> dict:
