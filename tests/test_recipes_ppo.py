@@ -143,3 +143,14 @@ def test_sigkill_loses_at_most_one_interval(tmp_path):
     ppo_srpo.main([f"resume={run_dir}", f"collector.total_frames={(saved_iteration + 2) * frames_per_iteration}"])
     rows = read_rows(run_dir)
     assert [int(r["iteration"]) for r in rows] == list(range(1, saved_iteration + 3))
+
+
+def test_ppo_srpo_on_highway_smoke(tmp_path):
+    summary = ppo_srpo.main([
+        "env.name=highway", "env.num_envs=1", "env.highway.duration=5", "collector.total_frames=10",
+        "eval.episodes=16", "run.progress=false", f"run.root={tmp_path}", "run.name=highway",
+    ])
+    assert summary["env"] == "highway" and summary["frames"] == 10
+    assert set(summary["final_eval"]) == {"nominal", "adversarial"}
+    for metrics in summary["final_eval"].values():
+        assert metrics["episodes"] == 1 and metrics["distance_violation_mean"] >= 0

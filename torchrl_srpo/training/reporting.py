@@ -161,7 +161,8 @@ class TrainingLoop:
 
 
 def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
-    """Deterministic evaluation on the nominal task (ACC: with the oracle unless ``quick``)."""
+    """Deterministic evaluation (ACC: nominal task, with the oracle unless ``quick``; highway: the
+    Table I metrics on the nominal and, unless ``quick``, the adversarial test env)."""
     if cfg.env.name == "acc":
         from torchrl_srpo.eval.acc import evaluate_acc
 
@@ -176,8 +177,14 @@ def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
         )["nominal"]
     from torchrl_srpo.eval.highway_metrics import evaluate_highway
 
+    # highway-v0 steps ~25-70 times a second: a sixteenth of the ACC episode count.
     episodes = 2 if quick else max(1, cfg.eval.episodes // 16)
-    return dict(evaluate_highway(actor, to_dataclass(cfg.env.highway), episodes=episodes, seed=10_000 + cfg.seed))
+    highway_cfg = to_dataclass(cfg.env.highway)
+    return {
+        name: dict(evaluate_highway(actor, highway_cfg, episodes=episodes, adversarial=adversarial, seed=10_000 + cfg.seed))
+        for name, adversarial in (("nominal", False), ("adversarial", True))
+        if not (quick and adversarial)
+    }
 
 
 @torch.no_grad()
@@ -286,7 +293,13 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                 f"cost ratio R_oracle / R: {final.get('oracle_ratio', float('nan')):.3f}"
             )
     else:
-        lines.append(f"  evaluation: {final}")
+        lines.append(f"  per-step violations (Table I), deterministic policy, mean ± std over {summary['config']['eval']['episodes'] // 16 or 1} episode(s):")
+        lines.append(f"    {'':24}" + "".join(f"{name:>22}" for name in final))
+        for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
+            cells = "".join(f"{env[metric + '_mean']:>13.3f} ± {env[metric + '_std']:<6.3f}" for env in final.values())
+            lines.append(f"    {metric:24}{cells}")
+        lines.append(f"    {'crash rate':24}" + "".join(f"{env['crash_rate']:>22.2f}" for env in final.values()))
+        lines.append(f"    {'episode length':24}" + "".join(f"{env['episode_length_mean']:>22.1f}" for env in final.values()))
     if "adversarial_eval" in summary:
         without, with_ = summary["adversarial_eval"]["without_adversary"], summary["adversarial_eval"]["with_adversary"]
         lines.append(f"  trained policy against the trained adversary ({with_['episodes']} episodes, both deterministic):")
