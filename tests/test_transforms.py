@@ -106,10 +106,14 @@ def test_budget_and_sign(trajs, j_ref):
     seg = segment_batch(td)
     sums = seg.segment_sum(td["srpo_weight"].reshape(-1).double())
     torch.testing.assert_close(sums, torch.ones_like(sums), atol=1e-5, rtol=0)
-    assert (td["srpo_weight"] >= 0).all()
-    shaping = td["next", "shaped_reward"] - td["next", "reward"]
+    assert (td["srpo_weight"] > 0).all()  # rank weights are positive, so lam g w has g's sign
     g = td["srpo_score"]
+    shaping = 0.5 * g * td["srpo_weight"]
     assert (torch.sign(shaping) == torch.sign(g)).all()
+    # and that term is what the shaped reward adds (up to float32 rounding of r + term)
+    torch.testing.assert_close(td["next", "shaped_reward"], td["next", "reward"] + shaping)
+    big = shaping.abs() > 1e-4  # where the term survives the rounding of r + term
+    assert (torch.sign(td["next", "shaped_reward"] - td["next", "reward"])[big] == torch.sign(g)[big]).all()
 
 
 @settings(max_examples=30, deadline=None)
