@@ -400,3 +400,20 @@ def test_segmentation_cache_sees_in_place_and_replaced_inputs():
     done[[0, 3]] = True
     td["next", "done"] = done  # replaced
     assert segment_batch(td).lengths.tolist() == [1, 3]
+
+
+def test_lam_in_units_of_sigma():
+    trajs = [[1.0, 2.0, 0.0], [3.0, -1.0]]
+    ref = reference_stub(j_ref=0.5, sigma=4.0)
+    td = SelfReflectionScore(ref, gamma=GAMMA)(flat_batch(trajs))
+    absolute = RankCreditAssignment(lam=8.0)(td.clone())
+    relative = RankCreditAssignment(lam=2.0, lam_scale=ref)(td.clone())  # 2 sigma_J = 8 reward units
+    torch.testing.assert_close(relative["next", "shaped_reward"], absolute["next", "shaped_reward"])
+    ref.sigma_j = 1.0  # read at call time: sigma_J is held fixed within an iteration, not forever
+    again = RankCreditAssignment(lam=2.0, lam_scale=ref)(td.clone())
+    torch.testing.assert_close(
+        again["next", "shaped_reward"] - again["next", "reward"],
+        (relative["next", "shaped_reward"] - relative["next", "reward"]) / 4,
+    )
+    with pytest.raises(TypeError, match="sigma_j"):
+        RankCreditAssignment(lam=1.0, lam_scale=object())

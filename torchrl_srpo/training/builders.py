@@ -174,6 +174,7 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, eval_env: EnvBase |
             power=srpo_cfg.power,
             credit=srpo_cfg.credit,
             gamma=gamma,
+            lam_scale=reference if srpo_cfg.lam_units == "sigma" else None,
             max_shaping=srpo_cfg.max_shaping,
             out_keys=["srpo_weight", ("next", SHAPED_REWARD_KEY)],
         ),

@@ -148,6 +148,8 @@ class SRPOConfig:
     Attributes:
         enabled: shape the reward with SRPO (``False``: the plain baseline).
         lam: the reflection coefficient ``lambda >= 0``.
+        lam_units: ``reward`` (the paper's: ``lambda`` in reward units) or ``sigma`` (in units of
+            the reference's return dispersion ``sigma_J``: scale-free).
         g_max: clip of the self-reflection score.
         eps: epsilon of Eq. 4.
         proxy: rank proxy: ``reward``, ``return_to_go`` or ``advantage``.
@@ -163,6 +165,7 @@ class SRPOConfig:
 
     enabled: bool = True
     lam: float = 1.0
+    lam_units: str = "reward"
     g_max: float = 2.0
     eps: float = 1e-8
     proxy: str = "reward"
@@ -353,6 +356,7 @@ def validate_config(cfg: Any) -> None:
         _check(r.eval_episodes >= 1, "rarl.eval_episodes", r.eval_episodes, "must be >= 1")
     s = c.srpo
     _check(s.lam >= 0, "srpo.lam", s.lam, "must be >= 0 (lambda)")
+    _check(s.lam_units in ("reward", "sigma"), "srpo.lam_units", s.lam_units, "must be 'reward' or 'sigma'")
     _check(s.g_max > 0, "srpo.g_max", s.g_max, "must be > 0")
     _check(s.eps > 0, "srpo.eps", s.eps, "must be > 0")
     _check(s.proxy in ("reward", "return_to_go", "advantage"), "srpo.proxy", s.proxy,

@@ -131,6 +131,11 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         credit: ``"rank"`` (default) or ``"uniform"`` (``w = 1/T`` always: the paper's
             trajectory-level shaping ablation).
         gamma: discount of the ``"return_to_go"`` proxy (required for it).
+        lam_scale: if given (e.g. a :class:`~torchrl_srpo.ReferencePolicy`), ``lam`` is in units of
+            its current return dispersion ``sigma_j``: the shaping is ``lam * sigma_J * g * w``, so
+            a trajectory's total shaping is ``lam * sigma_J * g`` (``~ lam * (G - J_ref)`` when
+            unclipped), whatever the reward scale. ``None`` (default): ``lam`` in reward units,
+            as in the paper.
         max_shaping: if given, ``lam * g * w`` is clipped to ``[-max_shaping, max_shaping]``
             (the paper's practical note iii).
         in_keys: ``[reward_key, score_key, valid_key]``. Defaults to
@@ -170,6 +175,7 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         credit: str = "rank",
         *,
         gamma: float | None = None,
+        lam_scale: object | None = None,
         max_shaping: float | None = None,
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
@@ -205,6 +211,13 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         self.power = float(power)
         self.credit = credit
         self.gamma = None if gamma is None else float(gamma)
+        if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
+            raise TypeError(
+                f"RankCreditAssignment: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
+                "pass a ReferencePolicy (or an object exposing sigma_j) or None."
+            )
+        # Not a module attribute: a ReferencePolicy must not be registered (and saved) twice.
+        self.__dict__["lam_scale"] = lam_scale
         self.max_shaping = None if max_shaping is None else float(max_shaping)
         self.advantage_key = advantage_key
         self.done_keys = tuple(done_keys) if done_keys is not None else (
@@ -261,7 +274,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         if valid is not None:
             unshaped = unshaped | ~valid.reshape(-1).bool()
         weights = torch.where(unshaped, torch.zeros_like(weights), weights)
-        shaping = self.lam * scores * weights
+        lam = self.lam if self.lam_scale is None else self.lam * float(self.lam_scale.sigma_j)
+        shaping = lam * scores * weights
         if self.max_shaping is not None:
             shaping = shaping.clamp(-self.max_shaping, self.max_shaping)
         write_step_tensor(tensordict, self.weight_key, weights, like=self.reward_key)
