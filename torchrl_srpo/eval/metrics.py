@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms._segments import read_step_tensor, segment_batch
+from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, segment_batch
 
 __all__ = ["complete_episode_returns"]
 
@@ -35,9 +35,9 @@ def complete_episode_returns(
     segments = segment_batch(tensordict)
     rewards = read_step_tensor(tensordict, reward_key)
     complete = segments.ends_with_done
-    is_init = tensordict.get(init_key, None)
-    if is_init is not None:
-        complete = complete & is_init.reshape(-1)[segments.starts].bool()
+    started = flagged_starts(tensordict, segments, init_key)
+    if started is not None:
+        complete = complete & started
     returns = segments.segment_sum(rewards.double()).to(rewards.dtype)
     discounted = segments.discounted_returns(rewards, gamma)
     return returns[complete], discounted[complete], segments.lengths[complete]

@@ -11,9 +11,9 @@ import csv
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
-__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves"]
+__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "clear_stale", "plan_runs", "plot_training_curves"]
 
 
 @dataclass(frozen=True)
@@ -166,5 +166,3 @@ def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, tit
     fig.savefig(path, dpi=100)
     return path
 
-
-TrainFn = Callable[[list[str]], object]

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_srpo.training.config import ConfigError, load_config, to_container
+from torchrl_srpo.training.config import ConfigError, load_config
 
 __all__ = ["RunDirectory", "run_cli", "start_run", "rng_state", "set_rng_state"]
 
@@ -239,7 +239,3 @@ def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
         main(**kwargs)
     except ConfigError as err:
         sys.exit(f"error: {err}")
-
-
-def config_dict(cfg: Any) -> dict:
-    return to_container(cfg)

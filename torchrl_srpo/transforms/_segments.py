@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["TrajectorySegments", "segment_batch", "read_step_tensor", "write_step_tensor"]
+__all__ = ["TrajectorySegments", "flagged_starts", "segment_batch", "read_step_tensor", "write_step_tensor"]
 
 
 @dataclass
@@ -242,6 +242,20 @@ class _SegmentCache:
 
 
 _CACHE = _SegmentCache()
+
+
+def flagged_starts(
+    tensordict: TensorDictBase, segments: TrajectorySegments, init_key: NestedKey | None = "is_init"
+) -> torch.Tensor | None:
+    """``[S]`` whether each segment's first step carries InitTracker's episode-start flag.
+
+    ``None`` when the batch has no ``init_key`` entry (or ``init_key`` is ``None``): then it is
+    unknown whether a segment at the start of a row began in this batch.
+    """
+    is_init = tensordict.get(init_key, None) if init_key is not None else None
+    if is_init is None:
+        return None
+    return is_init.reshape(-1)[segments.starts].bool()
 
 
 def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite: bool = True) -> torch.Tensor:

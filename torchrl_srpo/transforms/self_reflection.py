@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import (
     TrajectorySegments,
+    flagged_starts,
     read_step_tensor,
     segment_batch,
     write_step_tensor,
@@ -203,9 +204,9 @@ class SelfReflectionScore(TrajectoryBatchTransform):
             tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
         )
         complete = segments.ends_with_done
-        is_init = tensordict.get(self.init_key, None) if self.init_key is not None else None
-        if is_init is not None:
-            complete = complete & is_init.reshape(-1)[segments.starts].bool()
+        started = flagged_starts(tensordict, segments, self.init_key)
+        if started is not None:
+            complete = complete & started
         elif self.track_open_trajectories:
             complete = complete & ~self._continues_earlier_batch(segments)
         return segments, complete
