@@ -1,0 +1,301 @@
+"""Proof that :class:`BatchedHighwayEnv` is highway-v0: copy live highway-env scenes in, step both.
+
+As EnvPool's highway alignment tests do: every vehicle's state is copied from a live
+highway-env scene (position, heading, speed, lane and target lane, target speed, IDM
+exponent, lane-change timer, crashed flag, pending impact, control noise), both simulators
+are driven by the same ego actions and, adversarially, the same injected noise draws, and
+every output is compared step by step: observation, each reward term, terminated,
+truncated, and the full state of every vehicle.
+
+``python scripts/highway_alignment.py`` runs the acceptance study (>= 200 scenes per
+setting); tests/test_highway_batched.py runs a slice of it.
+
+Examples:
+    >>> report = align_episodes(scenes=2, vehicles_count=4, adversarial=False, policy="zero", seed=0)
+    >>> report.agreeing, report.scenes
+    (2, 2)
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs._highway_config import HighwayConfig, highway_env_config
+from torchrl_srpo.envs._highway_sim import REWARD_TERM_NAMES, NoisyIDMVehicle, SRPOHighwayEnv
+from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv, HighwayScenes
+
+__all__ = [
+    "AlignmentReport",
+    "NoiseTable",
+    "align_episodes",
+    "lane_keeping_action",
+    "scenes_from_highway_envs",
+]
+
+POLICIES = ("random", "zero", "lane_keeping")
+STATE_FIELDS = ("x", "y", "heading", "speed", "lane", "target_lane", "crashed")
+
+
+def _vehicle_state(vehicle) -> dict[str, float]:
+    impact = getattr(vehicle, "impact", None)
+    return {
+        "x": float(vehicle.position[0]),
+        "y": float(vehicle.position[1]),
+        "heading": float(vehicle.heading),
+        "speed": float(vehicle.speed),
+        "lane": int(vehicle.lane_index[2]),
+        "target_lane": int(getattr(vehicle, "target_lane_index", vehicle.lane_index)[2]),
+        "target_speed": float(getattr(vehicle, "target_speed", 0.0)),
+        "delta": float(getattr(vehicle, "DELTA", sim.DELTA_DEFAULT)),
+        "timer": float(getattr(vehicle, "timer", 0.0)),
+        "crashed": bool(vehicle.crashed),
+        "impact_x": 0.0 if impact is None else float(impact[0]),
+        "impact_y": 0.0 if impact is None else float(impact[1]),
+        "has_impact": impact is not None,
+        "noise_acceleration": float(getattr(vehicle, "acceleration_noise", 0.0)),
+        "noise_yaw_rate": float(getattr(vehicle, "yaw_rate_noise", 0.0)),
+    }
+
+
+def scenes_from_highway_envs(
+    envs: list[SRPOHighwayEnv], dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+) -> HighwayScenes:
+    """The state of live highway-env scenes (one per env, same vehicle count) as :class:`HighwayScenes`.
+
+    Vehicle order is ``road.vehicles``' (the ego first), so pairwise loop orders agree.
+    """
+    states = [[_vehicle_state(v) for v in env.unwrapped.road.vehicles] for env in envs]
+    counts = {len(scene) for scene in states}
+    if len(counts) != 1:
+        raise ValueError(f"scenes_from_highway_envs: scenes have different vehicle counts {sorted(counts)}")
+
+    def column(name, column_dtype=dtype):
+        return torch.tensor([[v[name] for v in scene] for scene in states], dtype=column_dtype, device=device)
+
+    ego_actions = [env.unwrapped.vehicle.action for env in envs]
+    return HighwayScenes(
+        x=column("x"),
+        y=column("y"),
+        heading=column("heading"),
+        speed=column("speed"),
+        lane=column("lane", torch.long),
+        target_lane=column("target_lane", torch.long),
+        target_speed=column("target_speed"),
+        delta=column("delta"),
+        timer=column("timer", torch.float64),
+        crashed=column("crashed", torch.bool),
+        impact=torch.stack((column("impact_x"), column("impact_y")), dim=-1),
+        has_impact=column("has_impact", torch.bool),
+        noise=torch.stack((column("noise_acceleration"), column("noise_yaw_rate")), dim=-1),
+        ego_acceleration=torch.tensor([float(a["acceleration"]) for a in ego_actions], dtype=dtype, device=device),
+        ego_steering=torch.tensor([float(a["steering"]) for a in ego_actions], dtype=dtype, device=device),
+        time=torch.tensor([float(env.unwrapped.time) for env in envs], dtype=torch.float64, device=device),
+        previous_acceleration=torch.tensor(
+            [float(env.unwrapped._previous_acceleration) for env in envs], dtype=dtype, device=device
+        ),
+    )
+
+
+class NoiseTable:
+    """Pre-drawn adversarial noise fed to both simulators: ``[scenes, frames, vehicles, 2]``.
+
+    :meth:`install` makes every ``NoisyIDMVehicle`` of a highway-env scene read its draw
+    from the table (indexed by the env's frame counter) instead of its RNG; the table is
+    also the batched env's ``noise_source``, called once per frame (or once per step with
+    ``noise_resampling="policy_step"``).
+    """
+
+    def __init__(self, scenes: int, frames: int, vehicles: int, std: tuple[float, float], seed: int, frames_per_call: int):
+        rng = np.random.default_rng(seed)
+        self.values = rng.normal(0.0, std, size=(scenes, frames, vehicles, 2))
+        self.frames_per_call = frames_per_call
+        self._calls = 0
+
+    def install(self, env: SRPOHighwayEnv, scene: int) -> None:
+        env = env.unwrapped
+        for index, vehicle in enumerate(env.road.vehicles):
+            if isinstance(vehicle, NoisyIDMVehicle):
+
+                def resample(vehicle=vehicle, index=index):
+                    vehicle.acceleration_noise, vehicle.yaw_rate_noise = map(
+                        float, self.values[scene, env.steps, index]
+                    )
+
+                vehicle.resample_control_noise = resample
+
+    def __call__(self, scenes: HighwayScenes, mask: torch.Tensor) -> torch.Tensor:
+        frame = self._calls * self.frames_per_call
+        self._calls += 1
+        return torch.as_tensor(self.values[:, frame], dtype=scenes.x.dtype, device=scenes.x.device)
+
+
+def lane_keeping_action(observation: np.ndarray, config: HighwayConfig, target_speed: float = 27.0) -> np.ndarray:
+    """A simple lane-keeping controller on the (unnormalised) observation: steer to the
+    nearest lane centre, accelerate towards ``target_speed``; ``[2]`` float32 in [-1, 1]."""
+    ego = np.asarray(observation, dtype=np.float64).reshape(-1, 4)[0]
+    lane_y = round(ego[1] / sim.LANE_WIDTH) * sim.LANE_WIDTH
+    steering = -0.02 * (ego[1] - lane_y) - 0.05 * ego[3]
+    acceleration = 0.5 * (target_speed - ego[2])
+    action = [acceleration / config.acceleration_limit, steering / config.steering_limit]
+    return np.clip(np.asarray(action, dtype=np.float32), -1, 1)
+
+
+@dataclass
+class AlignmentReport:
+    """Outcome of :func:`align_episodes`.
+
+    Attributes:
+        scenes: scenes compared.
+        agreeing: scenes whose every step agreed within tolerance until the episode ended.
+        steps: agent steps compared in all.
+        max_error: largest absolute difference seen, per quantity (agreeing scenes and up
+            to the first disagreement of the others).
+        divergences: for each disagreeing scene, ``(scene, step, what)``.
+    """
+
+    scenes: int
+    agreeing: int
+    steps: int
+    max_error: dict[str, float] = field(default_factory=dict)
+    divergences: list[tuple[int, int, str]] = field(default_factory=list)
+
+    @property
+    def fraction(self) -> float:
+        return self.agreeing / max(self.scenes, 1)
+
+
+def _close(ours: np.ndarray, theirs: np.ndarray, rtol: float, atol: float) -> tuple[bool, float]:
+    error = np.abs(ours - theirs)
+    bound = atol + rtol * np.abs(theirs)
+    return bool((error <= bound).all()), float(error.max(initial=0.0))
+
+
+def align_episodes(
+    scenes: int,
+    vehicles_count: int = 8,
+    adversarial: bool = False,
+    policy: str | Callable = "random",
+    seed: int = 0,
+    steps: int | None = None,
+    dtype: torch.dtype = torch.float64,
+    config: HighwayConfig | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    progress: bool = False,
+) -> AlignmentReport:
+    """Reset ``scenes`` highway-env scenes, copy them into one :class:`BatchedHighwayEnv`, step both.
+
+    Args:
+        scenes: number of scenes (highway-env resets with seeds ``seed, seed + 1, ...``).
+        vehicles_count: traffic vehicles (the adversarial test's count when ``adversarial``).
+        adversarial: the perturbed test env, both sides fed the same :class:`NoiseTable`.
+        policy: ``"random"`` (uniform actions, the same for both), ``"zero"``,
+            ``"lane_keeping"`` (:func:`lane_keeping_action` on highway-env's observation,
+            fed to both), or a callable ``(observation, rng) -> action``.
+        seed: seeds the resets, the actions and the noise.
+        steps: agent steps per episode (default: the whole episode).
+        dtype: the batched env's precision.
+        config: base task config (default: the paper's).
+        rtol, atol: tolerances (default 1e-6 / 1e-6 in float64, 1e-3 / 1e-3 in float32).
+        progress: show a tqdm bar.
+
+    Returns:
+        An :class:`AlignmentReport`.
+    """
+    base = HighwayConfig() if config is None else config
+    if adversarial:
+        config = HighwayConfig(**{**base.__dict__, "adversary": replace_count(base.adversary, vehicles_count)})
+    else:
+        config = HighwayConfig(**{**base.__dict__, "vehicles_count": vehicles_count})
+    if not callable(policy) and policy not in POLICIES:
+        raise ValueError(f"align_episodes: policy must be one of {POLICIES} or a callable, got {policy!r}")
+    rtol = rtol if rtol is not None else (1e-6 if dtype == torch.float64 else 1e-3)
+    atol = atol if atol is not None else (1e-6 if dtype == torch.float64 else 1e-3)
+    steps = steps or config.duration * config.policy_frequency
+    frames = config.simulation_frequency // config.policy_frequency
+    rng = np.random.default_rng(seed)
+
+    envs = [SRPOHighwayEnv(config=highway_env_config(config, adversarial=adversarial)) for _ in range(scenes)]
+    observations = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
+    noise = None
+    if adversarial:
+        a = config.adversary
+        noise = NoiseTable(
+            scenes, steps * frames, 1 + vehicles_count, (a.acceleration_noise_std, a.yaw_rate_noise_std), seed,
+            frames_per_call=1 if a.noise_resampling == "frame" else frames,
+        )
+        for k, env in enumerate(envs):
+            noise.install(env, k)
+    batched = BatchedHighwayEnv(config, batch_size=scenes, adversarial=adversarial, dtype=dtype, noise_source=noise)
+    batched.set_scenes(scenes_from_highway_envs(envs, dtype=dtype))
+
+    live = np.ones(scenes, dtype=bool)
+    agreeing = np.ones(scenes, dtype=bool)
+    report = AlignmentReport(scenes=scenes, agreeing=0, steps=0)
+
+    def record(name: str, ok: bool, error: float, scene: int, step: int) -> None:
+        if agreeing[scene]:
+            report.max_error[name] = max(report.max_error.get(name, 0.0), error)
+            if not ok:
+                agreeing[scene] = False
+                report.divergences.append((scene, step, name))
+
+    iterator = range(steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(iterator, desc=f"align {scenes} scenes", unit="step")
+    for step in iterator:
+        if not live.any():
+            break
+        actions = np.zeros((scenes, 2), dtype=np.float32)
+        for k in range(scenes):
+            if policy == "random":
+                actions[k] = rng.uniform(-1, 1, size=2).astype(np.float32)
+            elif policy == "lane_keeping":
+                actions[k] = lane_keeping_action(observations[k], config)
+            elif callable(policy):
+                actions[k] = np.asarray(policy(observations[k], rng), dtype=np.float32)
+        action = TensorDict({"action": torch.from_numpy(actions)}, batch_size=[scenes])
+        td = batched.step(action)["next"]
+        ours_state = batched.scenes
+        for k in np.flatnonzero(live):
+            observation, _, terminated, truncated, info = envs[k].step(actions[k])
+            observations[k] = observation
+            report.steps += 1
+            ok, error = _close(td["observation"][k].double().numpy(), observation.astype(np.float64), rtol, atol)
+            record("observation", ok, error, k, step)
+            for name in REWARD_TERM_NAMES:
+                ok, error = _close(
+                    td[batched._term_keys[name]][k].double().numpy(), np.asarray([info["rewards"][name]]), rtol, atol
+                )
+                record(f"reward_{name}", ok, error, k, step)
+            for name, value in (("terminated", terminated), ("truncated", truncated)):
+                record(name, bool(td[name][k].item()) == bool(value), 0.0, k, step)
+            theirs = [_vehicle_state(v) for v in envs[k].unwrapped.road.vehicles]
+            for name in STATE_FIELDS:
+                mine = getattr(ours_state, name)[k].double().numpy()
+                ref = np.asarray([float(v[name]) for v in theirs])
+                if name in ("lane", "target_lane", "crashed"):
+                    record(f"state_{name}", bool((mine == ref).all()), float(np.abs(mine - ref).max()), k, step)
+                else:
+                    ok, error = _close(mine, ref, rtol, max(atol, 0.0))
+                    record(f"state_{name}", ok, error, k, step)
+            if terminated or truncated:
+                live[k] = False
+    report.agreeing = int(agreeing.sum())
+    for env in envs:
+        env.close()
+    return report
+
+
+def replace_count(adversary, vehicles_count: int):
+    from dataclasses import replace
+
+    return replace(adversary, vehicles_count=vehicles_count)

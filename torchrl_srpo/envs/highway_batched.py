@@ -1,0 +1,305 @@
+"""The SRPO ``highway-v0`` task with ``B`` scenes stepped at once in torch.
+
+:class:`BatchedHighwayEnv` is a re-implementation of highway-env 1.12.1's ``highway-v0``
+(straight road, IDM/MOBIL traffic, kinematic bicycle model, rectangle collisions, the
+absolute Kinematics observation) with the paper's continuous control and six-term reward,
+holding ``B`` scenes as ``[B, V]`` tensors. It has the task contract of
+:func:`torchrl_srpo.envs.highway.make_highway_env`: the same :class:`HighwayConfig`, keys,
+specs, dtypes and units, the same adversarial test. Started from the same state and
+driven by the same actions (and, adversarially, the same noise draws), it follows
+highway-env step by step (tests/test_highway_batched.py, docs/highway_batched.md).
+highway-env stays the judge of every published highway number: train here, evaluate there.
+
+Examples:
+    >>> env = BatchedHighwayEnv(HighwayConfig(vehicles_count=4), batch_size=3, seed=0)
+    >>> td = env.rollout(2)
+    >>> td["next", "reward_terms", "crash"].shape
+    torch.Size([3, 2, 1])
+    >>> td["observation"].shape
+    torch.Size([3, 2, 20])
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs._highway_sim import REWARD_TERM_NAMES, NOISE_RESAMPLING_MODES
+
+__all__ = ["BatchedHighwayEnv", "HighwayScenes"]
+
+HighwayScenes = sim.HighwayScenes
+
+
+def _check_config(config: HighwayConfig) -> None:
+    """Refuse what the batched simulator does not model, naming the field."""
+    if not isinstance(config, HighwayConfig):
+        raise TypeError(f"BatchedHighwayEnv: config must be a HighwayConfig, got {type(config).__name__}")
+    for name in ("lanes_count", "vehicles_count", "observed_vehicles", "simulation_frequency", "policy_frequency"):
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"HighwayConfig.{name} must be an integer, got {value!r}")
+    if not config.vehicles_density > 0:
+        raise ValueError(f"HighwayConfig.vehicles_density must be > 0, got {config.vehicles_density}")
+    if not config.ego_spacing > 0:
+        raise ValueError(f"HighwayConfig.ego_spacing must be > 0, got {config.ego_spacing}")
+    if config.adversary.noise_resampling not in NOISE_RESAMPLING_MODES:
+        raise ValueError(
+            f"HighwayConfig.adversary.noise_resampling must be one of {NOISE_RESAMPLING_MODES}, "
+            f"got {config.adversary.noise_resampling!r}"
+        )
+    # highway-env switches a vehicle to the next road segment near the 10 km road's end; the
+    # straight highway-v0 road has none, and the batched simulator does not model it.
+    vehicles = max(config.vehicles_count, config.adversary.vehicles_count)
+    spawn_extent = 1.1 * 4 * config.ego_spacing * 37 + vehicles * 1.1 * (12 + 24) / config.vehicles_density
+    reach = spawn_extent * math.exp(-5 / 40 * config.lanes_count) + config.duration * sim.MAX_SPEED
+    if reach > sim.ROAD_LENGTH - sim.VEHICLE_LENGTH:
+        raise ValueError(
+            f"HighwayConfig.duration ({config.duration} s) with {vehicles} vehicles at density "
+            f"{config.vehicles_density}: vehicles could reach the end of highway-v0's 10 km road "
+            f"({reach:.0f} m), which the batched simulator does not model; use a shorter duration"
+        )
+
+
+class BatchedHighwayEnv(EnvBase):
+    """``B`` scenes of the paper's ``highway-v0`` task, stepped with vectorised torch ops.
+
+    Output keys (as :func:`~torchrl_srpo.envs.highway.make_highway_env`, per scene):
+    ``"observation"`` (``[20]`` or ``[5, 4]``: ego + 4 nearest vehicles, absolute x, y, vx,
+    vy), ``"action"`` (``[2]`` in [-1, 1]: acceleration, steering), ``"reward"`` ``[1]``,
+    ``"done"``/``"terminated"``/``"truncated"`` ``[1]`` and the six reward terms under
+    ``(reward_terms_key, name)``. Done scenes are reset alone through TorchRL's ``"_reset"``
+    mask; new scenes are drawn as highway-env's ``_create_vehicles`` draws them, from the
+    env's own torch generator.
+
+    The simulator state is :attr:`scenes` (a :class:`HighwayScenes`); :meth:`set_scenes`
+    replaces it (e.g. with a copy of a live highway-env scene, see
+    :mod:`torchrl_srpo.envs.highway_alignment`).
+
+    Args:
+        config: the task settings; ``None`` gives the paper's.
+        batch_size: number of scenes ``B``.
+        adversarial: the perturbed test environment (``config.adversary``: 20 vehicles,
+            Gaussian acceleration and yaw-rate noise on the traffic).
+        device: where the scenes live (CUDA works).
+        dtype: simulation precision; ``torch.float64`` for fidelity tests (outputs then are
+            float64 too), ``torch.float32`` (default) for training.
+        seed: seed of the env's generator.
+        reward_terms_key: where the reward terms are written.
+        noise_source: ``noise_source(scenes, mask) -> [B, V, 2]`` replaces the adversary's
+            Gaussian draws (acceleration [m/s^2], yaw rate [rad/s]); for replaying another
+            simulator's draws.
+
+    Examples:
+        >>> env = BatchedHighwayEnv(batch_size=2, adversarial=True, seed=1)
+        >>> env.scenes.num_vehicles   # ego + the adversarial test's 20 vehicles
+        21
+        >>> td = env.step(env.reset().set("action", torch.zeros(2, 2)))
+        >>> bool((td["next", "reward"] <= 2.0).all())
+        True
+    """
+
+    def __init__(
+        self,
+        config: HighwayConfig | None = None,
+        batch_size: int = 1,
+        *,
+        adversarial: bool = False,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        seed: int | None = None,
+        reward_terms_key: NestedKey = "reward_terms",
+        noise_source=None,
+    ) -> None:
+        config = HighwayConfig() if config is None else config
+        _check_config(config)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"BatchedHighwayEnv: batch_size must be a positive int, got {batch_size!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"BatchedHighwayEnv: dtype must be torch.float32 or torch.float64, got {dtype}")
+        device = torch.device("cpu" if device is None else device)
+        super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        self.config = config
+        self.adversarial = bool(adversarial)
+        self.sim_dtype = dtype
+        self.vehicles_count = config.adversary.vehicles_count if adversarial else config.vehicles_count
+        self.frames = config.simulation_frequency // config.policy_frequency
+        self.dt = 1 / config.simulation_frequency
+        self.reward_terms_key = unravel_key(reward_terms_key)
+        prefix = self.reward_terms_key if isinstance(self.reward_terms_key, tuple) else (self.reward_terms_key,)
+        self._term_keys = {name: (*prefix, name) for name in REWARD_TERM_NAMES}
+        self.noise_source = noise_source
+        self._generator = torch.Generator(device=device)
+        self._generator.manual_seed(0 if seed is None else int(seed))
+        self._make_specs()
+        self.scenes = self._spawn(batch_size)
+
+    # ------------------------------------------------------------------------------ specs
+    @property
+    def observation_shape(self) -> torch.Size:
+        rows = self.config.observed_vehicles
+        return torch.Size([rows * 4]) if self.config.flatten_observation else torch.Size([rows, 4])
+
+    def _make_specs(self) -> None:
+        batch, device, dtype = self.batch_size, self.device, self.sim_dtype
+        terms = Composite(
+            {name: Unbounded(shape=(*batch, 1), dtype=dtype, device=device) for name in REWARD_TERM_NAMES},
+            shape=batch,
+        )
+        for key in reversed(self.reward_terms_key[1:] if isinstance(self.reward_terms_key, tuple) else ()):
+            terms = Composite({key: terms}, shape=batch)
+        root = self.reward_terms_key[0] if isinstance(self.reward_terms_key, tuple) else self.reward_terms_key
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*batch, *self.observation_shape), dtype=dtype, device=device),
+            **{root: terms},
+            shape=batch,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*batch, 2), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device),
+            terminated=Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device),
+            truncated=Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device),
+            shape=batch,
+        )
+
+    # ------------------------------------------------------------------------- simulation
+    def _spawn(self, count: int) -> HighwayScenes:
+        c = self.config
+        return sim.spawn_scenes(
+            count,
+            lanes_count=c.lanes_count,
+            vehicles_count=self.vehicles_count,
+            vehicles_density=c.vehicles_density,
+            ego_spacing=c.ego_spacing,
+            generator=self._generator,
+            dtype=self.sim_dtype,
+            device=self.device,
+        )
+
+    def _draw_noise(self, scenes: HighwayScenes, mask: torch.Tensor) -> torch.Tensor:
+        if self.noise_source is not None:
+            return self.noise_source(scenes, mask).to(scenes.x.dtype)
+        adversary = self.config.adversary
+        std = torch.tensor(
+            [adversary.acceleration_noise_std, adversary.yaw_rate_noise_std], dtype=scenes.x.dtype, device=self.device
+        )
+        shape = (*scenes.x.shape, 2)
+        return torch.randn(shape, generator=self._generator, device=self.device, dtype=scenes.x.dtype) * std
+
+    def set_scenes(self, scenes: HighwayScenes) -> None:
+        """Replace the simulator state (``B`` scenes of this env's vehicle count)."""
+        if scenes.batch_size != self.batch_size[0] or scenes.num_vehicles != 1 + self.vehicles_count:
+            raise ValueError(
+                f"BatchedHighwayEnv.set_scenes: expected {self.batch_size[0]} scenes of "
+                f"{1 + self.vehicles_count} vehicles, got {scenes.batch_size} of {scenes.num_vehicles}"
+            )
+        self.scenes = scenes.to(self.device)
+
+    def _observation(self) -> torch.Tensor:
+        c = self.config
+        observation = sim.observe(
+            self.scenes,
+            observed_vehicles=c.observed_vehicles,
+            see_behind=c.observation_see_behind,
+            normalize=c.observation_normalize,
+            lanes_count=c.lanes_count,
+        )
+        return observation.reshape(observation.shape[0], *self.observation_shape)
+
+    def _output(self, terms: dict[str, torch.Tensor]) -> TensorDict:
+        out = TensorDict({"observation": self._observation()}, batch_size=self.batch_size, device=self.device)
+        for name, key in self._term_keys.items():
+            out.set(key, terms[name].unsqueeze(-1))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            self.scenes = self._spawn(self.batch_size[0])
+        else:
+            mask = reset.reshape(self.batch_size)
+            if bool(mask.any()):
+                self.scenes = self.scenes.where(mask, self._spawn(self.batch_size[0]))
+        zeros = torch.zeros(self.batch_size, dtype=self.sim_dtype, device=self.device)
+        out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros))
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _commands(self, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """highway-env's ``ContinuousAction.get_action``: clip to [-1, 1], map to the limits.
+
+        The vehicle receives the mapping computed in the action's float32 (as highway-env
+        does with the float32 action array); the reward's ``a_t``, ``delta_t`` are mapped in
+        float64 (``SRPOHighwayEnv.step`` maps ``np.asarray(action, float64)``).
+        """
+        c = self.config
+        if action.shape != (*self.batch_size, 2):
+            raise ValueError(
+                f"BatchedHighwayEnv: 'action' must have shape {[*self.batch_size, 2]}, got {list(action.shape)}"
+            )
+        finite = torch.isfinite(action).all(-1)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().flatten().tolist()
+            raise ValueError(f"BatchedHighwayEnv: non-finite 'action' in sub-envs {bad[:10]}")
+
+        def lmap(value, limit):
+            return -limit + (value - -1) * (limit - -limit) / (1 - -1)
+
+        clipped = action.to(torch.float32).clamp(-1, 1)
+        physical = (lmap(clipped[:, 0], c.acceleration_limit), lmap(clipped[:, 1], c.steering_limit))
+        wide = clipped.to(torch.float64)
+        command = (lmap(wide[:, 0], c.acceleration_limit), lmap(wide[:, 1], c.steering_limit))
+        dtype = self.sim_dtype
+        return physical[0].to(dtype), physical[1].to(dtype), command[0].to(dtype), command[1].to(dtype)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        c = self.config
+        acceleration, steering, commanded_acceleration, commanded_steering = self._commands(tensordict.get("action"))
+        lane_before = self.scenes.lane[:, 0]
+        scenes = sim.simulate(
+            self.scenes,
+            acceleration,
+            steering,
+            frames=self.frames,
+            dt=self.dt,
+            lanes_count=c.lanes_count,
+            adversarial=self.adversarial,
+            draw_noise=self._draw_noise,
+            resample_every_frame=c.adversary.noise_resampling == "frame",
+        )
+        terms = sim.reward_terms(
+            scenes,
+            commanded_acceleration,
+            scenes.previous_acceleration,
+            commanded_steering,
+            scenes.lane[:, 0] != lane_before,
+            c.reward,
+        )
+        time = scenes.time + 1 / c.policy_frequency
+        self.scenes = replace(scenes, time=time, previous_acceleration=commanded_acceleration)
+        terminated = scenes.crashed[:, 0]
+        if c.offroad_terminal:
+            terminated = terminated | ~sim.on_road(scenes)
+        truncated = time >= c.duration
+        out = self._output(terms)
+        reward = sum(terms[name] for name in REWARD_TERM_NAMES)
+        out.update(
+            {
+                "reward": reward.unsqueeze(-1),
+                "terminated": terminated.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1),
+                "done": (terminated | truncated).unsqueeze(-1),
+            }
+        )
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(0 if seed is None else int(seed))
