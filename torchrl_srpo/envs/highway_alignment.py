@@ -157,6 +157,11 @@ class AlignmentReport:
         max_error: largest absolute difference seen, per quantity (agreeing scenes and up
             to the first disagreement of the others).
         divergences: for each disagreeing scene, ``(scene, step, what)``.
+        events: what the compared steps exercised, counted on highway-env's side:
+            ``lane_change_starts`` and ``lane_change_aborts`` of the traffic (MOBIL and its
+            abort rule), ``traffic_crashes`` (vehicles newly crashed, ego excluded),
+            ``impacts`` (predicted-collision corrections pending), ``ego_crashes``,
+            ``ego_off_road``.
     """
 
     scenes: int
@@ -164,6 +169,7 @@ class AlignmentReport:
     steps: int
     max_error: dict[str, float] = field(default_factory=dict)
     divergences: list[tuple[int, int, str]] = field(default_factory=list)
+    events: dict[str, int] = field(default_factory=dict)
 
     @property
     def fraction(self) -> float:
@@ -236,6 +242,7 @@ def align_episodes(
     batched.set_scenes(scenes_from_highway_envs(envs, dtype=dtype))
 
     live = np.ones(scenes, dtype=bool)
+    before = [[_vehicle_state(v) for v in env.unwrapped.road.vehicles] for env in envs]
     agreeing = np.ones(scenes, dtype=bool)
     report = AlignmentReport(scenes=scenes, agreeing=0, steps=0)
 
@@ -269,7 +276,8 @@ def align_episodes(
             observation, _, terminated, truncated, info = envs[k].step(actions[k])
             observations[k] = observation
             report.steps += 1
-            ok, error = _close(td["observation"][k].double().numpy(), observation.astype(np.float64), rtol, atol)
+            # highway-env's observation and our outputs are float32: compare at float32 rounding
+            ok, error = _close(td["observation"][k].double().numpy(), observation.astype(np.float64), max(rtol, 1e-6), atol)
             record("observation", ok, error, k, step)
             for name in REWARD_TERM_NAMES:
                 ok, error = _close(
@@ -279,6 +287,8 @@ def align_episodes(
             for name, value in (("terminated", terminated), ("truncated", truncated)):
                 record(name, bool(td[name][k].item()) == bool(value), 0.0, k, step)
             theirs = [_vehicle_state(v) for v in envs[k].unwrapped.road.vehicles]
+            _count_events(report.events, before[k], theirs, info)
+            before[k] = theirs
             for name in STATE_FIELDS:
                 mine = getattr(ours_state, name)[k].double().numpy()
                 ref = np.asarray([float(v[name]) for v in theirs])
@@ -293,6 +303,63 @@ def align_episodes(
     for env in envs:
         env.close()
     return report
+
+
+def _count_events(events: dict[str, int], before: list[dict], after: list[dict], info: dict) -> None:
+    def add(name: str, count: int) -> None:
+        events[name] = events.get(name, 0) + int(count)
+
+    for old, new in zip(before[1:], after[1:]):
+        started = old["target_lane"] == old["lane"] and new["target_lane"] != new["lane"]
+        aborted = old["target_lane"] != old["lane"] and new["target_lane"] == old["lane"] == new["lane"]
+        add("lane_change_starts", started)
+        add("lane_change_aborts", aborted)
+        add("traffic_crashes", new["crashed"] and not old["crashed"])
+        add("impacts", new["has_impact"])
+    add("ego_crashes", after[0]["crashed"] and not before[0]["crashed"])
+    add("ego_off_road", info["rewards"]["crash"] < 0 and not after[0]["crashed"])
+
+
+def spawn_samples(resets: int, config: HighwayConfig, adversarial: bool = False, seed: int = 0,
+                  backend: str = "batched") -> dict[str, np.ndarray]:
+    """Per-reset spawn statistics of either simulator, for two-sample tests.
+
+    Returns:
+        ``ego_lane``, ``ego_x`` (one per reset), ``traffic_lane``, ``traffic_speed``,
+        ``traffic_delta``, ``gap`` (x spacing to the previously spawned vehicle),
+        ``traffic_timer`` (one per traffic vehicle) and ``lane_count`` (vehicles per lane,
+        one per lane and reset).
+    """
+    if backend == "batched":
+        env = BatchedHighwayEnv(config, batch_size=resets, adversarial=adversarial, dtype=torch.float64, seed=seed)
+        s = env.scenes
+        x, lane = s.x.numpy(), s.lane.numpy()
+        speed, delta, timer = s.speed.numpy(), s.delta.numpy(), s.timer.numpy()
+    elif backend == "highway_env":
+        env = SRPOHighwayEnv(config=highway_env_config(config, adversarial=adversarial))
+        rows = []
+        for k in range(resets):
+            env.reset(seed=seed + k)
+            rows.append([_vehicle_state(v) for v in env.unwrapped.road.vehicles])
+        env.close()
+        x = np.asarray([[v["x"] for v in r] for r in rows])
+        lane = np.asarray([[v["lane"] for v in r] for r in rows])
+        speed = np.asarray([[v["speed"] for v in r] for r in rows])
+        delta = np.asarray([[v["delta"] for v in r] for r in rows])
+        timer = np.asarray([[v["timer"] for v in r] for r in rows])
+    else:
+        raise ValueError(f"spawn_samples: backend must be 'batched' or 'highway_env', got {backend!r}")
+    lanes = np.arange(config.lanes_count)
+    return {
+        "ego_lane": lane[:, 0].astype(float),
+        "ego_x": x[:, 0],
+        "traffic_lane": lane[:, 1:].ravel().astype(float),
+        "traffic_speed": speed[:, 1:].ravel(),
+        "traffic_delta": delta[:, 1:].ravel(),
+        "traffic_timer": timer[:, 1:].ravel(),
+        "gap": np.diff(x, axis=1).ravel(),
+        "lane_count": (lane[:, :, None] == lanes).sum(1).ravel().astype(float),
+    }
 
 
 def replace_count(adversary, vehicles_count: int):

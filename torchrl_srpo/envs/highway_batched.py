@@ -88,8 +88,10 @@ class BatchedHighwayEnv(EnvBase):
         adversarial: the perturbed test environment (``config.adversary``: 20 vehicles,
             Gaussian acceleration and yaw-rate noise on the traffic).
         device: where the scenes live (CUDA works).
-        dtype: simulation precision; ``torch.float64`` for fidelity tests (outputs then are
-            float64 too), ``torch.float32`` (default) for training.
+        dtype: simulation precision. ``torch.float64`` (default) agrees with highway-env to
+            rounding; ``torch.float32`` is faster on GPUs but drifts by centimetres over an
+            episode (positions of 1-2 km in float32), see docs/highway_batched.md. Outputs
+            are float32 either way, as highway-env's.
         seed: seed of the env's generator.
         reward_terms_key: where the reward terms are written.
         noise_source: ``noise_source(scenes, mask) -> [B, V, 2]`` replaces the adversary's
@@ -112,7 +114,7 @@ class BatchedHighwayEnv(EnvBase):
         *,
         adversarial: bool = False,
         device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype = torch.float64,
         seed: int | None = None,
         reward_terms_key: NestedKey = "reward_terms",
         noise_source=None,
@@ -147,7 +149,7 @@ class BatchedHighwayEnv(EnvBase):
         return torch.Size([rows * 4]) if self.config.flatten_observation else torch.Size([rows, 4])
 
     def _make_specs(self) -> None:
-        batch, device, dtype = self.batch_size, self.device, self.sim_dtype
+        batch, device, dtype = self.batch_size, self.device, torch.float32
         terms = Composite(
             {name: Unbounded(shape=(*batch, 1), dtype=dtype, device=device) for name in REWARD_TERM_NAMES},
             shape=batch,
@@ -211,12 +213,12 @@ class BatchedHighwayEnv(EnvBase):
             normalize=c.observation_normalize,
             lanes_count=c.lanes_count,
         )
-        return observation.reshape(observation.shape[0], *self.observation_shape)
+        return observation.reshape(observation.shape[0], *self.observation_shape).to(torch.float32)
 
     def _output(self, terms: dict[str, torch.Tensor]) -> TensorDict:
         out = TensorDict({"observation": self._observation()}, batch_size=self.batch_size, device=self.device)
         for name, key in self._term_keys.items():
-            out.set(key, terms[name].unsqueeze(-1))
+            out.set(key, terms[name].unsqueeze(-1).to(torch.float32))
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -293,7 +295,7 @@ class BatchedHighwayEnv(EnvBase):
         reward = sum(terms[name] for name in REWARD_TERM_NAMES)
         out.update(
             {
-                "reward": reward.unsqueeze(-1),
+                "reward": reward.unsqueeze(-1).to(torch.float32),
                 "terminated": terminated.unsqueeze(-1),
                 "truncated": truncated.unsqueeze(-1),
                 "done": (terminated | truncated).unsqueeze(-1),
