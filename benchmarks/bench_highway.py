@@ -15,10 +15,17 @@ scaling is ``ParallelEnv(2) / torchrl env`` (goal >= 1.8x). All variants drive a
 fixed "keep going straight" action ([0, 0]) and reset when an episode ends.
 Finally one episode of the TorchRL env is profiled with cProfile.
 
+With ``--batched`` it instead compares, interleaved and at the paper's setting (1 Hz
+decisions, 15 frames per step), policy steps per second of :class:`BatchedHighwayEnv` at
+batch 1, 64, 1024 and 4096 against our highway-env TorchRL env and EnvPool's C++
+``highway-v0`` (5 discrete meta-actions only; ``pip install envpool``, optional), with 8 and
+20 vehicles, then profiles one batched step.
+
 Usage::
 
     python benchmarks/bench_highway.py                 # default, well under 2 minutes
     python benchmarks/bench_highway.py --steps 2000 --repeats 5 --adversarial
+    python benchmarks/bench_highway.py --batched       # batched env vs highway-env vs EnvPool
 """
 from __future__ import annotations
 
@@ -132,6 +139,101 @@ def component_times(stats: pstats.Stats) -> dict[str, float]:
     return totals
 
 
+def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -> float | None:
+    """EnvPool's highway-v0 (one thread, ``batch`` envs, action 1 = IDLE); ``None`` if not installed."""
+    try:
+        import envpool
+    except ImportError:
+        return None
+    env = envpool.make("highway-v0", env_type="gymnasium", num_envs=batch, batch_size=batch, num_threads=1,
+                       seed=seed, vehicles_count=vehicles)
+    env.reset()
+    action = np.ones(batch, dtype=np.int32)
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.step(action)
+    rate = steps * batch / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def batched_steps_per_second(env, steps: int) -> float:
+    start_td = env.reset()
+    start = time.perf_counter()
+    td = env.rollout(steps, straight_action, break_when_any_done=False, auto_reset=False, tensordict=start_td)
+    return td.numel() / (time.perf_counter() - start)
+
+
+def scene_bytes(env) -> float:
+    from dataclasses import fields
+
+    scenes = env.scenes
+    total = sum(getattr(scenes, f.name).element_size() * getattr(scenes, f.name).numel() for f in fields(scenes))
+    return total / scenes.batch_size
+
+
+def profile_batched_step(vehicles: int, batch: int, top: int) -> str:
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    env = BatchedHighwayEnv(HighwayConfig(vehicles_count=vehicles), batch_size=batch, seed=0)
+    env.rollout(1, straight_action)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    env.rollout(3, straight_action, break_when_any_done=False)
+    profiler.disable()
+    stream = io.StringIO()
+    stats = pstats.Stats(profiler, stream=stream)
+    stream.write(f"3 steps of {batch} scenes, {vehicles} vehicles: {stats.total_tt:.2f} s under cProfile\n")
+    stats.sort_stats("tottime").print_stats(top)
+    return stream.getvalue()
+
+
+def batched_benchmark(args) -> None:
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    batches = (1, 64, 1024, 4096)
+    results: dict = {"load_avg_start": os.getloadavg()}
+    print(
+        f"# bench_highway --batched  {datetime.datetime.now().isoformat(timespec='minutes')}  "
+        f"{platform.processor() or platform.machine()}  cpus={os.cpu_count()}  1 torch thread  "
+        f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}"
+    )
+    header = f"{'vehicles':>8s} {'variant':26s} {'steps/s':>10s}   runs"
+    print(header)
+    for vehicles in (8, 20):
+        config = HighwayConfig(vehicles_count=vehicles)
+        reference = make_highway_env(config, seed=args.seed)
+        envs = {b: BatchedHighwayEnv(config, batch_size=b, seed=args.seed) for b in batches}
+        runs: dict[str, list[float]] = defaultdict(list)
+        for repeat in range(args.repeats):
+            runs["highway-env (torchrl env)"].append(torchrl_steps_per_second(reference, args.steps, args.seed + repeat)[0])
+            rate = envpool_steps_per_second(vehicles, 1024, max(2, args.steps // 10), args.seed + repeat)
+            if rate is not None:
+                runs["EnvPool highway-v0, 1024"].append(rate)
+            for b, env in envs.items():
+                steps = max(2, min(args.steps, 20_000 // b))
+                runs[f"batched, batch {b}"].append(batched_steps_per_second(env, steps))
+        median = {name: statistics.median(v) for name, v in runs.items()}
+        for name, values in runs.items():
+            print(f"{vehicles:8d} {name:26s} {median[name]:10.0f}   ({', '.join(f'{v:.0f}' for v in values)})")
+        base = median["highway-env (torchrl env)"]
+        ours = median["batched, batch 1024"]
+        envpool = median.get("EnvPool highway-v0, 1024")
+        print(f"{'':8s} batch 1024 / highway-env   {ours / base:10.0f}x  (goal >= 1000x: {'met' if ours >= 1000 * base else 'MISSED'})")
+        if envpool:
+            print(f"{'':8s} batch 1024 / EnvPool       {ours / envpool:10.2f}x  (goal >= 10x: {'met' if ours >= 10 * envpool else 'MISSED'})")
+        print(f"{'':8s} state per scene: {scene_bytes(envs[1024]):.0f} bytes")
+        results[f"{vehicles} vehicles"] = {"runs": runs, "median": median, "bytes_per_scene": scene_bytes(envs[1024])}
+    results["load_avg_end"] = os.getloadavg()
+    if not args.no_profile:
+        profile = profile_batched_step(8, 1024, args.profile_top)
+        print("\n" + profile)
+        results["profile"] = profile
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump({"args": vars(args), **results}, handle, indent=2)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100, help="agent steps per measurement (per worker for ParallelEnv)")
@@ -144,9 +246,13 @@ def main() -> None:
     parser.add_argument("--no-profile", action="store_true")
     parser.add_argument("--profile-only", action="store_true", help="skip the throughput runs")
     parser.add_argument("--json", type=str, default=None, help="also write the numbers to this file")
+    parser.add_argument("--batched", action="store_true", help="batched env vs highway-env vs EnvPool")
     args = parser.parse_args()
 
     torch.set_num_threads(1)
+    if args.batched:
+        batched_benchmark(args)
+        return
     config = HighwayConfig(vehicles_count=args.vehicles)
     if args.profile_only:
         print(profile_episode(config, args.adversarial, args.seed, args.profile_top))

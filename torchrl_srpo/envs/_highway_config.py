@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+HIGHWAY_BACKENDS: tuple[str, ...] = ("batched", "highway_env")
+"""Simulators of the highway task: our batched torch re-implementation, or highway-env itself."""
+
 NOISY_IDM_VEHICLE_PATH = "torchrl_srpo.envs._highway_sim.NoisyIDMVehicle"
 IDM_VEHICLE_PATH = "highway_env.vehicle.behavior.IDMVehicle"
 
@@ -116,6 +119,10 @@ class HighwayConfig:
         offroad_terminal: end the episode when the ego leaves the road.
         reward: the reward coefficients.
         adversary: the perturbed test environment.
+        backend: the simulator the recipes *train* on: ``"batched"``
+            (:class:`~torchrl_srpo.envs.highway_batched.BatchedHighwayEnv`, ``env.num_envs``
+            scenes in one process) or ``"highway_env"`` (highway-env itself, one
+            ``ParallelEnv`` worker per env). Evaluation always runs on highway-env.
 
     Examples:
         >>> config = HighwayConfig(vehicles_count=4)
@@ -139,8 +146,11 @@ class HighwayConfig:
     offroad_terminal: bool = True
     reward: HighwayRewardConfig = field(default_factory=HighwayRewardConfig)
     adversary: HighwayAdversaryConfig = field(default_factory=HighwayAdversaryConfig)
+    backend: str = "batched"
 
     def __post_init__(self) -> None:
+        if self.backend not in HIGHWAY_BACKENDS:
+            raise ValueError(f"HighwayConfig.backend must be one of {HIGHWAY_BACKENDS}, got {self.backend!r}")
         positive = (
             "lanes_count",
             "duration",

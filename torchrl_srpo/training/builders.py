@@ -80,12 +80,20 @@ def make_env(
         seed: seed of the env's randomness.
         device: device of the env's tensors.
         adversarial: highway only: the perturbed test environment.
+
+    Highway trains on ``env.highway.backend``: ``"batched"`` (one :class:`BatchedHighwayEnv` of
+    ``num_envs`` scenes) or ``"highway_env"`` (``num_envs`` highway-env worker processes).
         num_envs: overrides ``env_cfg.num_envs``.
         overrides: ACC only: per-sub-env parameter values (see :class:`ACCEnv`).
     """
     num_envs = int(num_envs if num_envs is not None else env_cfg.num_envs)
     if env_cfg.name == "acc":
         base = ACCEnv(to_dataclass(env_cfg.acc), batch_size=num_envs, overrides=overrides, device=device, seed=seed)
+    elif env_cfg.highway.backend == "batched":
+        from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+        base = BatchedHighwayEnv(to_dataclass(env_cfg.highway), batch_size=num_envs, adversarial=adversarial,
+                                 device=device, seed=seed)
     else:
         from torchrl_srpo.envs.highway import make_highway_env, make_highway_parallel_env
 

@@ -54,8 +54,8 @@ class EnvConfig:
 
     Attributes:
         name: ``"acc"`` (our batched ACC simulator) or ``"highway"`` (highway-v0).
-        num_envs: ACC: sub-envs of one batched env; highway: ``ParallelEnv`` workers (1 = no
-            subprocess).
+        num_envs: ACC and batched highway: scenes of one batched env; highway with
+            ``highway.backend=highway_env``: ``ParallelEnv`` workers (1 = no subprocess).
         acc: the ACC task parameters.
         highway: the highway task parameters.
     """

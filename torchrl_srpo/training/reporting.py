@@ -229,6 +229,15 @@ def evaluate_against_adversary(actor: nn.Module, adversary: nn.Module, cfg: Any)
     return results
 
 
+def _simulator(cfg: Any) -> str:
+    """What the run trained on, in words (highway: the backend; evaluation is on highway-env)."""
+    if cfg.env.name != "highway":
+        return cfg.env.name
+    backend = cfg.env.highway.backend
+    trained = "the batched highway-v0 simulator" if backend == "batched" else "highway-env"
+    return f"{trained} (evaluated on highway-env)"
+
+
 def finish_run(
     run: RunDirectory,
     cfg: Any,
@@ -250,6 +259,7 @@ def finish_run(
     summary = {
         "method": method,
         "env": cfg.env.name,
+        "simulator": _simulator(cfg),
         "seed": cfg.seed,
         "frames": progress["frames"],
         "iterations": progress["iteration"],
@@ -269,7 +279,7 @@ def finish_run(
 def format_summary(summary: Mapping[str, Any]) -> str:
     final, initial = summary["final_eval"], summary["initial_eval"] or {}
     lines = [
-        f"{summary['method']} on {summary['env']}: {summary['frames']:,} frames, "
+        f"{summary['method']} on {summary.get('simulator', summary['env'])}: {summary['frames']:,} frames, "
         f"{summary['iterations']} iterations, {summary['wall_time_s']:.0f} s",
     ]
     if "return_mean" in final:

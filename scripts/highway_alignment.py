@@ -1,0 +1,97 @@
+"""Acceptance run of the batched highway-v0: step-exactness against highway-env and spawn statistics.
+
+    python scripts/highway_alignment.py                       # all cells; resumes finished ones
+    python scripts/highway_alignment.py --scenes 70 --out docs/results/highway_alignment.json
+
+For 8 and 20 vehicles, nominal and adversarial, and each ego action sequence (random, zero,
+lane keeping), ``--scenes`` highway-env resets are copied into one BatchedHighwayEnv and both
+are stepped for whole episodes (float64; float32 on a smaller set); then two-sample KS tests
+compare ``--resets`` spawns of each simulator. Each finished cell is written to ``--out`` at
+once, so an interrupted run continues where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+from scipy.stats import ks_2samp
+
+from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs.highway_alignment import POLICIES, align_episodes, spawn_samples
+
+SETTINGS = [(8, False), (20, False), (8, True), (20, True)]
+
+
+def _save(path: Path, results: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(results, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", type=int, default=70, help="scenes per (setting, policy) cell, float64")
+    parser.add_argument("--float32-scenes", type=int, default=30, help="scenes per setting, float32, lane keeping")
+    parser.add_argument("--resets", type=int, default=2000, help="resets per simulator for the KS tests")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("docs/results/highway_alignment.json"))
+    args = parser.parse_args()
+    for name in ("scenes", "float32_scenes", "resets"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    torch.set_num_threads(1)
+    results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    results.setdefault("meta", {
+        "command": "python scripts/highway_alignment.py " + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}",
+    })
+    cells = results.setdefault("cells", {})
+    for vehicles, adversarial in SETTINGS:
+        setting = f"{vehicles} vehicles, {'adversarial' if adversarial else 'nominal'}"
+        runs = [(policy, torch.float64, args.scenes) for policy in POLICIES] + [
+            ("lane_keeping", torch.float32, args.float32_scenes)]
+        for policy, dtype, scenes in runs:
+            name = f"{setting}, {policy}, {str(dtype).removeprefix('torch.')}"
+            if name in cells:
+                print(f"{name}: done already ({cells[name]['agreeing']}/{cells[name]['scenes']})")
+                continue
+            start = time.perf_counter()
+            float32 = dtype == torch.float32
+            report = align_episodes(
+                scenes=scenes, vehicles_count=vehicles, adversarial=adversarial, policy=policy,
+                seed=args.seed + 1000 * len(cells), dtype=dtype, progress=True,
+                rtol=1e-3 if float32 else None, atol=0.05 if float32 else None,
+            )
+            cells[name] = {
+                "scenes": report.scenes, "agreeing": report.agreeing, "steps": report.steps,
+                "max_error": report.max_error, "divergences": [list(map(str, d)) for d in report.divergences],
+                "events": report.events, "seconds": time.perf_counter() - start,
+                "tolerance": "rtol 1e-3, atol 0.05" if float32 else "rtol 1e-6, atol 1e-6",
+            }
+            _save(args.out, results)
+            print(f"{name}: {report.agreeing}/{report.scenes} scenes agree over {report.steps} steps; "
+                  f"events {report.events}")
+    spawn = results.setdefault("spawn_ks", {})
+    for vehicles in (8, 20):
+        key = f"{vehicles} vehicles"
+        if key in spawn:
+            continue
+        config = HighwayConfig(vehicles_count=vehicles)
+        ours = spawn_samples(args.resets, config, backend="batched", seed=args.seed)
+        theirs = spawn_samples(args.resets, config, backend="highway_env", seed=args.seed)
+        spawn[key] = {name: ks_2samp(ours[name], theirs[name]).pvalue for name in ours}
+        _save(args.out, results)
+        print(f"spawn KS p-values, {key}: " + ", ".join(f"{k} {v:.3f}" for k, v in spawn[key].items()))
+    total = sum(c["scenes"] for n, c in cells.items() if n.endswith("float64"))
+    agree = sum(c["agreeing"] for n, c in cells.items() if n.endswith("float64"))
+    print(f"float64: {agree}/{total} scenes agree step by step ({100 * agree / max(total, 1):.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
