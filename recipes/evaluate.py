@@ -3,6 +3,7 @@
     python recipes/evaluate.py runs/<run dir>                       # one run
     python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
     python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
+    python recipes/evaluate.py runs/<run dir> render_episodes=2      # + what the policy does, drawn
 
 ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
 environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the
@@ -20,7 +21,14 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
 ``oracle_iterations`` (200), ``highway_episodes`` (10), ``seed`` (10000, of the evaluation
 scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
-``progress`` (true).
+``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``).
+
+``render_episodes=N`` draws the first N evaluation episodes of every run into
+``<run dir>/episodes/``: on ACC one PNG per condition and episode, the policy beside the
+oracle on the same scenario (gap, speeds, acceleration, reward terms); on highway one clip per
+env (nominal and adversarial) and episode, highway-env's top-down view at the simulation
+frequency, named by the episode's return and Table I metrics. MP4 needs ``imageio-ffmpeg``
+(``pip install 'torchrl-srpo[video]'``); ``video_format=gif`` needs only Pillow.
 """
 from __future__ import annotations
 
@@ -36,6 +44,7 @@ from tqdm import tqdm
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.checkpoints import LoadedRun, load_run
+from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
 from torchrl_srpo.training.config import ConfigError, to_dataclass
 from torchrl_srpo.training.run import run_cli
 
@@ -48,6 +57,8 @@ OPTIONS: dict[str, Any] = {
     "conditions": "all",
     "out": "eval.csv",
     "progress": True,
+    "render_episodes": 0,
+    "video_format": "mp4",
 }
 CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
 HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
@@ -88,11 +99,16 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     for key in ("episodes", "highway_episodes"):
         if options[key] < 1:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
-    for key in ("oracle_episodes", "oracle_iterations"):
+    for key in ("oracle_episodes", "oracle_iterations", "render_episodes"):
         if options[key] < 0:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
     if options["conditions"] not in CONDITION_SETS:
         raise ConfigError(f"option 'conditions' = {options['conditions']!r}: must be one of {list(CONDITION_SETS)}")
+    if options["render_episodes"] > options["episodes"]:
+        raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
+                          f"so at most 'episodes' = {options['episodes']}")
+    if options["video_format"] not in VIDEO_FORMATS:
+        raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
     return run_dirs, options
 
 
@@ -136,6 +152,95 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) 
                                    adversarial=adversarial, seed=options["seed"])
         rows.append({**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **metrics})
     return rows
+
+
+# ---------------------------------------------------------------------------------------- rendering
+def render_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = None,
+                conditions: Sequence[str] | None = None) -> list[Path]:
+    """Draws the first ``render_episodes`` evaluation episodes of every run; returns the files written.
+
+    Args:
+        runs: the runs.
+        options: the evaluation options (``render_episodes``, ``video_format``, ``seed``, ...).
+        out_dir: where the files go: default ``<run dir>/episodes/``; given, all go there, each
+            name starting with its run directory's name (so methods sit side by side).
+        conditions: the ACC conditions and highway envs (``nominal``, ``adversarial``) to draw;
+            default all that are evaluated.
+    """
+    if options["render_episodes"] < 1:
+        return []
+    written = []
+    acc_runs = [run for run in runs if run.env_name == "acc"]
+    if acc_runs:
+        written += render_acc_runs(acc_runs, options, out_dir, conditions)
+    for run in runs:
+        if run.env_name == "highway":
+            written += render_highway_run(run, options, out_dir, conditions)
+    return written
+
+
+def _episode_folder(run: LoadedRun, out_dir: Path | None) -> tuple[Path, str]:
+    return (run.path / "episodes", "") if out_dir is None else (Path(out_dir), f"{run.path.name}-")
+
+
+def render_acc_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = None,
+                    conditions: Sequence[str] | None = None) -> list[Path]:
+    """One PNG per run, condition and rendered episode: the policy beside the oracle on the same scenario.
+
+    The scenarios are those of the evaluation (same seed, same episode count), and the oracle
+    is solved once per condition for all runs that share a base task.
+    """
+    from torchrl_srpo.envs.oracle import oracle_return, sample_scenarios
+    from torchrl_srpo.eval.acc import actor_as_policy
+    from torchrl_srpo.eval.episode_plots import scenario_episodes, write_acc_episode_figure
+
+    count, seed = options["render_episodes"], options["seed"]
+    evaluated = CONDITION_SETS[options["conditions"]]
+    conditions = {name: evaluated[name] for name in (evaluated if conditions is None else conditions) if name in evaluated}
+    solved: dict[tuple, tuple] = {}  # (base task, condition) -> (config, scenarios, oracle actions)
+    written = []
+    jobs = [(run, name) for run in runs for name in conditions]
+    for run, name in tqdm(jobs, desc="ACC: drawing episodes", unit="figure", disable=not options["progress"],
+                          dynamic_ncols=True):
+        base = to_dataclass(run.cfg.env.acc)
+        key = (dataclasses.astuple(base), name)
+        if key not in solved:
+            config = base.replace(**conditions[name])
+            scenario = sample_scenarios(config, options["episodes"], seed=seed)  # the evaluation's scenarios
+            drawn = scenario_episodes(scenario, range(count))
+            actions = oracle_return(drawn, iterations=options["oracle_iterations"]).actions
+            episodes = [scenario_episodes(drawn, [k]) for k in range(count)]
+            solved[key] = (config, episodes, actions)
+        config, episodes, actions = solved[key]
+        folder, prefix = _episode_folder(run, out_dir)
+        policy = actor_as_policy(run.actor)
+        for k, episode in enumerate(episodes):
+            figure = write_acc_episode_figure(
+                policy, episode, folder / f"{prefix}acc-{name}-episode{k}.png", config=config,
+                label=f"{run.method} seed {run.seed}", oracle_actions=actions[k:k + 1],
+                title=f"ACC {name}: evaluation episode {k} (scenario seed {seed})",
+            )
+            written.append(figure.path)
+    return written
+
+
+def render_highway_run(run: LoadedRun, options: dict, out_dir: Path | None = None,
+                       conditions: Sequence[str] | None = None) -> list[Path]:
+    """One top-down clip per env (nominal, adversarial) and rendered episode of a highway run."""
+    from torchrl_srpo.eval.render import record_highway_episodes
+
+    folder, prefix = _episode_folder(run, out_dir)
+    written = []
+    for condition in ("nominal", "adversarial"):
+        if conditions is not None and condition not in conditions:
+            continue
+        videos = record_highway_episodes(
+            run.actor, to_dataclass(run.cfg.env.highway), episodes=options["render_episodes"],
+            adversarial=condition == "adversarial", seed=options["seed"], out_dir=folder, prefix=prefix,
+            video_format=options["video_format"],
+        )
+        written += [video.path for video in videos]
+    return written
 
 
 def _run_columns(run: LoadedRun) -> dict:
@@ -241,6 +346,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     """
     run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
     runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
+    if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):
+        try:
+            check_video_writer(options["video_format"])
+        except ImportError as err:
+            raise ConfigError(f"option 'video_format' = {options['video_format']!r}: {err}") from None
     progress = bool(options["progress"])
     acc_runs = [run for run in runs if run.env_name == "acc"]
     highway_runs = [run for run in runs if run.env_name == "highway"]
@@ -259,6 +369,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
           f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes\n")
     print("\n\n".join(format_table(*table) for table in tables))
     print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
+    drawn = render_runs(runs, options)
+    if drawn:
+        print(f"{len(drawn)} episode figure(s) / clip(s), e.g. {drawn[0]}")
     return rows
 
 

@@ -29,7 +29,7 @@ __all__ = [
     "ACCEpisodeFigure",
     "ACCEpisodeTrace",
     "plot_acc_episodes",
-    "scenario_episode",
+    "scenario_episodes",
     "trace_acc_episode",
     "write_acc_episode_figure",
 ]
@@ -90,20 +90,21 @@ class ACCEpisodeTrace:
         return float(self.reward.sum())
 
 
-def scenario_episode(scenario: ACCScenario, index: int) -> ACCScenario:
-    """Episode ``index`` of ``scenario`` as a one-episode scenario.
+def scenario_episodes(scenario: ACCScenario, indices: Sequence[int]) -> ACCScenario:
+    """The episodes ``indices`` of ``scenario``, as a scenario of their own (e.g. one episode to trace).
 
     Examples:
         >>> from torchrl_srpo.envs.oracle import sample_scenarios
         >>> scenario = sample_scenarios(num_episodes=4, seed=0)
-        >>> one = scenario_episode(scenario, 2)
+        >>> one = scenario_episodes(scenario, [2])
         >>> bool((one.initial_states[0] == scenario.initial_states[2]).all())
         True
     """
     count = scenario.initial_states.shape[0]
-    if not 0 <= index < count:
-        raise IndexError(f"scenario_episode: episode {index} out of range for a scenario of {count} episodes")
-    pick = torch.tensor([index], device=scenario.initial_states.device)
+    indices = list(indices)
+    if not indices or not all(0 <= index < count for index in indices):
+        raise IndexError(f"scenario_episodes: episodes {indices} out of range for a scenario of {count} episodes")
+    pick = torch.tensor(indices, device=scenario.initial_states.device)
     return ACCScenario(
         scenario.params.index(pick),
         scenario.initial_states[pick],
@@ -122,7 +123,7 @@ def trace_acc_episode(
     the same noise), so the trace's return is the episode's return in the evaluation.
 
     Args:
-        scenario: a one-episode scenario (see :func:`scenario_episode`).
+        scenario: a one-episode scenario (see :func:`scenario_episodes`).
         policy: observation ``[1, 4]`` -> action, on the noisy (normalised) observation.
         actions: an open-loop sequence ``[1, T]`` (e.g. the oracle's).
 
@@ -141,7 +142,7 @@ def trace_acc_episode(
     if scenario.initial_states.shape[0] != 1:
         raise ValueError(
             f"trace_acc_episode traces one episode, got {scenario.initial_states.shape[0]}; "
-            "pick one with scenario_episode(scenario, index)"
+            "pick one with scenario_episodes(scenario, [index])"
         )
     params = scenario.params
     state = scenario.initial_states
