@@ -155,6 +155,14 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) 
 
 
 # ---------------------------------------------------------------------------------------- rendering
+def check_encoder(video_format: str) -> None:
+    """Raises a one-line :class:`ConfigError` naming the package if ``video_format`` cannot be written."""
+    try:
+        check_video_writer(video_format)
+    except ImportError as err:
+        raise ConfigError(f"option 'video_format' = {video_format!r}: {err}") from None
+
+
 def render_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = None,
                 conditions: Sequence[str] | None = None) -> list[Path]:
     """Draws the first ``render_episodes`` evaluation episodes of every run; returns the files written.
@@ -347,10 +355,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
     runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
     if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):
-        try:
-            check_video_writer(options["video_format"])
-        except ImportError as err:
-            raise ConfigError(f"option 'video_format' = {options['video_format']!r}: {err}") from None
+        check_encoder(options["video_format"])
     progress = bool(options["progress"])
     acc_runs = [run for run in runs if run.env_name == "acc"]
     highway_runs = [run for run in runs if run.env_name == "highway"]

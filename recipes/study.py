@@ -11,11 +11,16 @@ defaults (``recipes/configs/``). Runs go to ``<root>/<study>/<method>-seed<k>``:
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study. Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
 ``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
-to ``training_curves.png`` (mean ± std over seeds).
+to ``training_curves.png`` (mean ± std over seeds). Last, the first seed of every method is
+drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
+one figure per method (nominal task, the policy beside the oracle), on highway one clip per
+method (the adversarial test env).
 
 Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all),
-``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16); any
-dotted ``key=value`` is passed to every recipe (it must exist in every method's config).
+``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
+``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
+(``mp4`` or ``gif``); any dotted ``key=value`` is passed to every recipe (it must exist in
+every method's config).
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ import evaluate
 import ppo_srpo
 import rarl
 import sac_srpo
+from torchrl_srpo.eval.checkpoints import load_run
 from torchrl_srpo.eval.studies import METHODS, STUDIES, clear_stale, plan_runs, plot_training_curves
 from torchrl_srpo.training.config import (
     ConfigError,
@@ -47,7 +53,9 @@ RECIPES = {  # recipe -> (training entry point, defaults file, config schema)
     "sac": (sac_srpo.main, CONFIGS / "sac.yaml", SACTrainConfig),
     "rarl": (rarl.main, CONFIGS / "rarl.yaml", RARLTrainConfig),
 }
-OPTIONS = {"seeds": "0,1,2", "methods": ",".join(METHODS), "root": "studies", "episodes": "64", "oracle_episodes": "16"}
+OPTIONS = {"seeds": "0,1,2", "methods": ",".join(METHODS), "root": "studies", "episodes": "64", "oracle_episodes": "16",
+           "render_episodes": "1", "video_format": "mp4"}
+RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
 def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]]:
@@ -68,9 +76,9 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
             raise ConfigError(f"unknown option '{key}'; options: {sorted(OPTIONS)} or dotted recipe keys")
     try:
         options["seeds"] = [int(s) for s in options["seeds"].split(",")]
-        int(options["episodes"]), int(options["oracle_episodes"])
+        int(options["episodes"]), int(options["oracle_episodes"]), int(options["render_episodes"])
     except ValueError as err:
-        raise ConfigError(f"seeds, episodes and oracle_episodes take integers: {err}") from None
+        raise ConfigError(f"seeds, episodes, oracle_episodes and render_episodes take integers: {err}") from None
     options["methods"] = options["methods"].split(",")
     unknown = [m for m in options["methods"] if m not in METHODS]
     if unknown:
@@ -87,6 +95,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if plan.action == "train":
             _, defaults, schema = RECIPES[METHODS[plan.method].recipe]
             load_config(schema, defaults, plan.argv)
+    evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}", *study.evaluation]
+    drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
+    _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
+    if drawing_options["render_episodes"] > 0 and study.env == "highway":
+        evaluate.check_encoder(drawing_options["video_format"])
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
 
@@ -101,12 +114,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for plan in plans:
         by_method.setdefault(plan.method, []).append(plan.run_dir)
     curves = plot_training_curves(by_method, root / "training_curves.png", f"{name}: training episode return")
-    rows = evaluate.main(
-        [str(p.run_dir) for p in plans]
-        + [f"out={root / 'eval.csv'}", f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}"]
-        + list(study.evaluation)
-    )
+    rows = evaluate.main([str(p.run_dir) for p in plans] + [f"out={root / 'eval.csv'}", *evaluation])
     print(f"training curves: {curves}")
+    first_seeds = [load_run(plan.run_dir) for plan in plans if plan.seed == options["seeds"][0]]
+    drawn = evaluate.render_runs(first_seeds, drawing_options, out_dir=root / "episodes",
+                                 conditions=[RENDERED_CONDITION[study.env]])
+    if drawn:
+        print(f"episodes drawn, one per method: {drawn[0].parent}")
     return rows
 
 

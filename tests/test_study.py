@@ -29,6 +29,9 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
     for name in ("eval.csv", "eval_summary.csv", "training_curves.png"):
         assert (root / name).is_file(), name
+    # one figure per method, the same evaluation episode (nominal task), side by side in episodes/
+    assert sorted(p.name for p in (root / "episodes").iterdir()) == [
+        "ppo-seed0-acc-noise_var_0-episode0.png", "srpo-seed0-acc-noise_var_0-episode0.png"]
     summary = json.loads((root / "srpo-seed0" / "summary.json").read_text())
 
     # done runs are skipped; a run without summary resumes from its checkpoint and finishes
@@ -47,6 +50,8 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     (["acc", "seeds=a"], "integers"),
     (["acc", "budget=3"], "unknown option 'budget'"),
     (["acc", "srpo.lamda=2"], "srpo.lamda"),
+    (["acc", "render_episodes=-1"], "option 'render_episodes' = -1"),
+    (["highway", "video_format=avi"], "option 'video_format' = 'avi'"),
 ])
 def test_study_errors_before_training(tmp_path, argv, match):
     with pytest.raises(ConfigError, match=match):
