@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Creates ./.venv and installs torchrl-srpo with the exact, CI-tested dependency set.
-# Usage: bash scripts/bootstrap.sh [extra ...]   (extras: test, bench; default: test)
+# Usage: bash scripts/bootstrap.sh [extra ...]   (extras: test, bench, video; default: test)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extras="${*:-test}"

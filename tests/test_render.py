@@ -22,7 +22,9 @@ from torchrl_srpo.eval.render import (
     HighwayFrameRecorder,
     check_video_writer,
     count_video_frames,
+    highway_road,
     record_highway_episodes,
+    render_highway_scene,
 )
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
@@ -82,6 +84,23 @@ def test_frame_recorder_hands_rendering_back():
     assert "_automatic_rendering" not in vars(env)
     env.step(np.zeros(2))
     assert len(recorder.frames) == 4
+
+
+def test_a_state_given_as_numbers_is_drawn_as_highway_env_draws_it():
+    """The seam for other simulators: the same state gives the same pixels."""
+    env = SRPOHighwayEnv({"vehicles_count": 5, "simulation_frequency": 5})
+    env.reset(seed=3)
+    for _ in range(2):
+        env.step(np.array([0.5, 0.6]))  # the ego steers: its tyres are drawn turned
+    vehicles = env.road.vehicles
+    states = torch.tensor([[*v.position, v.heading, v.speed, v.action["steering"]] for v in vehicles])
+    crashed = [v.crashed for v in vehicles]
+    zoom = {"scaling": 20.0, "caption": "same"}  # 20 px/m: the tyres' angle shows
+    ours = render_highway_scene(highway_road(states, crashed=crashed), states[0, :2].tolist(), **zoom)
+    theirs = render_highway_scene(env.road, env.vehicle.position, **zoom)
+    assert np.array_equal(ours, theirs)
+    straight = render_highway_scene(highway_road(states[:, :4], crashed=crashed), states[0, :2].tolist(), **zoom)
+    assert not np.array_equal(straight, theirs)  # the comparison sees the tyres
 
 
 def test_missing_encoder_is_one_line_naming_the_package(monkeypatch):

@@ -44,6 +44,7 @@ __all__ = [
     "check_video_writer",
     "count_video_frames",
     "highway_env_of",
+    "highway_road",
     "record_highway_episodes",
     "render_highway_scene",
     "write_video",
@@ -115,6 +116,55 @@ def render_highway_scene(
     if caption is None:
         return np.ascontiguousarray(scene)
     return np.concatenate([_caption_strip(caption, size[0]), scene], 0)
+
+
+def highway_road(
+    vehicles: np.ndarray | torch.Tensor | Sequence[Sequence[float]],
+    lanes_count: int = 4,
+    crashed: Sequence[bool] | None = None,
+) -> Road:
+    """A highway-env ``Road`` (``highway-v0``'s straight lanes) holding vehicles given as plain numbers.
+
+    For drawing a state that does not come from highway-env, e.g. a batched simulator's, with
+    :func:`render_highway_scene`: the frame is drawn exactly as highway-env draws its own
+    state (the ego yellow with its tyres, the others blue, crashed vehicles red), so two
+    simulators' frames of the same state can be put side by side.
+
+    Args:
+        vehicles: one row per vehicle, the ego first: ``x, y`` [m], ``heading`` [rad],
+            ``speed`` [m/s] and optionally the front-wheel ``steering`` angle [rad] (the ego's
+            tyres are drawn turned by it).
+        lanes_count: lanes of the road (4 m wide, the first centred on ``y = 0``).
+        crashed: per vehicle, whether it is drawn as crashed.
+
+    Examples:
+        >>> from torchrl_srpo.envs.highway import SRPOHighwayEnv
+        >>> env = SRPOHighwayEnv({"vehicles_count": 3})
+        >>> _ = env.reset(seed=0)
+        >>> states = [[*v.position, v.heading, v.speed] for v in env.road.vehicles]
+        >>> rebuilt = render_highway_scene(highway_road(states), states[0][:2])
+        >>> bool((rebuilt == render_highway_scene(env.road, env.vehicle.position)).all())
+        True
+    """
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    rows = np.asarray(vehicles.cpu() if isinstance(vehicles, torch.Tensor) else vehicles, dtype=float)
+    rows = rows.reshape(-1, rows.shape[-1] if rows.size else 4)
+    if rows.shape[-1] not in (4, 5):
+        raise ValueError(f"highway_road: vehicles need 4 or 5 columns (x, y, heading, speed[, steering]), "
+                         f"got {rows.shape[-1]}")
+    road = Road(network=RoadNetwork.straight_road_network(lanes_count, speed_limit=30))
+    for index, row in enumerate(rows):
+        # the classes highway-v0 uses, which highway-env draws differently (colour, tyres)
+        kind = Vehicle if index == 0 else IDMVehicle
+        vehicle = kind(road, row[:2], heading=float(row[2]), speed=float(row[3]))
+        if rows.shape[-1] == 5:
+            vehicle.action["steering"] = float(row[4])
+        vehicle.crashed = bool(crashed[index]) if crashed is not None else False
+        road.vehicles.append(vehicle)
+    return road
 
 
 def _caption_strip(text: str, width: int) -> np.ndarray:
