@@ -375,8 +375,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("\n\n".join(format_table(*table) for table in tables))
     print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
     drawn = render_runs(runs, options)
-    if drawn:
-        print(f"{len(drawn)} episode figure(s) / clip(s), e.g. {drawn[0]}")
+    for folder in dict.fromkeys(path.parent for path in drawn):
+        print(f"episodes drawn: {sum(path.parent == folder for path in drawn)} files in {folder}")
     return rows
 
 

@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     drawn = evaluate.render_runs(first_seeds, drawing_options, out_dir=root / "episodes",
                                  conditions=[RENDERED_CONDITION[study.env]])
     if drawn:
-        print(f"episodes drawn, one per method: {drawn[0].parent}")
+        print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
     return rows
 
 

@@ -1,4 +1,6 @@
-"""Evaluation: ACC test conditions against the oracle, highway Table I metrics, episode statistics."""
+"""Evaluation: ACC test conditions against the oracle, highway Table I metrics, episode statistics,
+and what a policy does, drawn: highway clips (:mod:`~torchrl_srpo.eval.render`), ACC episode
+figures (:mod:`~torchrl_srpo.eval.episode_plots`)."""
 from __future__ import annotations
 
 from torchrl_srpo.eval.acc import (
@@ -9,6 +11,7 @@ from torchrl_srpo.eval.acc import (
     actor_as_policy,
     evaluate_acc,
 )
+from torchrl_srpo.eval.episode_plots import plot_acc_episodes, trace_acc_episode, write_acc_episode_figure
 from torchrl_srpo.eval.highway_metrics import (
     HIGHWAY_METRIC_TERMS,
     evaluate_highway,
@@ -16,6 +19,7 @@ from torchrl_srpo.eval.highway_metrics import (
     highway_violation_metrics,
 )
 from torchrl_srpo.eval.metrics import complete_episode_returns
+from torchrl_srpo.eval.render import highway_road, record_highway_episodes, render_highway_scene
 
 __all__ = [
     "ACC_CONDITIONS",
@@ -28,5 +32,11 @@ __all__ = [
     "evaluate_acc",
     "evaluate_highway",
     "highway_episode_violations",
+    "highway_road",
     "highway_violation_metrics",
+    "plot_acc_episodes",
+    "record_highway_episodes",
+    "render_highway_scene",
+    "trace_acc_episode",
+    "write_acc_episode_figure",
 ]
