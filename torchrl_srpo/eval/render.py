@@ -21,6 +21,7 @@ and writes one clip per episode, named by its return and Table I metrics.
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -150,11 +151,10 @@ def highway_road(
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 
-    rows = np.asarray(vehicles.cpu() if isinstance(vehicles, torch.Tensor) else vehicles, dtype=float)
-    rows = rows.reshape(-1, rows.shape[-1] if rows.size else 4)
-    if rows.shape[-1] not in (4, 5):
-        raise ValueError(f"highway_road: vehicles need 4 or 5 columns (x, y, heading, speed[, steering]), "
-                         f"got {rows.shape[-1]}")
+    rows = np.atleast_2d(np.asarray(vehicles.cpu() if isinstance(vehicles, torch.Tensor) else vehicles, dtype=float))
+    if rows.ndim != 2 or rows.shape[-1] not in (4, 5) or len(rows) == 0:
+        raise ValueError("highway_road: vehicles must be rows of x, y, heading, speed[, steering], the ego first; "
+                         f"got shape {list(rows.shape)}")
     road = Road(network=RoadNetwork.straight_road_network(lanes_count, speed_limit=30))
     for index, row in enumerate(rows):
         # the classes highway-v0 uses, which highway-env draws differently (colour, tyres)
@@ -170,24 +170,18 @@ def highway_road(
 def _caption_strip(text: str, width: int) -> np.ndarray:
     import pygame
 
-    if not pygame.font.get_init():
-        pygame.font.init()
-    font = _caption_font()
     strip = pygame.Surface((width, CAPTION_HEIGHT))
     strip.fill((255, 255, 255))
-    strip.blit(font.render(text, True, (0, 0, 0)), (4, 2))
+    strip.blit(_caption_font().render(text, True, (0, 0, 0)), (4, 2))
     return np.moveaxis(pygame.surfarray.array3d(strip), 0, 1)
 
 
-_FONT: list = []
-
-
+@functools.lru_cache(maxsize=1)
 def _caption_font():
     import pygame
 
-    if not _FONT:
-        _FONT.append(pygame.font.Font(None, CAPTION_HEIGHT))  # pygame's bundled default font
-    return _FONT[0]
+    pygame.font.init()
+    return pygame.font.Font(None, CAPTION_HEIGHT)  # the font that ships with pygame
 
 
 def highway_env_of(env: Any) -> AbstractEnv:
