@@ -258,6 +258,8 @@ class HighwayFrameRecorder:
         caption = f"{self.label}  t {seconds:4.1f} s   speed {speed:4.1f} m/s   return {self.episode_return:6.1f}"
         if env.vehicle.crashed:
             caption += "   CRASHED"
+        elif not env.vehicle.on_road:
+            caption += "   OFF THE ROAD"
         self.frames.append(render_highway_scene(env.road, env.vehicle.position, caption=caption.strip(),
                                                 **self.scene_kwargs))
 
