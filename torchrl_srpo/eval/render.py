@@ -12,8 +12,8 @@ would jump a car length and more between frames; :class:`HighwayFrameRecorder` h
 highway-env's per-frame rendering call (``_automatic_rendering``, made inside ``_simulate``)
 and draws every simulation frame, so a clip plays in real time at the simulation frequency.
 TorchRL's ``VideoRecorder`` is not used for a second reason: its MP4 writer needs
-``torchcodec``, which does not load beside this project's torch build; MP4s are written by
-``imageio-ffmpeg`` (its ffmpeg binary ships in the wheel), GIFs by Pillow.
+``torchcodec`` and the system's FFmpeg libraries; MP4s are written by ``imageio-ffmpeg`` (its
+ffmpeg binary ships in the wheel), GIFs by Pillow.
 
 :func:`record_highway_episodes` runs a policy on the task for a few episodes, the same
 episodes as :func:`~torchrl_srpo.eval.highway_metrics.evaluate_highway` with the same seed,
