@@ -204,16 +204,16 @@ def render_acc_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None =
 
     count, seed = options["render_episodes"], options["seed"]
     evaluated = CONDITION_SETS[options["conditions"]]
-    conditions = {name: evaluated[name] for name in (evaluated if conditions is None else conditions) if name in evaluated}
+    names = list(evaluated) if conditions is None else [name for name in conditions if name in evaluated]
     solved: dict[tuple, tuple] = {}  # (base task, condition) -> (config, scenarios, oracle actions)
     written = []
-    jobs = [(run, name) for run in runs for name in conditions]
+    jobs = [(run, name) for run in runs for name in names]
     for run, name in tqdm(jobs, desc="ACC: drawing episodes", unit="figure", disable=not options["progress"],
                           dynamic_ncols=True):
         base = to_dataclass(run.cfg.env.acc)
         key = (dataclasses.astuple(base), name)
         if key not in solved:
-            config = base.replace(**conditions[name])
+            config = base.replace(**evaluated[name])
             scenario = sample_scenarios(config, options["episodes"], seed=seed)  # the evaluation's scenarios
             drawn = scenario_episodes(scenario, range(count))
             actions = oracle_return(drawn, iterations=options["oracle_iterations"]).actions
