@@ -22,6 +22,7 @@ and writes one clip per episode, named by its return and Table I metrics.
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,6 +103,7 @@ def render_highway_scene(
         >>> frame.shape, frame.dtype.name
         ((168, 600, 3), 'uint8')
     """
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # never a window, whoever imported pygame first
     import pygame
     from highway_env.road.graphics import RoadGraphics, WorldSurface
 
