@@ -307,7 +307,8 @@ def check_video_writer(video_format: str) -> None:
 def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float) -> Path:
     """Writes ``frames`` (``uint8 [H, W, 3]``, all the same size) as an MP4 or a GIF, by ``path``'s suffix.
 
-    MP4 is H.264 (``yuv420p``, playable everywhere) by imageio-ffmpeg; GIF by Pillow.
+    MP4 is H.264 (``yuv420p``, playable everywhere) by imageio-ffmpeg; GIF by Pillow, which
+    stores identical consecutive frames as one frame shown as long (the timing is kept).
 
     Examples:
         >>> import tempfile
@@ -326,9 +327,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float) -> P
         from PIL import Image
 
         images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
-        # optimize=False: Pillow would otherwise merge identical consecutive frames.
-        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0,
-                       optimize=False)
+        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
         return path
     import imageio_ffmpeg
 
@@ -370,7 +369,8 @@ class HighwayEpisodeVideo:
         steps: agent steps in the episode.
         crashed: whether it ended in a collision or off the road.
         metrics: the episode's Table I metrics (per-step means, lower is better).
-        frames: frames in the clip.
+        frames: frames drawn (one per simulation frame, and the reset's); an MP4 holds them
+            all, a GIF may merge identical consecutive ones.
     """
 
     path: Path
