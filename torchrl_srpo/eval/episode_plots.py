@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig, observe, step_dynamics
+from torchrl_srpo.envs._acc_dynamics import ACCConfig, measure, observe, step_dynamics
 from torchrl_srpo.envs.oracle import ACCScenario, oracle_return
 
 if TYPE_CHECKING:
@@ -153,9 +153,8 @@ def trace_acc_episode(
         if policy is not None:
             observation = observe(state, scenario.perception_noise[:, t], params)
             action = policy(observation).reshape(1).to(state.dtype)
-            # the gap the policy saw, in metres (the observation may be normalised)
-            seen = observe(state, scenario.perception_noise[:, t], params._replace(normalize_observation=False))
-            measured.append(seen[0, 0])
+            # the gap the policy saw, in metres (the same draw, before any normalisation)
+            measured.append(measure(state, scenario.perception_noise[:, t], params)[0, 0])
         else:
             action = actions[:, t].reshape(1)
             measured.append(state[0, 0])
