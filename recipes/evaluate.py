@@ -355,6 +355,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
     runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
     if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):
+        if options["render_episodes"] > options["highway_episodes"]:
+            raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
+                              f"so at most 'highway_episodes' = {options['highway_episodes']} on highway")
         check_encoder(options["video_format"])
     progress = bool(options["progress"])
     acc_runs = [run for run in runs if run.env_name == "acc"]

@@ -195,8 +195,10 @@ def test_bad_render_options_stop_before_any_work(tmp_path, option, match):
 
 def test_missing_encoder_stops_evaluate_before_any_work(tmp_path, monkeypatch):
     run_dir = highway_run(tmp_path / "highway-run")
-    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
     out = tmp_path / "never.csv"
+    with pytest.raises(ConfigError, match="'render_episodes' = 3: .* at most 'highway_episodes' = 2 on highway"):
+        evaluate.main([str(run_dir), "render_episodes=3", "highway_episodes=2", f"out={out}"])
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
     with pytest.raises(ConfigError, match="option 'video_format' = 'mp4': .*needs the package imageio-ffmpeg"):
         evaluate.main([str(run_dir), "render_episodes=1", f"out={out}"])
     assert not out.exists()
