@@ -193,7 +193,7 @@ def test_bad_render_options_stop_before_any_work(tmp_path, option, match):
         evaluate.main([str(tmp_path / "not-loaded-yet"), option])
 
 
-def test_missing_encoder_stops_evaluate_before_any_work(tmp_path, monkeypatch):
+def test_highway_render_errors_stop_evaluate_before_any_work(tmp_path, monkeypatch):
     run_dir = highway_run(tmp_path / "highway-run")
     out = tmp_path / "never.csv"
     with pytest.raises(ConfigError, match="'render_episodes' = 3: .* at most 'highway_episodes' = 2 on highway"):
