@@ -171,3 +171,25 @@ def test_spawn_statistics_match_highway_env():
         assert ks_2samp(ours[name], theirs[name]).pvalue > 0.01, name
     np.testing.assert_allclose(ours["traffic_speed"].min(), 21.0, atol=0.05)
     np.testing.assert_allclose(ours["traffic_speed"].max(), 24.0, atol=0.05)
+
+
+def test_batched_evaluation_agrees_with_highway_env_on_a_fixed_policy():
+    from torchrl_srpo.eval.highway_metrics import highway_episodes
+
+    def keep_lane(td):
+        observation = td["observation"].reshape(*td.batch_size, -1, 4)[..., 0, :]
+        lane_y = torch.round(observation[..., 1] / 4) * 4
+        steering = (-0.02 * (observation[..., 1] - lane_y) - 0.05 * observation[..., 3]) / 0.2
+        acceleration = 0.5 * (27 - observation[..., 2]) / 6
+        return td.set("action", torch.stack((acceleration, steering), -1).clamp(-1, 1))
+
+    config = HighwayConfig(duration=10)
+    ours = highway_episodes(keep_lane, config, episodes=30, adversarial=False, backend="batched", seed=0)
+    theirs = highway_episodes(keep_lane, config, episodes=30, adversarial=False, backend="highway_env", seed=0)
+    assert ours["steps"].numel() == theirs["steps"].numel() == 30
+    assert (ours["steps"] <= 10).all()
+    # different traffic draws, same task: the means agree within a few standard errors
+    for name in ("return", "steps", "velocity_violation"):
+        a, b = ours[name].double(), theirs[name].double()
+        standard_error = (a.var() / a.numel() + b.var() / b.numel()).sqrt()
+        assert (a.mean() - b.mean()).abs() <= 4 * standard_error + 1e-9, name

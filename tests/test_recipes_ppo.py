@@ -145,12 +145,16 @@ def test_sigkill_loses_at_most_one_interval(tmp_path):
     assert [int(r["iteration"]) for r in rows] == list(range(1, saved_iteration + 3))
 
 
-def test_ppo_srpo_on_highway_smoke(tmp_path):
+@pytest.mark.parametrize("backend, num_envs", [("highway_env", 1), ("batched", 4)])
+def test_ppo_srpo_on_highway_smoke(tmp_path, backend, num_envs):
     summary = ppo_srpo.main([
-        "env.name=highway", "env.num_envs=1", "env.highway.duration=5", "collector.total_frames=10",
+        "env.name=highway", f"env.num_envs={num_envs}", "env.highway.duration=5",
+        f"env.highway.backend={backend}", f"collector.total_frames={5 * num_envs}",
         "eval.episodes=16", "run.progress=false", f"run.root={tmp_path}", "run.name=highway",
     ])
-    assert summary["env"] == "highway" and summary["frames"] == 10
+    assert summary["env"] == "highway" and summary["frames"] == 5 * num_envs
+    trained_on = "batched highway-v0 simulator" if backend == "batched" else "highway-env (evaluated"
+    assert trained_on in summary["simulator"] and "evaluated on highway-env" in summary["simulator"]
     assert set(summary["final_eval"]) == {"nominal", "adversarial"}
     for metrics in summary["final_eval"].values():
         assert metrics["episodes"] == 1 and metrics["distance_violation_mean"] >= 0

@@ -32,6 +32,7 @@ from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv, HighwayScenes
 
 __all__ = [
     "AlignmentReport",
+    "side_by_side",
     "NoiseTable",
     "align_episodes",
     "lane_keeping_action",
@@ -303,6 +304,30 @@ def align_episodes(
     for env in envs:
         env.close()
     return report
+
+
+def side_by_side(highway_env: SRPOHighwayEnv, batched: BatchedHighwayEnv, index: int = 0) -> np.ndarray:
+    """One frame of a highway-env scene above the batched env's scene ``index``, same renderer.
+
+    For looking at a divergence: after :func:`scenes_from_highway_envs` both halves are
+    pixel-identical; after stepping, any difference shows where the states part.
+
+    Examples:
+        >>> env = SRPOHighwayEnv({"vehicles_count": 3})
+        >>> _ = env.reset(seed=0)
+        >>> batched = BatchedHighwayEnv(HighwayConfig(vehicles_count=3), batch_size=1)
+        >>> batched.set_scenes(scenes_from_highway_envs([env]))
+        >>> frame = side_by_side(env, batched)
+        >>> top, bottom = frame[:168], frame[168:]
+        >>> bool((top[18:] == bottom[18:]).all())
+        True
+    """
+    from torchrl_srpo.eval.render import render_highway_scene
+
+    live = highway_env.unwrapped
+    top = render_highway_scene(live.road, live.vehicle.position, caption="highway-env")
+    bottom = batched.render_scene(index, caption="BatchedHighwayEnv")
+    return np.concatenate((top, bottom), axis=0)
 
 
 def _count_events(events: dict[str, int], before: list[dict], after: list[dict], info: dict) -> None:

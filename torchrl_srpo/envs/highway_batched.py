@@ -12,7 +12,7 @@ highway-env stays the judge of every published highway number: train here, evalu
 
 Examples:
     >>> env = BatchedHighwayEnv(HighwayConfig(vehicles_count=4), batch_size=3, seed=0)
-    >>> td = env.rollout(2)
+    >>> td = env.rollout(2, break_when_any_done=False)
     >>> td["next", "reward_terms", "crash"].shape
     torch.Size([3, 2, 1])
     >>> td["observation"].shape
@@ -302,6 +302,31 @@ class BatchedHighwayEnv(EnvBase):
             }
         )
         return out
+
+    def render_scene(self, index: int = 0, caption: str | None = None, **kwargs) -> "np.ndarray":
+        """Top-down frame of scene ``index``, drawn by highway-env's own renderer.
+
+        The same drawing as highway-env's (:func:`torchrl_srpo.eval.render.render_highway_scene`),
+        so a frame of this env and one of highway-env in the same state can be compared pixel
+        by pixel (:func:`torchrl_srpo.envs.highway_alignment.side_by_side`).
+
+        Returns:
+            ``uint8`` ``[H, W, 3]``.
+
+        Examples:
+            >>> BatchedHighwayEnv(batch_size=2, seed=0).render_scene(1).shape
+            (150, 600, 3)
+        """
+        from torchrl_srpo.eval.render import highway_road, render_highway_scene
+
+        s = self.scenes
+        if not 0 <= index < s.batch_size:
+            raise IndexError(f"BatchedHighwayEnv.render_scene: index {index} out of range for {s.batch_size} scenes")
+        rows = torch.stack(
+            (s.x[index], s.y[index], s.heading[index], s.speed[index], s.ego_steering[index].expand_as(s.x[index])), -1
+        )
+        road = highway_road(rows.double(), lanes_count=self.config.lanes_count, crashed=s.crashed[index].tolist())
+        return render_highway_scene(road, rows[0, :2].tolist(), caption=caption, **kwargs)
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))

@@ -51,6 +51,8 @@ def highway_episode_violations(
     reward_terms_key: NestedKey = ("next", "reward_terms"),
     done_key: NestedKey = ("next", "done"),
     include_incomplete: bool = True,
+    first_episode_only: bool = False,
+    reward_key: NestedKey = ("next", "reward"),
 ) -> dict[str, torch.Tensor]:
     """Per-episode, per-step mean of each Table I metric in a collected TensorDict.
 
@@ -62,10 +64,14 @@ def highway_episode_violations(
         done_key: the end-of-episode flags.
         include_incomplete: keep the trailing episode of each row that has no
             done flag yet (otherwise it is dropped).
+        first_episode_only: keep only the first episode of each row (e.g. a batched env's
+            rollout, whose rows auto-reset after their first episode).
+        reward_key: the reward; its per-episode sum is returned as ``"return"`` when present.
 
     Returns:
-        ``{metric_name: tensor [num_episodes]}`` plus ``"steps"`` (episode lengths)
-        and ``"crashed"`` (1.0 where any step of the episode crashed or left the road).
+        ``{metric_name: tensor [num_episodes]}`` plus ``"steps"`` (episode lengths),
+        ``"crashed"`` (1.0 where any step of the episode crashed or left the road) and,
+        when the rollout holds ``reward_key``, ``"return"`` (undiscounted).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -91,6 +97,8 @@ def highway_episode_violations(
     row_offset = torch.arange(num_rows, device=done.device).unsqueeze(-1) * time_steps
     episode_id = (episode_in_row + row_offset).reshape(-1)
     keep = torch.ones_like(episode_id, dtype=torch.bool) if include_incomplete else complete.reshape(-1)
+    if first_episode_only:
+        keep = keep & (episode_in_row == 0).reshape(-1)
 
     def per_episode_sum(values: torch.Tensor) -> torch.Tensor:
         flat = values.reshape(-1).to(torch.float64)
@@ -125,6 +133,9 @@ def highway_episode_violations(
         torch.float64
     )
     result["steps"] = counts
+    reward = rollout.get(reward_key, None)
+    if reward is not None:
+        result["return"] = per_episode_sum(reward.reshape(num_rows, time_steps))[present]
     return result
 
 
@@ -145,7 +156,8 @@ def highway_violation_metrics(
     Returns:
         ``{f"{metric}_mean", f"{metric}_std"}`` for the four metrics of
         :data:`HIGHWAY_METRIC_TERMS`, plus ``"crash_rate"`` (episodes ending in a
-        collision or off-road), ``"episode_length_mean"`` and ``"episodes"``.
+        collision or off-road), ``"episode_length_mean"``, ``"episodes"`` and, when the
+        rollout holds the reward, ``"return_mean"`` / ``"return_std"``.
 
     Examples:
         >>> from torchrl_srpo.envs.highway import HighwayConfig, make_highway_env
@@ -155,19 +167,10 @@ def highway_violation_metrics(
         ['crash_rate', 'distance_violation_mean']
     """
     episodes = highway_episode_violations(rollout, reward_terms_key, done_key, include_incomplete)
-    num_episodes = episodes["steps"].numel()
-    metrics: dict[str, float] = {}
-    for metric in HIGHWAY_METRIC_TERMS:
-        values = episodes[metric]
-        metrics[f"{metric}_mean"] = values.mean().item()
-        metrics[f"{metric}_std"] = values.std().item() if num_episodes > 1 else 0.0
-    metrics["crash_rate"] = episodes["crashed"].mean().item()
-    metrics["episode_length_mean"] = episodes["steps"].mean().item()
-    metrics["episodes"] = float(num_episodes)
-    return metrics
+    return _summarise(episodes)
 
 
-def evaluate_highway(
+def highway_episodes(
     policy: Callable[[TensorDictBase], TensorDictBase],
     config: HighwayConfig | None = None,
     episodes: int = 10,
@@ -176,38 +179,32 @@ def evaluate_highway(
     max_steps: int | None = None,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     reward_terms_key: NestedKey = "reward_terms",
-) -> dict[str, float]:
-    """Run ``policy`` for ``episodes`` episodes on the highway task and return the Table I metrics.
+    backend: str = "highway_env",
+) -> dict[str, torch.Tensor]:
+    """Run ``policy`` for ``episodes`` episodes and return the per-episode values of
+    :func:`highway_episode_violations` (Table I metrics, crash, length, return).
 
-    Args:
-        policy: maps a TensorDict holding ``"observation"`` to one holding
-            ``"action"`` (e.g. a ``TensorDictModule`` or a probabilistic actor).
-        config: a :class:`~torchrl_srpo.envs.highway.HighwayConfig`; ``None`` gives the paper's.
-        episodes: number of evaluation episodes (each starts from a fresh reset).
-        adversarial: evaluate on the perturbed test env (the paper's Table I) or the nominal one.
-        seed: seeds the simulator once before the first episode.
-        max_steps: per-episode step cap; defaults to the episode duration in agent steps.
-        exploration_type: exploration mode of the policy during evaluation.
-        reward_terms_key: where the env writes its reward terms.
-
-    Returns:
-        The dict of :func:`highway_violation_metrics`.
-
-    Examples:
-        >>> from torchrl_srpo.envs.highway import HighwayConfig
-        >>> def brake_gently(td):
-        ...     return td.set("action", torch.tensor([-0.1, 0.0]))
-        >>> metrics = evaluate_highway(brake_gently, HighwayConfig(duration=2), episodes=2)
-        >>> metrics["episodes"]
-        2.0
+    Args: as :func:`evaluate_highway`.
     """
     from torchrl_srpo.envs.highway import HighwayConfig, make_highway_env
 
     if episodes < 1:
         raise ValueError(f"evaluate_highway: episodes must be >= 1, got {episodes}")
+    if backend not in ("highway_env", "batched"):
+        raise ValueError(f"evaluate_highway: backend must be 'highway_env' or 'batched', got {backend!r}")
     config = HighwayConfig() if config is None else config
     if max_steps is None:
         max_steps = config.duration * config.policy_frequency
+    terms_key = ("next", *_as_tuple(reward_terms_key))
+    if backend == "batched":
+        from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+        env = BatchedHighwayEnv(config, batch_size=episodes, adversarial=adversarial, seed=seed,
+                                reward_terms_key=reward_terms_key)
+        with torch.no_grad(), set_exploration_type(exploration_type):
+            rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+        rollout["next", "done"][:, -1] = True  # close episodes cut by max_steps
+        return highway_episode_violations(rollout, terms_key, ("next", "done"), first_episode_only=True)
     env = make_highway_env(
         config, adversarial=adversarial, seed=seed, reward_terms_key=reward_terms_key
     )
@@ -223,8 +220,66 @@ def evaluate_highway(
     # their final done flag, and an episode cut by max_steps is closed explicitly.
     for rollout in rollouts:
         rollout["next", "done"][-1] = True
-    return highway_violation_metrics(
-        torch.cat(rollouts, 0),
-        reward_terms_key=("next", *_as_tuple(reward_terms_key)),
-        done_key=("next", "done"),
-    )
+    return highway_episode_violations(torch.cat(rollouts, 0), terms_key, ("next", "done"))
+
+
+def evaluate_highway(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    config: HighwayConfig | None = None,
+    episodes: int = 10,
+    adversarial: bool = True,
+    seed: int | None = 0,
+    max_steps: int | None = None,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    reward_terms_key: NestedKey = "reward_terms",
+    backend: str = "highway_env",
+) -> dict[str, float]:
+    """Run ``policy`` for ``episodes`` episodes on the highway task and return the Table I metrics.
+
+    Args:
+        policy: maps a TensorDict holding ``"observation"`` to one holding
+            ``"action"`` (e.g. a ``TensorDictModule`` or a probabilistic actor).
+        config: a :class:`~torchrl_srpo.envs.highway.HighwayConfig`; ``None`` gives the paper's.
+        episodes: number of evaluation episodes (each starts from a fresh reset).
+        adversarial: evaluate on the perturbed test env (the paper's Table I) or the nominal one.
+        seed: seeds the simulator once before the first episode.
+        max_steps: per-episode step cap; defaults to the episode duration in agent steps.
+        exploration_type: exploration mode of the policy during evaluation.
+        reward_terms_key: where the env writes its reward terms.
+        backend: ``"highway_env"`` (default: highway-env itself, the judge of every published
+            number) or ``"batched"`` (all episodes at once in a
+            :class:`~torchrl_srpo.envs.highway_batched.BatchedHighwayEnv`, each row's first
+            episode).
+
+    Returns:
+        The dict of :func:`highway_violation_metrics`.
+
+    Examples:
+        >>> from torchrl_srpo.envs.highway import HighwayConfig
+        >>> def brake_gently(td):
+        ...     return td.set("action", torch.tensor([-0.1, 0.0]).expand(*td.batch_size, 2))
+        >>> metrics = evaluate_highway(brake_gently, HighwayConfig(duration=2), episodes=2)
+        >>> metrics["episodes"]
+        2.0
+        >>> evaluate_highway(brake_gently, HighwayConfig(duration=2), episodes=3, backend="batched")["episodes"]
+        3.0
+    """
+    per_episode = highway_episodes(policy, config, episodes, adversarial, seed, max_steps, exploration_type,
+                                   reward_terms_key, backend)
+    return _summarise(per_episode)
+
+
+def _summarise(episodes: dict[str, torch.Tensor]) -> dict[str, float]:
+    num_episodes = episodes["steps"].numel()
+    metrics: dict[str, float] = {}
+    for metric in HIGHWAY_METRIC_TERMS:
+        values = episodes[metric]
+        metrics[f"{metric}_mean"] = values.mean().item()
+        metrics[f"{metric}_std"] = values.std().item() if num_episodes > 1 else 0.0
+    if "return" in episodes:
+        metrics["return_mean"] = episodes["return"].mean().item()
+        metrics["return_std"] = episodes["return"].std().item() if num_episodes > 1 else 0.0
+    metrics["crash_rate"] = episodes["crashed"].mean().item()
+    metrics["episode_length_mean"] = episodes["steps"].mean().item()
+    metrics["episodes"] = float(num_episodes)
+    return metrics
