@@ -70,8 +70,8 @@ STUDIES: dict[str, Study] = {
         "Sec. VI-A (highway-v0): training curves (Fig. 3) and the Table I violation metrics on the "
         "nominal and the adversarial test env",
         env="highway",
-        # highway-v0 steps ~25-70 times a second: 2 worker processes, 40-step episodes.
-        overrides=("env.num_envs=2", "collector.total_frames=20000"),
+        # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
+        overrides=("env.num_envs=64", "collector.total_frames=300000"),
     ),
 }
 
