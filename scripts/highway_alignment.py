@@ -2,6 +2,7 @@
 
     python scripts/highway_alignment.py                       # all cells; resumes finished ones
     python scripts/highway_alignment.py --scenes 70 --out docs/results/highway_alignment.json
+    python scripts/highway_alignment.py --report          # the markdown tables of a finished run
 
 For 8 and 20 vehicles, nominal and adversarial, and each ego action sequence (random, zero,
 lane keeping), ``--scenes`` highway-env resets are copied into one BatchedHighwayEnv and both
@@ -33,6 +34,41 @@ def _save(path: Path, results: dict) -> None:
     os.replace(tmp, path)
 
 
+def markdown_report(results: dict) -> str:
+    """Markdown tables of a results file: one row per cell, then the spawn KS p-values."""
+    lines = [
+        "| setting | ego actions | precision | scenes agreeing | steps | max state error | "
+        "traffic lane changes (aborts) | traffic crashes | impacts |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    order = {f"{v} vehicles, {'adversarial' if a else 'nominal'}": i for i, (v, a) in enumerate(SETTINGS)}
+
+    def rank(item):
+        setting, policy, precision = item[0].rsplit(", ", 2)
+        return order.get(setting, 99), precision != "float64", POLICIES.index(policy) if policy in POLICIES else 9
+
+    for name, cell in sorted(results.get("cells", {}).items(), key=rank):
+        setting, policy, precision = name.rsplit(", ", 2)
+        state = max(v for k, v in cell["max_error"].items() if k.startswith("state_"))
+        e = cell["events"]
+        lines.append(
+            f"| {setting} | {policy} | {precision} | {cell['agreeing']}/{cell['scenes']} | {cell['steps']} | "
+            f"{state:.1e} | {e.get('lane_change_starts', 0)} ({e.get('lane_change_aborts', 0)}) | "
+            f"{e.get('traffic_crashes', 0)} | {e.get('impacts', 0)} |"
+        )
+    cells = results.get("cells", {})
+    total = sum(c["scenes"] for n, c in cells.items() if n.endswith("float64"))
+    agree = sum(c["agreeing"] for n, c in cells.items() if n.endswith("float64"))
+    lines.append(f"\nfloat64: {agree}/{total} scenes agree step by step ({100 * agree / max(total, 1):.1f} %).")
+    spawn = results.get("spawn_ks", {})
+    if spawn:
+        names = list(next(iter(spawn.values())))
+        lines += ["", "| spawn KS p-value | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+        for key, values in spawn.items():
+            lines.append(f"| {key} | " + " | ".join(f"{values[n]:.3f}" for n in names) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=70, help="scenes per (setting, policy) cell, float64")
@@ -40,7 +76,13 @@ def main() -> None:
     parser.add_argument("--resets", type=int, default=2000, help="resets per simulator for the KS tests")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs/results/highway_alignment.json"))
+    parser.add_argument("--report", action="store_true", help="print the tables of --out and exit")
     args = parser.parse_args()
+    if args.report:
+        if not args.out.exists():
+            parser.error(f"--report: {args.out} does not exist; run the alignment first")
+        print(markdown_report(json.loads(args.out.read_text())))
+        return
     for name in ("scenes", "float32_scenes", "resets"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

@@ -1,6 +1,7 @@
 """Does a policy trained on the batched highway-v0 score the same on highway-env itself?
 
     python scripts/highway_transfer.py runs/<highway run> --episodes 100 --out docs/results/highway_transfer.json
+    python scripts/highway_transfer.py lane_keeping --episodes 100     # a fixed controller instead
 
 Evaluates the run's deterministic policy on the nominal and the adversarial test env of both
 simulators (``--episodes`` each, same seed), and for the return, the crash rate, the episode
@@ -21,9 +22,19 @@ import numpy as np
 import torch
 from scipy import stats
 
+from torchrl_srpo.envs._highway_config import HighwayConfig
 from torchrl_srpo.eval.checkpoints import load_run
 from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS, highway_episodes
 from torchrl_srpo.training.config import to_dataclass
+
+def lane_keeping_policy(td):
+    """The alignment tests' lane-keeping P-controller (``lane_keeping_action``), batched."""
+    ego = td["observation"].reshape(*td.batch_size, -1, 4)[..., 0, :].double()
+    lane_y = torch.round(ego[..., 1] / 4) * 4
+    steering = (-0.02 * (ego[..., 1] - lane_y) - 0.05 * ego[..., 3]) / 0.2
+    acceleration = 0.5 * (27.0 - ego[..., 2]) / 6.0
+    return td.set("action", torch.stack((acceleration, steering), -1).clamp(-1, 1).float())
+
 
 QUANTITIES = ("return", "crashed", "steps", *HIGHWAY_METRIC_TERMS)
 
@@ -38,31 +49,35 @@ def interval(values: np.ndarray) -> tuple[float, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", type=Path)
+    parser.add_argument("run", type=Path, help="a highway run directory, or 'lane_keeping' for a fixed controller")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=10_000)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     if args.episodes < 2:
         parser.error(f"--episodes must be >= 2, got {args.episodes}")
-    try:
-        run = load_run(args.run)
-    except (FileNotFoundError, ValueError) as err:
-        sys.exit(f"highway_transfer: {err}")
-    if run.cfg.env.name != "highway":
-        sys.exit(f"highway_transfer: {args.run} trained on {run.cfg.env.name!r}, not highway")
     torch.set_num_threads(1)
-    config = to_dataclass(run.cfg.env.highway)
-    results = {"run": str(args.run), "method": run.method, "frames": run.progress.get("frames"),
+    if str(args.run) == "lane_keeping":
+        config, policy, method, frames = HighwayConfig(), lane_keeping_policy, "lane-keeping controller", 0
+    else:
+        try:
+            run = load_run(args.run)
+        except (FileNotFoundError, ValueError) as err:
+            sys.exit(f"highway_transfer: {err}")
+        if run.cfg.env.name != "highway":
+            sys.exit(f"highway_transfer: {args.run} trained on {run.cfg.env.name!r}, not highway")
+        config, policy = to_dataclass(run.cfg.env.highway), run.actor
+        method, frames = run.method, run.progress.get("frames")
+    results = {"run": str(args.run), "method": method, "frames": frames,
                "episodes": args.episodes, "seed": args.seed,
                "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
                "command": "python scripts/highway_transfer.py " + " ".join(sys.argv[1:])}
-    print(f"{run.method}, {run.progress.get('frames'):,} frames, trained on the batched env; "
+    print(f"{method}, {frames:,} frames trained on the batched env; "
           f"{args.episodes} deterministic episodes per cell, 95 % t-intervals")
     for condition, adversarial in (("nominal", False), ("adversarial", True)):
         per_backend = {
             backend: {k: v.numpy() for k, v in highway_episodes(
-                run.actor, config, episodes=args.episodes, adversarial=adversarial, seed=args.seed,
+                policy, config, episodes=args.episodes, adversarial=adversarial, seed=args.seed,
                 backend=backend).items()}
             for backend in ("batched", "highway_env")
         }
@@ -73,7 +88,7 @@ def main() -> None:
             (m1, lo1, hi1), (m2, lo2, hi2) = interval(ours), interval(theirs)
             inside = lo1 <= m2 <= hi1
             p = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue) if ours.std() + theirs.std() > 0 else 1.0
-            rows[name] = {"batched": [m1, lo1, hi1], "highway_env": [m2, lo2, hi2], "inside": inside, "welch_p": p}
+            rows[name] = {"batched": [m1, lo1, hi1], "highway_env": [m2, lo2, hi2], "inside": bool(inside), "welch_p": p}
             print(f"{'':12s} {name:24s} {m1:9.3f} [{lo1:7.3f}, {hi1:7.3f}] {m2:9.3f} [{lo2:7.3f}, {hi2:7.3f}]"
                   f"  {'yes' if inside else 'NO ':3s}   {p:.3f}")
         results[condition] = rows

@@ -193,3 +193,23 @@ def test_batched_evaluation_agrees_with_highway_env_on_a_fixed_policy():
         a, b = ours[name].double(), theirs[name].double()
         standard_error = (a.var() / a.numel() + b.var() / b.numel()).sqrt()
         assert (a.mean() - b.mean()).abs() <= 4 * standard_error + 1e-9, name
+
+
+def test_staged_traffic_collisions_match_highway_env():
+    """Traffic-traffic crashes and a vehicle in several predicted collisions (the last pair in
+    highway-env's loop order sets its impact): rare in random scenes, so staged here."""
+
+    def stage(env, scene):
+        road = env.unwrapped.road
+        ego, *traffic = road.vehicles
+        ego.position[:] = [0.0, 0.0]
+        base = 300.0 + 7.0 * scene
+        placements = [(base, 4.0, 20.0), (base + 5.2, 4.0, 10.0), (base + 2.0, 6.6, 15.0), (base + 60, 8.0, 30.0)]
+        for vehicle, (x, y, speed) in zip(traffic, placements):
+            vehicle.position[:] = [x, y]
+            vehicle.speed = speed
+            vehicle.heading = 0.05 * (scene % 3 - 1)
+
+    report = align_episodes(scenes=4, vehicles_count=4, policy="zero", seed=8, steps=4, prepare=stage)
+    assert report.divergences == [] and report.agreeing == 4
+    assert report.events["traffic_crashes"] >= 8 and report.events["impacts"] >= 4

@@ -195,6 +195,7 @@ def align_episodes(
     rtol: float | None = None,
     atol: float | None = None,
     progress: bool = False,
+    prepare: Callable[[SRPOHighwayEnv, int], None] | None = None,
 ) -> AlignmentReport:
     """Reset ``scenes`` highway-env scenes, copy them into one :class:`BatchedHighwayEnv`, step both.
 
@@ -211,6 +212,9 @@ def align_episodes(
         config: base task config (default: the paper's).
         rtol, atol: tolerances (default 1e-6 / 1e-6 in float64, 1e-3 / 1e-3 in float32).
         progress: show a tqdm bar.
+        prepare: ``prepare(env, scene)`` edits each highway-env scene after its reset, before
+            it is copied (e.g. to stage a collision); lanes and the observation are then
+            recomputed from the edited state.
 
     Returns:
         An :class:`AlignmentReport`.
@@ -230,6 +234,12 @@ def align_episodes(
 
     envs = [SRPOHighwayEnv(config=highway_env_config(config, adversarial=adversarial)) for _ in range(scenes)]
     observations = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
+    if prepare is not None:
+        for k, env in enumerate(envs):
+            prepare(env, k)
+            for vehicle in env.unwrapped.road.vehicles:
+                vehicle.on_state_update()
+            observations[k] = env.unwrapped._format_observation(env.unwrapped.observation_type.observe())
     noise = None
     if adversarial:
         a = config.adversary
