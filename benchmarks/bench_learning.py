@@ -102,7 +102,8 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
     shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
     loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
+    train_loss = builders.maybe_compile(loss, cfg.compile)
     collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device)
     curve, frames, iteration, best = [], 0, 0, -math.inf
     reached = False
@@ -110,7 +111,7 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     for data in collector:
         if shaping is not None:
             data = shaping(data)
-        builders.ppo_update(loss, optimizer, data, cfg.ppo)
+        builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
         if reference is not None:
             reference.step()
         iteration += 1

@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
     shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
     loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
+    train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
     state = {"actor": actor, "critic": critic, "optimizer": optimizer, "reference": reference}
 
     progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         t0 = time.perf_counter()
         if shaping is not None:
             data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-        losses = builders.ppo_update(loss, optimizer, data, cfg.ppo)
+        losses = builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
         if reference is not None:
             reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
         loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,

@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,
                                            keys=builders.ADVERSARY_KEYS),
     }
-    optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr) for name, loss in players.items()}
+    optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True) for name, loss in players.items()}
+    train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
     state = {"actor": actor, "critic": critic, "adversary": adversary, "adversary_critic": adversary_critic,
              "optimizer": optimizers["protagonist"], "adversary_optimizer": optimizers["adversary"],
              "reference": reference}
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         player = builders.rarl_player(progress["iteration"], cfg.rarl)
         if player == "protagonist" and shaping is not None:
             data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-        losses = builders.ppo_update(players[player], optimizers[player], data, cfg.ppo)
+        losses = builders.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
         if player == "protagonist" and reference is not None:
             reference.step()
         loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), "adversary_turn": int(player == "adversary"),

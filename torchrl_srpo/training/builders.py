@@ -42,12 +42,15 @@ __all__ = [
     "make_sac_actor_critic",
     "make_sac_loss",
     "make_srpo",
+    "maybe_compile",
+    "ppo_minibatch_keys",
     "ppo_update",
     "rarl_player",
     "sac_update",
 ]
 
 SHAPED_REWARD_KEY = "shaped_reward"
+PPO_LOGGED_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
 
 def setup_torch(cfg: Any) -> None:
@@ -55,6 +58,24 @@ def setup_torch(cfg: Any) -> None:
     torch.manual_seed(cfg.seed)
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
+
+
+def maybe_compile(loss: nn.Module, enabled: bool) -> nn.Module:
+    """``torch.compile(loss)`` when ``enabled`` (the ``compile`` config key), else ``loss`` itself.
+
+    Only the loss's ``forward`` (and, through AOTAutograd, its backward) is compiled: the
+    compiled module reads and writes the same parameters, and its attributes
+    (``value_estimator``, ``tensor_keys``, ...) are those of ``loss``, so the update functions
+    take either. Keep checkpointing ``loss`` itself (the compiled module's ``state_dict`` keys
+    carry a ``_orig_mod.`` prefix). The first call compiles (tens of seconds on CPU), and that
+    counts in the run's wall time; ``benchmarks/bench_updates.py`` measures when it pays off.
+
+    Examples:
+        >>> loss = nn.Linear(2, 1)
+        >>> maybe_compile(loss, False) is loss
+        True
+    """
+    return torch.compile(loss) if enabled else loss
 
 
 def episode_steps(env_cfg: Any) -> int:
@@ -195,6 +216,10 @@ def make_ppo_loss(
 ) -> ClipPPOLoss:
     """``ClipPPOLoss`` with GAE; with ``shaped=True`` GAE reads ``("next", "shaped_reward")``.
 
+    The loss is not functional (``functional=False``: PPO has no target networks, so there are
+    no parameter copies to swap into the modules at each call) and does not compute the
+    explained variance we do not log; the objective is the stock one.
+
     ``keys`` (e.g. :data:`ADVERSARY_KEYS`) points the loss and its GAE at another player's
     action, log-prob, reward, value, advantage and value-target entries.
     """
@@ -206,6 +231,8 @@ def make_ppo_loss(
         entropy_coeff=ppo_cfg.entropy_coef,
         critic_coeff=ppo_cfg.critic_coef,
         normalize_advantage=True,
+        functional=False,  # no target networks: skip swapping parameter copies in at every call
+        log_explained_variance=False,  # a diagnostic we do not log
     )
     if keys is not None:
         loss.set_keys(action=keys.action, sample_log_prob=keys.log_prob, reward=keys.reward, value=keys.value,
@@ -243,6 +270,31 @@ def make_collector(
     )
 
 
+def _estimate_advantage(loss: ClipPPOLoss, data: TensorDictBase) -> None:
+    """Writes the loss's value estimator's advantage and value target into ``data``, without gradients."""
+    with torch.no_grad():
+        if loss.functional:
+            loss.value_estimator(data, params=loss.critic_network_params,
+                                 target_params=loss.target_critic_network_params)
+        else:
+            loss.value_estimator(data)
+
+
+def ppo_minibatch_keys(loss: ClipPPOLoss) -> list[NestedKey]:
+    """The entries of a batch that ``loss`` reads once the advantage is computed.
+
+    Minibatches of only these entries are what :func:`ppo_update` indexes each step: the
+    collector's batch holds ~3x more (rewards, done flags, ``"next"``, SRPO's entries).
+    """
+    keys = loss.tensor_keys
+    wanted = [*loss.actor_network.in_keys, keys.action, keys.sample_log_prob, keys.advantage, keys.value_target]
+    if loss.critic_network is not None:
+        wanted += list(loss.critic_network.in_keys)
+    if getattr(loss, "clip_value", None):
+        wanted.append(keys.value)
+    return list(dict.fromkeys(wanted))  # ordered, without duplicates
+
+
 def ppo_update(
     loss: ClipPPOLoss,
     optimizer: torch.optim.Optimizer,
@@ -251,32 +303,52 @@ def ppo_update(
 ) -> dict[str, float]:
     """GAE on the batch, then ``epochs`` passes of shuffled minibatches of the clipped objective.
 
+    Each epoch gathers the batch (only the entries the loss reads) in one random permutation and
+    walks it in contiguous ``minibatch_size`` slices (views, not copies). The loss terms are
+    stacked on the device and read back once, after the last step: no host sync per step.
+
+    Args:
+        loss: a ``ClipPPOLoss`` (:func:`make_ppo_loss`), or its ``torch.compile``'d module
+            (:func:`maybe_compile`): attributes are read through it, ``forward`` runs compiled.
+        optimizer: the optimizer of ``loss.parameters()``.
+        data: the collected batch; the advantage and value target are written into it.
+        ppo_cfg: the ``ppo`` config node (``epochs``, ``minibatch_size``, ``max_grad_norm``).
+
     Returns:
         Mean of each loss term over the update, and the mean advantage before normalisation.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOConfig
+        >>> cfg = PPOConfig(epochs=2, minibatch_size=40)
+        >>> env = TransformedEnv(ACCEnv(batch_size=4, seed=0), InitTracker())
+        >>> actor, critic = make_ppo_actor_critic(env, cfg)
+        >>> loss = make_ppo_loss(actor, critic, cfg, shaped=False)
+        >>> optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
+        >>> with torch.no_grad():
+        ...     data = env.rollout(20, actor)  # [4, 20], like a collector batch
+        >>> stats = ppo_update(loss, optimizer, data, cfg)
+        >>> sorted(stats)
+        ['advantage_mean', 'clip_fraction', 'entropy', 'kl_approx', 'loss_critic', 'loss_entropy', 'loss_objective']
     """
-    with torch.no_grad():
-        loss.value_estimator(data, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
-    flat = data.reshape(-1)
+    _estimate_advantage(loss, data)
+    flat = data.select(*ppo_minibatch_keys(loss)).reshape(-1)
     num_steps = flat.numel()
     minibatch = min(int(ppo_cfg.minibatch_size), num_steps)
     params = list(loss.parameters())
-    totals: dict[str, float] = {}
-    count = 0
+    logged = [key for key in PPO_LOGGED_TERMS if key in loss.out_keys]
+    history = []
     for _ in range(int(ppo_cfg.epochs)):
-        permutation = torch.randperm(num_steps, device=flat.device)
+        shuffled = flat[torch.randperm(num_steps, device=flat.device)]
         for start in range(0, num_steps - minibatch + 1, minibatch):
-            batch = flat[permutation[start : start + minibatch]]
-            terms = loss(batch)
+            terms = loss(shuffled[start : start + minibatch])
             total = terms["loss_objective"] + terms["loss_critic"] + terms.get("loss_entropy", 0.0)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
-            torch.nn.utils.clip_grad_norm_(params, ppo_cfg.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(params, ppo_cfg.max_grad_norm, foreach=True)
             optimizer.step()
-            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction"):
-                if key in terms.keys():
-                    totals[key] = totals.get(key, 0.0) + float(terms[key].detach().mean())
-            count += 1
-    stats = {key: value / max(count, 1) for key, value in totals.items()}
+            history.append(torch.stack([terms[key].detach() for key in logged]))
+    means = torch.stack(history).mean(0).tolist() if history else [float("nan")] * len(logged)
+    stats = dict(zip(logged, means))
     stats["advantage_mean"] = float(data[loss.tensor_keys.advantage].mean())
     return stats
 
@@ -373,7 +445,7 @@ def sac_update(
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         if sac_cfg.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(params, sac_cfg.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(params, sac_cfg.max_grad_norm, foreach=True)
         optimizer.step()
         target_updater.step()
         for key in logged:

@@ -226,6 +226,11 @@ class TrainConfig:
             default. The networks are tiny: on a shared CPU extra threads mostly spin against
             each other (gradient steps measured up to ~20x slower with 2 threads than with 1 on
             a loaded 2-core machine).
+        compile: ``torch.compile`` the loss's forward and backward (:func:`~torchrl_srpo.
+            training.builders.maybe_compile`). The first gradient step then compiles, ~40 s on
+            CPU, counted in the run's wall time: on the 2x64 PPO networks a compiled step saves
+            ~1 ms, so it pays off after ~40k gradient steps, not in the 300k-frame main job
+            (``benchmarks/bench_updates.py``).
         resume: a run directory to continue from its last checkpoint.
         print_config: print the resolved config and exit.
     """
@@ -234,6 +239,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     num_threads: Optional[int] = 1
+    compile: bool = False
     resume: Optional[str] = None
     print_config: bool = False
     env: EnvConfig = field(default_factory=EnvConfig)
