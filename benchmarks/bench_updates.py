@@ -12,9 +12,10 @@ repeated (median):
   same networks, the same Adam, the same loss terms (TanhNormal log-prob through ``atanh``, the
   one-sample Monte-Carlo entropy, smooth-L1 value loss, advantage normalisation per minibatch;
   SAC v2 with twin Q, learned temperature and the soft target update), the same gradient clip;
-- **before**: the update as it was before issue 11 (a host sync of every loss term at every
-  step, TensorDict indexing of the whole batch per minibatch, a functional loss, Adam and
-  ``clip_grad_norm_`` without ``foreach``/``fused``), for the record.
+- **before**: the update as it was before issue 11, for the record: PPO with a host sync of
+  every loss term at every step, TensorDict indexing of the whole batch per minibatch and a
+  functional ``ClipPPOLoss``; SAC with ``vmap``'d twin critics; both with Adam and
+  ``clip_grad_norm_`` without ``fused``/``foreach``.
 
 With ``--compile``, ours and the plain update also run with the loss ``torch.compile``'d
 (:func:`~torchrl_srpo.training.builders.maybe_compile`; the plain loss function likewise), and
@@ -42,7 +43,7 @@ from typing import Callable
 
 import torch
 import torch.nn.functional as F
-from torchrl.objectives import ClipPPOLoss, SoftUpdate
+from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from torchrl_srpo.training import builders
@@ -271,7 +272,12 @@ def sac_variants(args) -> dict[str, Callable[[], int]]:
     steps = args.sac_steps
 
     def ours(compile: bool, before: bool = False):
-        loss = builders.make_sac_loss(copy.deepcopy(actor), copy.deepcopy(qvalue), cfg.sac, shaped=False)
+        if before:  # vmap'd twin critics
+            loss = SACLoss(copy.deepcopy(actor), copy.deepcopy(qvalue), num_qvalue_nets=2,
+                           alpha_init=cfg.sac.alpha_init, loss_function="l2")
+            loss.make_value_estimator(gamma=cfg.sac.gamma)
+        else:
+            loss = builders.make_sac_loss(copy.deepcopy(actor), copy.deepcopy(qvalue), cfg.sac, shaped=False)
         target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=not before)
         replay_buffer = builders.make_replay_buffer(cfg.sac)

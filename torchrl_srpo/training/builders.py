@@ -96,20 +96,25 @@ def make_env(
 ) -> EnvBase:
     """The configured task as a TorchRL env, with ``InitTracker`` (episode starts for SRPO).
 
+    Highway trains on ``env.highway.backend``: ``"batched"`` (one :class:`BatchedHighwayEnv` of
+    ``num_envs`` scenes) or ``"highway_env"`` (``num_envs`` highway-env worker processes).
+
+    The ACC env leaves out its reward terms (``reward_terms_keys=None``): training reads the
+    reward only, and each leaf costs every step of the collector and every replay-buffer write
+    and sample (``ACCEnv`` itself writes them by default).
+
     Args:
         env_cfg: the ``env`` config node.
         seed: seed of the env's randomness.
         device: device of the env's tensors.
         adversarial: highway only: the perturbed test environment.
-
-    Highway trains on ``env.highway.backend``: ``"batched"`` (one :class:`BatchedHighwayEnv` of
-    ``num_envs`` scenes) or ``"highway_env"`` (``num_envs`` highway-env worker processes).
         num_envs: overrides ``env_cfg.num_envs``.
         overrides: ACC only: per-sub-env parameter values (see :class:`ACCEnv`).
     """
     num_envs = int(num_envs if num_envs is not None else env_cfg.num_envs)
     if env_cfg.name == "acc":
-        base = ACCEnv(to_dataclass(env_cfg.acc), batch_size=num_envs, overrides=overrides, device=device, seed=seed)
+        base = ACCEnv(to_dataclass(env_cfg.acc), batch_size=num_envs, overrides=overrides, device=device, seed=seed,
+                      reward_terms_keys=None)
     elif env_cfg.highway.backend == "batched":
         from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
 
@@ -393,8 +398,14 @@ def make_sac_actor_critic(
 
 
 def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any, *, shaped: bool) -> SACLoss:
-    """``SACLoss`` (v2, twin Q, learned temperature); ``shaped=True`` reads ``("next", "shaped_reward")``."""
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=sac_cfg.alpha_init, loss_function="l2")
+    """``SACLoss`` (v2, twin Q, learned temperature); ``shaped=True`` reads ``("next", "shaped_reward")``.
+
+    The twin critics run one after the other (``deactivate_vmap=True``): on CPU a ``vmap``'d
+    pair of small MLPs costs about twice two plain calls (batched matmuls), and the result is
+    the same.
+    """
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=sac_cfg.alpha_init, loss_function="l2",
+                   deactivate_vmap=True)
     if shaped:
         loss.set_keys(reward=SHAPED_REWARD_KEY)
     loss.make_value_estimator(gamma=sac_cfg.gamma)
