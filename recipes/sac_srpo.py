@@ -47,7 +47,6 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
     loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
     target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # one kernel for all parameters
-    train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
     state = {"actor": actor, "loss": loss, "optimizer": optimizer, "replay_buffer": replay_buffer,
              "reference": reference}
 
@@ -62,7 +61,7 @@ def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | Non
         # Whole trajectories, one after another; what comes back is what was stored (shaped).
         stored = replay_buffer[replay_buffer.extend(data.reshape(-1))]
         gradient_steps = round(cfg.sac.utd_ratio * data.numel()) if len(replay_buffer) >= cfg.sac.warmup_frames else 0
-        losses = builders.sac_update(train_loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
+        losses = builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
         if reference is not None:
             reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
         loop.log(data.numel(), {**batch_metrics(stored, cfg.sac.gamma, reference), **losses,

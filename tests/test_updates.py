@@ -11,7 +11,7 @@ from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo import ACCEnv
 from torchrl_srpo.training import builders
-from torchrl_srpo.training.config import ConfigError, PPOConfig, PPOTrainConfig, SACConfig, load_config
+from torchrl_srpo.training.config import ConfigError, PPOConfig, PPOTrainConfig, SACConfig, SACTrainConfig, load_config
 
 PPO_CFG = PPOConfig(epochs=3, minibatch_size=32)
 
@@ -141,6 +141,9 @@ def test_compile_key():
     assert load_config(PPOTrainConfig, overrides=["compile=true"]).compile is True
     with pytest.raises(ConfigError, match="compile"):
         load_config(PPOTrainConfig, overrides=["compile=sometimes"])
+    with pytest.raises(ConfigError, match="config key 'compile'"):
+        load_config(SACTrainConfig, overrides=["compile=true"])
+    assert load_config(SACTrainConfig).compile is False
     module = nn.Linear(3, 1)
     compiled = builders.maybe_compile(module, True)  # compiles lazily, on the first call
     assert compiled is not module and compiled._orig_mod is module

@@ -2,7 +2,7 @@
 # torchrl_srpo/training/config.py (PPOTrainConfig); override any of them on the command line.
 recipe: ppo
 seed: 0
-compile: false  # true: torch.compile the loss; ~40 s to compile, pays off only in long runs
+compile: false  # true: torch.compile the PPO loss (15-40 s to compile: pays off only in long runs)
 env:
   name: acc
   num_envs: 16

@@ -8,7 +8,7 @@
 # the 1M frames, the adversary the other half; same PPO hyper-parameters as recipes/ppo.py.
 recipe: rarl
 seed: 0
-compile: false  # true: torch.compile the loss; ~40 s to compile, pays off only in long runs
+compile: false  # true: torch.compile the PPO loss (15-40 s to compile: pays off only in long runs)
 env:
   name: acc
   num_envs: 64

@@ -10,7 +10,6 @@
 # frames.
 recipe: sac
 seed: 0
-compile: false  # true: torch.compile the loss; ~40 s to compile, pays off only in long runs
 env:
   name: acc
   num_envs: 16

@@ -226,11 +226,13 @@ class TrainConfig:
             default. The networks are tiny: on a shared CPU extra threads mostly spin against
             each other (gradient steps measured up to ~20x slower with 2 threads than with 1 on
             a loaded 2-core machine).
-        compile: ``torch.compile`` the loss's forward and backward (:func:`~torchrl_srpo.
-            training.builders.maybe_compile`). The first gradient step then compiles, ~40 s on
-            CPU, counted in the run's wall time: on the 2x64 PPO networks a compiled step saves
-            ~1 ms, so it pays off after ~40k gradient steps, not in the 300k-frame main job
-            (``benchmarks/bench_updates.py``).
+        compile: PPO recipes (``ppo_srpo``, ``ppo``, ``rarl``): ``torch.compile`` the loss's
+            forward and backward (:func:`~torchrl_srpo.training.builders.maybe_compile`). The
+            first gradient step then compiles, 15-40 s on CPU (less with inductor's on-disk
+            cache warm), counted in the run's wall time; a compiled step costs ~0.6x an eager
+            one, which pays off only in runs of well over 10k gradient steps (the main job has
+            11k: it ran slower with it). SAC recipes reject it: ``SACLoss`` recompiles for many
+            steps and a compiled step is no faster (``benchmarks/bench_updates.py --compile``).
         resume: a run directory to continue from its last checkpoint.
         print_config: print the resolved config and exit.
     """
@@ -340,6 +342,8 @@ def validate_config(cfg: Any) -> None:
     if c.get("num_threads") is not None:
         _check(c.num_threads >= 1, "num_threads", c.num_threads, "must be >= 1 or null (torch's default)")
     if "sac" in c:
+        _check(not c.get("compile", False), "compile", c.get("compile"),
+               "is for the PPO recipes: compiling SACLoss does not pay off (benchmarks/bench_updates.py)")
         s = c.sac
         _check(0 < s.gamma <= 1, "sac.gamma", s.gamma, "must be in (0, 1]")
         _check(s.lr > 0, "sac.lr", s.lr, "must be > 0")
