@@ -26,7 +26,7 @@ Usage::
 
     python benchmarks/bench_updates.py                     # eager, 1 torch thread (~1 min)
     python benchmarks/bench_updates.py --compile           # + compiled (adds ~2 min of compiling)
-    python benchmarks/bench_updates.py --threads 2         # two intra-op threads
+    python benchmarks/bench_updates.py --threads 1 2       # each variant at 1 and at 2 threads
     python benchmarks/bench_updates.py --quick             # smoke run
 """
 from __future__ import annotations
@@ -324,8 +324,16 @@ def time_variants(variants: dict[str, Callable[[], int]], repeats: int) -> dict[
     return out
 
 
+def _with_threads(update: Callable[[], int], threads: int) -> Callable[[], int]:
+    def run() -> int:
+        torch.set_num_threads(threads)
+        return update()
+
+    return run
+
+
 def report(algorithm: str, rows: dict[str, dict]) -> list[str]:
-    plain = rows["plain torch"]["median_ms"]
+    plain = next(row for name, row in rows.items() if name.startswith("plain torch"))["median_ms"]
     lines = []
     for name, row in rows.items():
         compile_note = f"  (first update {row['first_s']:.1f} s: compiling)" if "compiled" in name else ""
@@ -339,27 +347,33 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--algorithms", nargs="+", default=["ppo", "sac"], choices=["ppo", "sac"])
     parser.add_argument("--repeats", type=int, default=7, help="timed updates per variant (median)")
     parser.add_argument("--sac-steps", type=int, default=20, help="gradient steps of one timed SAC update")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1],
+                        help="torch intra-op threads; several values (e.g. 1 2) time each variant at each, interleaved")
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd losses")
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 repeats, 4 SAC steps")
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.sac_steps = 2, 4
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads[0])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s), "
+    print(f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {'/'.join(map(str, args.threads))} thread(s), "
           f"load average {load:.2f} at start; median of {args.repeats} interleaved updates")
     print("| update | variant | ms per gradient step | / plain torch | range (ms) |")
     print("|---|---|---:|---:|---|")
     results = {}
     for algorithm in args.algorithms:
         variants = ppo_variants(args) if algorithm == "ppo" else sac_variants(args)
+        if len(args.threads) > 1:
+            variants = {f"{name}, {threads} thread(s)": _with_threads(update, threads)
+                        for name, update in variants.items() for threads in args.threads}
         results[algorithm] = time_variants(variants, args.repeats)
         for line in report(algorithm.upper(), results[algorithm]):
             print(line, flush=True)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.2f} at the end")
     for algorithm, rows in results.items():
+        if "ours" not in rows:
+            continue
         ratio = rows["ours"]["median_ms"] / rows["plain torch"]["median_ms"]
         print(f"- {algorithm.upper()}: ours / plain torch = {ratio:.2f} eager (goal <= {GOAL_RATIO}): "
               f"{'met' if ratio <= GOAL_RATIO else 'NOT met'}")
