@@ -18,7 +18,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -221,9 +221,9 @@ def align_episodes(
     """
     base = HighwayConfig() if config is None else config
     if adversarial:
-        config = HighwayConfig(**{**base.__dict__, "adversary": replace_count(base.adversary, vehicles_count)})
+        config = replace(base, adversary=replace(base.adversary, vehicles_count=vehicles_count))
     else:
-        config = HighwayConfig(**{**base.__dict__, "vehicles_count": vehicles_count})
+        config = replace(base, vehicles_count=vehicles_count)
     if not callable(policy) and policy not in POLICIES:
         raise ValueError(f"align_episodes: policy must be one of {POLICIES} or a callable, got {policy!r}")
     rtol = rtol if rtol is not None else (1e-6 if dtype == torch.float64 else 1e-3)
@@ -396,8 +396,3 @@ def spawn_samples(resets: int, config: HighwayConfig, adversarial: bool = False,
         "lane_count": (lane[:, :, None] == lanes).sum(1).ravel().astype(float),
     }
 
-
-def replace_count(adversary, vehicles_count: int):
-    from dataclasses import replace
-
-    return replace(adversary, vehicles_count=vehicles_count)
