@@ -43,8 +43,8 @@ from typing import Any, Sequence
 from tqdm import tqdm
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
-from torchrl_srpo.eval.checkpoints import LoadedRun, load_run
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
+from torchrl_srpo.training.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, to_dataclass
 from torchrl_srpo.training.run import run_cli
 
@@ -253,7 +253,7 @@ def render_highway_run(run: LoadedRun, options: dict, out_dir: Path | None = Non
 
 def _run_columns(run: LoadedRun) -> dict:
     return {"run": str(run.path), "method": run.method, "seed": run.seed, "env": run.env_name,
-            "frames": run.progress.get("frames", "")}
+            "frames": run.state.frames}
 
 
 # ---------------------------------------------------------------------------------------- tables

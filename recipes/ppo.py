@@ -1,14 +1,13 @@
-"""PPO baseline: the PPO+SRPO recipe with the SRPO shaping switched off (same pieces, same loop).
+"""PPO baseline: the PPO+SRPO recipe with the SRPO shaping switched off (same script, same loop).
 
-    python recipes/ppo.py [key=value ...]      # e.g. seed=3 env.name=highway
+    python recipes/ppo.py [key=value ...]      # = python recipes/ppo_srpo.py recipe=ppo [key=value ...]
+
+Its defaults are ``recipes/configs/ppo.yaml``; the recipe registry
+(``torchrl_srpo/training/recipes.py``) maps ``ppo`` to the script that trains it.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-from ppo_srpo import main
-
-from torchrl_srpo.training.run import run_cli
+from torchrl_srpo.training.recipes import exec_recipe
 
 if __name__ == "__main__":
-    run_cli(main, defaults=Path(__file__).parent / "configs" / "ppo.yaml")
+    exec_recipe("ppo")

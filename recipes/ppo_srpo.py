@@ -4,6 +4,7 @@
     python recipes/ppo_srpo.py compile=true                     # torch.compile the loss (pays off in long runs)
     python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
     python recipes/ppo_srpo.py srpo.credit=uniform              # trajectory-level shaping ablation
+    python recipes/ppo_srpo.py recipe=ppo                       # the PPO baseline (= recipes/ppo.py)
     python recipes/ppo_srpo.py print_config=true                # show the resolved config
     python recipes/ppo_srpo.py resume=runs/<run dir>            # continue from the last checkpoint
 
@@ -19,48 +20,46 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 from torchrl_srpo.training import builders
-from torchrl_srpo.training.config import PPOTrainConfig
-from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
-from torchrl_srpo.training.run import run_cli, start_run
-
-DEFAULTS = Path(__file__).parent / "configs" / "ppo_srpo.yaml"
+from torchrl_srpo.training.experiment import Experiment
+from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
+from torchrl_srpo.training.run import run_cli
 
 
-def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | None:
-    cfg, run, checkpoint = start_run(PPOTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
-    if run is None:
+def main(argv: list[str] | None = None) -> dict | None:
+    experiment = Experiment.from_command_line(sys.argv[1:] if argv is None else argv, recipe="ppo_srpo")
+    if experiment is None:  # print_config=true
         return None
-    builders.setup_torch(cfg)
+    with experiment:  # every exit closes the envs (and their worker processes)
+        cfg = experiment.cfg
+        builders.setup_torch(cfg)
+        env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
+        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+        loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
+        train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
+        experiment.track(actor=actor, critic=critic, optimizer=optimizer, reference=reference)  # resume loads them
 
-    env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
-    actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
-    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
-    loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
-    train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
-    state = {"actor": actor, "critic": critic, "optimizer": optimizer, "reference": reference}
+        state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
+        if state.initial_eval is None:
+            state.initial_eval = evaluate_policy(actor, cfg, quick=True)
+        collector = experiment.closing(
+            builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=state.frames))
 
-    progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
-    if progress["initial_eval"] is None:
-        progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
-    collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=progress["frames"])
-
-    loop = TrainingLoop(run, cfg, env, collector, state, progress)  # resumable batches, logs, checkpoints
-    for data in loop:
-        t0 = time.perf_counter()
-        if shaping is not None:
-            data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-        losses = builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
-        if reference is not None:
-            reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
-        loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,
-                                "update_s": time.perf_counter() - t0})
-    return finish_run(run, cfg, actor, progress)
+        for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
+            t0 = time.perf_counter()
+            if shaping is not None:
+                data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
+            losses = builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
+            if reference is not None:
+                reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
+            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,
+                                          "update_s": time.perf_counter() - t0})
+        return finish_run(experiment, actor)
 
 
 if __name__ == "__main__":

@@ -21,59 +21,59 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictSequential
 
 from torchrl_srpo.training import builders
-from torchrl_srpo.training.config import RARLTrainConfig
-from torchrl_srpo.training.reporting import TrainingLoop, batch_metrics, evaluate_policy, finish_run, restore
-from torchrl_srpo.training.run import run_cli, start_run
-
-DEFAULTS = Path(__file__).parent / "configs" / "rarl.yaml"
+from torchrl_srpo.training.experiment import Experiment
+from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
+from torchrl_srpo.training.run import run_cli
 
 
-def main(argv: list[str] | None = None, defaults: Path = DEFAULTS) -> dict | None:
-    cfg, run, checkpoint = start_run(RARLTrainConfig, defaults, sys.argv[1:] if argv is None else argv)
-    if run is None:
+def main(argv: list[str] | None = None) -> dict | None:
+    experiment = Experiment.from_command_line(sys.argv[1:] if argv is None else argv, recipe="rarl")
+    if experiment is None:  # print_config=true
         return None
-    builders.setup_torch(cfg)
+    with experiment:  # every exit closes the envs (and their worker processes)
+        cfg = experiment.cfg
+        builders.setup_torch(cfg)
+        env = experiment.closing(builders.make_adversary_env(
+            builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl))
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
+        adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device)
+        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+        players = {
+            "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),
+            "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,
+                                               keys=builders.ADVERSARY_KEYS),
+        }
+        optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
+                      for name, loss in players.items()}
+        train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
+        experiment.track(actor=actor, critic=critic, adversary=adversary, adversary_critic=adversary_critic,
+                         optimizer=optimizers["protagonist"], adversary_optimizer=optimizers["adversary"],
+                         reference=reference)  # resume loads them
 
-    env = builders.make_adversary_env(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl)
-    actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
-    adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device)
-    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
-    players = {
-        "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),
-        "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,
-                                           keys=builders.ADVERSARY_KEYS),
-    }
-    optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True) for name, loss in players.items()}
-    train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
-    state = {"actor": actor, "critic": critic, "adversary": adversary, "adversary_critic": adversary_critic,
-             "optimizer": optimizers["protagonist"], "adversary_optimizer": optimizers["adversary"],
-             "reference": reference}
+        state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
+        if state.initial_eval is None:
+            state.initial_eval = evaluate_policy(actor, cfg, quick=True)
+        both_players = TensorDictSequential(actor, adversary)
+        collector = experiment.closing(builders.make_collector(env, both_players, cfg.collector, cfg.env, cfg.device,
+                                                               frames_done=state.frames))
 
-    progress = restore(checkpoint, state)  # iteration, frames, initial evaluation, RNG states
-    if progress["initial_eval"] is None:
-        progress["initial_eval"] = evaluate_policy(actor, cfg, quick=True)
-    both_players = TensorDictSequential(actor, adversary)
-    collector = builders.make_collector(env, both_players, cfg.collector, cfg.env, cfg.device,
-                                        frames_done=progress["frames"])
-
-    loop = TrainingLoop(run, cfg, env, collector, state, progress)  # resumable batches, logs, checkpoints
-    for data in loop:
-        t0 = time.perf_counter()
-        player = builders.rarl_player(progress["iteration"], cfg.rarl)
-        if player == "protagonist" and shaping is not None:
-            data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-        losses = builders.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
-        if player == "protagonist" and reference is not None:
-            reference.step()
-        loop.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), "adversary_turn": int(player == "adversary"),
-                                **losses, "update_s": time.perf_counter() - t0}, turn=player)
-    return finish_run(run, cfg, actor, progress, adversary=adversary)
+        for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
+            t0 = time.perf_counter()
+            player = builders.rarl_player(state.iteration, cfg.rarl)
+            if player == "protagonist" and shaping is not None:
+                data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
+            losses = builders.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
+            if player == "protagonist" and reference is not None:
+                reference.step()
+            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference),
+                                          "adversary_turn": int(player == "adversary"), **losses,
+                                          "update_s": time.perf_counter() - t0}, turn=player)
+        return finish_run(experiment, actor, adversary=adversary)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,13 @@
-"""SAC baseline: the SAC+SRPO recipe with the SRPO shaping switched off (same pieces, same loop).
+"""SAC baseline: the SAC+SRPO recipe with the SRPO shaping switched off (same script, same loop).
 
-    python recipes/sac.py [key=value ...]      # e.g. seed=3 env.name=highway
+    python recipes/sac.py [key=value ...]      # = python recipes/sac_srpo.py recipe=sac [key=value ...]
+
+Its defaults are ``recipes/configs/sac.yaml``; the recipe registry
+(``torchrl_srpo/training/recipes.py``) maps ``sac`` to the script that trains it.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-from sac_srpo import main
-
-from torchrl_srpo.training.run import run_cli
+from torchrl_srpo.training.recipes import exec_recipe
 
 if __name__ == "__main__":
-    run_cli(main, defaults=Path(__file__).parent / "configs" / "sac.yaml")
+    exec_recipe("sac")

@@ -7,7 +7,8 @@
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
 ``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
-defaults (``recipes/configs/``). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
+defaults (``recipes/configs/``), as its own process (the script the recipe registry names, so
+its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study. Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
 ``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
@@ -24,6 +25,8 @@ every method's config).
 """
 from __future__ import annotations
 
+import signal
+import subprocess
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -31,28 +34,12 @@ from typing import Sequence
 from tqdm import tqdm
 
 import evaluate
-import ppo_srpo
-import rarl
-import sac_srpo
-from torchrl_srpo.eval.checkpoints import load_run
-from torchrl_srpo.eval.studies import METHODS, STUDIES, clear_stale, plan_runs, plot_training_curves
-from torchrl_srpo.training.config import (
-    ConfigError,
-    PPOTrainConfig,
-    RARLTrainConfig,
-    SACTrainConfig,
-    load_config,
-)
+from torchrl_srpo.training.checkpoints import load_run
+from torchrl_srpo.training.config import ConfigError, load_config
+from torchrl_srpo.training.recipes import RECIPES
 from torchrl_srpo.training.run import run_cli
+from torchrl_srpo.training.studies import METHODS, STUDIES, plan_runs, plot_training_curves
 
-CONFIGS = Path(__file__).parent / "configs"
-RECIPES = {  # recipe -> (training entry point, defaults file, config schema)
-    "ppo_srpo": (ppo_srpo.main, CONFIGS / "ppo_srpo.yaml", PPOTrainConfig),
-    "ppo": (ppo_srpo.main, CONFIGS / "ppo.yaml", PPOTrainConfig),
-    "sac_srpo": (sac_srpo.main, CONFIGS / "sac_srpo.yaml", SACTrainConfig),
-    "sac": (sac_srpo.main, CONFIGS / "sac.yaml", SACTrainConfig),
-    "rarl": (rarl.main, CONFIGS / "rarl.yaml", RARLTrainConfig),
-}
 OPTIONS = {"seeds": "0,1,2", "methods": ",".join(METHODS), "root": "studies", "episodes": "64", "oracle_episodes": "16",
            "render_episodes": "1", "video_format": "mp4"}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
@@ -86,6 +73,27 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
     return names[0], options, extra
 
 
+def run_command(command: list[str], what: str) -> None:
+    """Runs one training run of the study as its own process (its env workers end with it).
+
+    Ctrl-C reaches the child from the terminal (it stops at its next safe point with a
+    checkpoint); SIGTERM is passed on to it. A failed or interrupted run stops the study.
+    """
+    process = subprocess.Popen(command)
+    handlers = {signal.SIGINT: signal.SIG_IGN, signal.SIGTERM: lambda signum, frame: process.send_signal(signum)}
+    previous = {signum: signal.signal(signum, handler) for signum, handler in handlers.items()}
+    try:
+        code = process.wait()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if process.poll() is None:
+            process.terminate()
+            process.wait(timeout=30)
+    if code != 0:
+        raise ConfigError(f"{what} exited with status {code}; run the same study command again to continue")
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     name, options, extra = parse_arguments(sys.argv[1:] if argv is None else argv)
     study = STUDIES[name]
@@ -93,8 +101,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     for plan in plans:  # every config is checked before any training starts
         if plan.action == "train":
-            _, defaults, schema = RECIPES[METHODS[plan.method].recipe]
-            load_config(schema, defaults, plan.argv)
+            recipe = RECIPES[METHODS[plan.method].recipe]
+            load_config(recipe.schema, recipe.defaults, plan.argv)
     evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}", *study.evaluation]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
@@ -106,9 +114,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for plan in tqdm(plans, desc=f"study {name}", unit="run"):
         if plan.action == "skip":
             continue
-        train, defaults, _ = RECIPES[METHODS[plan.method].recipe]
-        clear_stale(plan)
-        train(plan.argv, defaults=defaults)
+        recipe = RECIPES[METHODS[plan.method].recipe]  # a fresh run clears an earlier attempt's leftovers
+        run_command([sys.executable, str(recipe.script_path), f"recipe={recipe.name}", *plan.argv],
+                    f"run '{plan.run_dir}'")
 
     by_method: dict[str, list[Path]] = {}
     for plan in plans:

@@ -1,4 +1,4 @@
-"""recipes/evaluate.py and torchrl_srpo.eval.checkpoints: loading runs, the ACC / highway tables, errors."""
+"""recipes/evaluate.py and torchrl_srpo.training.checkpoints: loading runs, the ACC / highway tables, errors."""
 from __future__ import annotations
 
 import csv
@@ -16,10 +16,10 @@ import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
 from torchrl_srpo.eval.acc import ACCTestSuite
-from torchrl_srpo.eval.checkpoints import load_run
+from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass
-from torchrl_srpo.training.run import RunDirectory
+from torchrl_srpo.training.run import RunDirectory, encode_checkpoint, read_checkpoint
 
 TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
@@ -36,8 +36,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("runs")
     ppo_srpo.main(TINY + [f"run.root={root}", "run.name=srpo0", "seed=0"])
     ppo_srpo.main(TINY + [f"run.root={root}", "run.name=srpo1", "seed=1"])
-    ppo_srpo.main(TINY + [f"run.root={root}", "run.name=ppo0", "seed=0"],
-                  defaults=ROOT / "recipes" / "configs" / "ppo.yaml")
+    ppo_srpo.main(TINY + [f"run.root={root}", "run.name=ppo0", "seed=0", "recipe=ppo"])
     return {name: root / name for name in ("srpo0", "srpo1", "ppo0")}
 
 
@@ -49,7 +48,7 @@ def read_csv(path: Path) -> list[dict]:
 def test_load_run_rebuilds_the_trained_actor(runs):
     run = load_run(runs["srpo0"])
     assert run.method == "PPO+SRPO" and run.seed == 0 and run.env_name == "acc"
-    assert run.progress["frames"] == 200
+    assert run.state.frames == 200
     # The recipe's own final evaluation (same scenarios: seed 10_000 + seed) is reproduced exactly.
     summary = json.loads((runs["srpo0"] / "summary.json").read_text())
     suite = ACCTestSuite(to_dataclass(run.cfg.env.acc), episodes=4, seed=10_000, oracle_episodes=0)
@@ -96,9 +95,10 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     env = builders.make_env(cfg.env, seed=0, num_envs=1)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
     env.close()
-    run = RunDirectory(tmp_path / "highway-run")
+    run = RunDirectory.create(tmp_path / "highway-run")
     run.save_config(cfg)
-    run.save_checkpoint({"state": {"actor": actor.state_dict()}, "progress": {"frames": 0}})
+    run.save_checkpoint({"state": {"actor": actor.state_dict()}, "run_state": {"iteration": 0, "frames": 0}})
+    run.close()
     rows = evaluate.main([str(run.path), "highway_episodes=1", "progress=false", f"out={tmp_path / 'hw.csv'}"])
     assert [r["condition"] for r in rows] == ["nominal", "adversarial"]
     for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
@@ -127,9 +127,9 @@ def test_errors_name_the_file_before_any_work(runs, tmp_path):
 
     no_actor = tmp_path / "no-actor"
     shutil.copytree(runs["ppo0"], no_actor)
-    checkpoint = torch.load(no_actor / "checkpoint.pt", weights_only=False)
+    checkpoint = read_checkpoint(no_actor / "checkpoint.pt")
     del checkpoint["state"]["actor"]
-    torch.save(checkpoint, no_actor / "checkpoint.pt")
+    (no_actor / "checkpoint.pt").write_bytes(encode_checkpoint(checkpoint))
     with pytest.raises(ConfigError, match="no actor weights"):
         evaluate.main([str(no_actor), f"out={out}"])
 

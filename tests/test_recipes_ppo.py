@@ -16,6 +16,7 @@ import ppo_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
+from torchrl_srpo.training.run import read_checkpoint
 
 TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
@@ -34,15 +35,13 @@ def test_ppo_srpo_smoke(tmp_path):
     saved = json.loads((run_dir / "summary.json").read_text())
     assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO"
     assert "normalized" in summary["final_eval"]
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
     assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference"}
 
 
 def test_ppo_baseline_has_no_shaping(tmp_path):
     summary = ppo_srpo.main(
-        TINY + ["collector.total_frames=200", f"run.root={tmp_path}", "run.name=ppo"],
-        defaults=ROOT / "recipes" / "configs" / "ppo.yaml",
-    )
+        TINY + ["collector.total_frames=200", f"run.root={tmp_path}", "run.name=ppo", "recipe=ppo"])
     assert summary["method"] == "PPO"
     rows = read_rows(tmp_path / "ppo")
     assert "srpo_shaping_abs" not in rows[0]
@@ -136,8 +135,7 @@ def test_sigkill_loses_at_most_one_interval(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     logged = len(read_rows(run_dir))
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    saved_iteration = checkpoint["progress"]["iteration"]
+    saved_iteration = read_checkpoint(run_dir / "checkpoint.pt")["run_state"]["iteration"]
     assert logged - saved_iteration <= 3  # at most one checkpoint interval lost
     frames_per_iteration = 4 * 50
     ppo_srpo.main([f"resume={run_dir}", f"collector.total_frames={(saved_iteration + 2) * frames_per_iteration}"])

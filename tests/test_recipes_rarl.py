@@ -14,6 +14,7 @@ from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config
 from torchrl_srpo.training.reporting import evaluate_against_adversary
+from torchrl_srpo.training.run import read_checkpoint
 
 TINY = TINY_COMMON + [
     "ppo.minibatch_size=100",
@@ -33,7 +34,7 @@ def test_rarl_smoke(tmp_path):
     assert summary["method"] == "RARL" and "normalized" in summary["final_eval"]
     for condition in ("without_adversary", "with_adversary"):
         assert summary["adversarial_eval"][condition]["episodes"] == 8
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
     assert set(checkpoint["state"]) == {"actor", "critic", "adversary", "adversary_critic", "optimizer",
                                         "adversary_optimizer"}
 

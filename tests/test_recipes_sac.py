@@ -12,6 +12,7 @@ from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
+from torchrl_srpo.training.run import read_checkpoint
 
 TINY = TINY_COMMON + [
     "sac.batch_size=64",
@@ -34,16 +35,15 @@ def test_sac_srpo_smoke(tmp_path):
     saved = json.loads((run_dir / "summary.json").read_text())
     assert saved["frames"] == 600 and saved["method"] == "SAC+SRPO"
     assert "normalized" in summary["final_eval"]
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
     assert set(checkpoint["state"]) == {"actor", "loss", "optimizer", "replay_buffer", "reference"}
     assert checkpoint["state"]["replay_buffer"]["_storage"]["_len"] == 600  # the buffer is checkpointed
 
 
 def test_sac_baseline_has_no_shaping(tmp_path):
     summary = sac_srpo.main(
-        TINY + ["collector.total_frames=200", "sac.warmup_frames=0", f"run.root={tmp_path}", "run.name=sac"],
-        defaults=ROOT / "recipes" / "configs" / "sac.yaml",
-    )
+        TINY + ["collector.total_frames=200", "sac.warmup_frames=0", f"run.root={tmp_path}", "run.name=sac",
+                "recipe=sac"])
     assert summary["method"] == "SAC"
     rows = read_rows(tmp_path / "sac")
     assert "srpo_shaping_abs" not in rows[0] and int(rows[0]["gradient_steps"]) == 10

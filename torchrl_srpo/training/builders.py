@@ -181,8 +181,11 @@ def make_ppo_actor_critic(env: EnvBase, ppo_cfg: Any, device: str | torch.device
     return actor, critic
 
 
-def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, eval_env: EnvBase | None = None):
+def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     """The SRPO shaping chain and its reference policy, or ``(None, None)`` when disabled.
+
+    ``J_ref`` is taken from the batch that made the reference (Algorithm 1); the reference's
+    optional evaluation rollouts (``ReferencePolicy(eval_env=...)``) are not used by the recipes.
 
     Returns:
         ``(shaping, reference)``: ``Compose(SelfReflectionScore, RankCreditAssignment)``,
@@ -196,8 +199,6 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, eval_env: EnvBase |
         update_interval=srpo_cfg.update_interval,
         beta=srpo_cfg.beta,
         sigma_beta=srpo_cfg.sigma_beta,
-        eval_env=eval_env,
-        eval_episodes=srpo_cfg.eval_episodes,
         gamma=gamma,
     )
     shaping = Compose(

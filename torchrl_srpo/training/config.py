@@ -19,9 +19,12 @@ from typing import Any, Optional, Sequence, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+import torch
 
 from torchrl_srpo.envs._acc_dynamics import ACCConfig
 from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
+from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES
 
 __all__ = [
     "CollectorConfig",
@@ -42,6 +45,9 @@ __all__ = [
 ]
 
 ENV_NAMES = ("acc", "highway")
+LAM_UNITS = ("reward", "sigma")
+LOGGERS = ("csv", "tensorboard", "none")
+MAX_SEED = 2**31 - 1 - 20_000  # seeds are offset by up to 20,000 (evaluation) and must fit numpy's
 
 
 class ConfigError(ValueError):
@@ -97,7 +103,6 @@ class PPOConfig:
     entropy_coef: float = 1e-3
     critic_coef: float = 0.5
     max_grad_norm: float = 0.5
-    anneal_lr: bool = False
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     init_log_std: float = -0.5
 
@@ -160,7 +165,6 @@ class SRPOConfig:
         update_interval: ``K``.
         beta: EMA coefficient of the reference parameters.
         sigma_beta: EMA coefficient of ``sigma_J``.
-        eval_episodes: evaluation rollouts of the reference at each update (0: use the batch).
     """
 
     enabled: bool = True
@@ -176,7 +180,6 @@ class SRPOConfig:
     update_interval: int = 5
     beta: float = 0.95
     sigma_beta: float = 0.9
-    eval_episodes: int = 0
 
 
 @dataclass
@@ -308,25 +311,52 @@ def _check(condition: bool, key: str, value: Any, requirement: str) -> None:
         raise ConfigError(f"config key '{key}' = {value!r}: {requirement}")
 
 
-def validate_config(cfg: Any) -> None:
+def _check_device(device: str) -> None:
+    _check(device == "cpu" or device == "cuda" or device.startswith("cuda:") or device == "mps", "device", device,
+           "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
+    if device.startswith("cuda"):
+        _check(torch.cuda.is_available(), "device", device, "CUDA is not available on this machine "
+               "(torch.cuda.is_available() is False): use device=cpu")
+        if ":" in device:
+            index = device.split(":", 1)[1]
+            _check(index.isdigit() and int(index) < torch.cuda.device_count(), "device", device,
+                   f"this machine has {torch.cuda.device_count()} CUDA device(s): cuda:0 .. cuda:N-1")
+    if device == "mps":
+        _check(torch.backends.mps.is_available(), "device", device, "MPS is not available on this machine")
+
+
+def _check_dataclass(node: Any, key: str) -> None:
+    """Builds a config node's dataclass, so its own checks (``validate``, ``__post_init__``) run."""
+    try:
+        obj = OmegaConf.to_object(node) if isinstance(node, DictConfig) else node
+        if hasattr(obj, "validate"):
+            obj.validate()
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"config key '{key}': {err}") from None
+
+
+def validate_config(cfg: Any, check_device: bool = True) -> None:
     """Checks values that are well typed but impossible, naming the key at fault.
+
+    Args:
+        cfg: a recipe config.
+        check_device: also check that ``device`` exists on this machine (off when a saved
+            config is only read, e.g. to evaluate a GPU-trained run on a CPU).
 
     Raises:
         ConfigError: for the first invalid value found.
     """
     c = cfg
+    _check(0 <= c.seed <= MAX_SEED, "seed", c.seed, f"must be in [0, {MAX_SEED}]")
     _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
     _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")
     _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")
     if c.collector.rollout_steps is not None:
         _check(c.collector.rollout_steps >= 1, "collector.rollout_steps", c.collector.rollout_steps, "must be >= 1")
-    _check(c.device == "cpu" or c.device.startswith("cuda") or c.device == "mps", "device", c.device,
-           "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
-    acc = OmegaConf.to_object(c.env.acc) if isinstance(c.env.acc, DictConfig) else c.env.acc
-    try:
-        acc.validate()
-    except ValueError as err:
-        raise ConfigError(f"config key 'env.acc': {err}") from None
+    if check_device:
+        _check_device(c.device)
+    _check_dataclass(c.env.acc, "env.acc")
+    _check_dataclass(c.env.highway, "env.highway")
     if "ppo" in c:
         p = c.ppo
         _check(0 < p.gamma <= 1, "ppo.gamma", p.gamma, "must be in (0, 1]")
@@ -366,25 +396,23 @@ def validate_config(cfg: Any) -> None:
         _check(r.eval_episodes >= 1, "rarl.eval_episodes", r.eval_episodes, "must be >= 1")
     s = c.srpo
     _check(s.lam >= 0, "srpo.lam", s.lam, "must be >= 0 (lambda)")
-    _check(s.lam_units in ("reward", "sigma"), "srpo.lam_units", s.lam_units, "must be 'reward' or 'sigma'")
+    _check(s.lam_units in LAM_UNITS, "srpo.lam_units", s.lam_units, f"must be one of {LAM_UNITS}")
     _check(s.g_max > 0, "srpo.g_max", s.g_max, "must be > 0")
     _check(s.eps > 0, "srpo.eps", s.eps, "must be > 0")
-    _check(s.proxy in ("reward", "return_to_go", "advantage"), "srpo.proxy", s.proxy,
-           "must be one of reward, return_to_go, advantage")
+    _check(s.proxy in PROXIES, "srpo.proxy", s.proxy, f"must be one of {PROXIES}")
     _check(s.power > 0, "srpo.power", s.power, "must be > 0")
-    _check(s.credit in ("rank", "uniform"), "srpo.credit", s.credit, "must be 'rank' or 'uniform'")
+    _check(s.credit in CREDITS, "srpo.credit", s.credit, f"must be one of {CREDITS}")
     if s.max_shaping is not None:
         _check(s.max_shaping > 0, "srpo.max_shaping", s.max_shaping, "must be > 0 or null")
-    _check(s.reference_mode in ("hard", "ema"), "srpo.reference_mode", s.reference_mode, "must be 'hard' or 'ema'")
+    _check(s.reference_mode in REFERENCE_MODES, "srpo.reference_mode", s.reference_mode,
+           f"must be one of {REFERENCE_MODES}")
     _check(s.update_interval >= 1, "srpo.update_interval", s.update_interval, "must be >= 1")
     _check(0 < s.beta < 1, "srpo.beta", s.beta, "must be in (0, 1)")
     _check(0 <= s.sigma_beta < 1, "srpo.sigma_beta", s.sigma_beta, "must be in [0, 1)")
-    _check(s.eval_episodes >= 0, "srpo.eval_episodes", s.eval_episodes, "must be >= 0")
     _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
     _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
     _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")
-    _check(c.run.logger in ("csv", "tensorboard", "none"), "run.logger", c.run.logger,
-           "must be csv, tensorboard or none")
+    _check(c.run.logger in LOGGERS, "run.logger", c.run.logger, f"must be one of {LOGGERS}")
     if c.run.logger == "tensorboard":
         _check(importlib.util.find_spec("tensorboard") is not None, "run.logger", c.run.logger,
                "needs the tensorboard package (pip install 'torchrl-srpo[tensorboard]')")
@@ -401,6 +429,7 @@ def load_config(
     schema: type[T],
     defaults_file: str | Path | None = None,
     overrides: Sequence[str] = (),
+    check_device: bool = True,
 ) -> T:
     """Builds a recipe config: schema defaults <- YAML defaults <- dot-list overrides.
 
@@ -408,6 +437,7 @@ def load_config(
         schema: the recipe's config dataclass (e.g. :class:`PPOTrainConfig`).
         defaults_file: YAML file of the recipe's defaults.
         overrides: ``key=value`` strings, e.g. ``["srpo.lam=0.5", "seed=3"]``.
+        check_device: check that ``device`` exists on this machine (see :func:`validate_config`).
 
     Returns:
         The merged config, as a typed OmegaConf ``DictConfig`` backed by ``schema``.
@@ -440,7 +470,7 @@ def load_config(
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
     except OmegaConfBaseException as err:
         raise _format_omegaconf_error(err, "command line") from None
-    validate_config(cfg)
+    validate_config(cfg, check_device=check_device)
     return cfg
 
 

@@ -1,51 +1,30 @@
-"""What the recipes log, save, restore and print: batch metrics, checkpoints, evaluation, summary."""
+"""What the recipes log and print: batch metrics, the initial and final evaluation, the summary."""
 from __future__ import annotations
 
-import time
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
-from tqdm import tqdm
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from torchrl_srpo.eval.acc import evaluate_acc
 from torchrl_srpo.eval.metrics import complete_episode_returns
+from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import to_container as config_dict, to_dataclass
-from torchrl_srpo.training.run import RunDirectory, rng_state, set_rng_state
+from torchrl_srpo.training.recipes import method_label
+
+if TYPE_CHECKING:
+    from torchrl_srpo.training.experiment import Experiment
 
 __all__ = [
     "batch_metrics",
     "evaluate_against_adversary",
     "evaluate_policy",
     "finish_run",
-    "restore",
-    "resume_rng",
-    "save",
+    "format_summary",
 ]
-
-BASE_ALGORITHMS = {"ppo_srpo": "PPO", "ppo": "PPO", "sac_srpo": "SAC", "sac": "SAC", "rarl": "RARL"}
-
-
-def method_label(cfg: Any) -> str:
-    """The method a run's config trains, as the paper names it (e.g. ``"PPO+SRPO"``, ``"PPO"``).
-
-    The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
-    ``"<base>+traj. shaping"``.
-
-    Examples:
-        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
-        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.credit=uniform"]))
-        'PPO+traj. shaping'
-    """
-    recipe = str(cfg.recipe)
-    base = BASE_ALGORITHMS.get(recipe, recipe)
-    srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
-    if srpo is None or not srpo.enabled:
-        return base
-    return f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
-
 
 def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = None) -> dict[str, float]:
     """Training metrics of one collected batch (complete episodes only)."""
@@ -69,103 +48,10 @@ def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = No
     return row
 
 
-def save(run: RunDirectory, state: Mapping[str, Any], progress: Mapping[str, Any]) -> None:
-    """Atomically checkpoints every stateful object, the RNG states and the progress counters."""
-    run.save_checkpoint(
-        {
-            "state": {name: obj.state_dict() for name, obj in state.items() if obj is not None},
-            "rng": rng_state(),
-            "progress": {key: value for key, value in progress.items() if key != "rng"},
-        }
-    )
-
-
-def restore(checkpoint: Mapping[str, Any] | None, state: Mapping[str, Any]) -> dict:
-    """Loads a checkpoint into ``state`` and returns the progress to continue from.
-
-    The RNG states are returned under ``"rng"`` and applied by :func:`resume_rng` right
-    before the training loop, after everything that is built at start-up.
-    """
-    if checkpoint is None:
-        return {"iteration": 0, "frames": 0, "initial_eval": None, "elapsed_s": 0.0, "started": time.time()}
-    for name, obj in state.items():
-        if obj is not None:
-            obj.load_state_dict(checkpoint["state"][name])
-    progress = dict(checkpoint["progress"])
-    progress["rng"] = checkpoint["rng"]
-    progress["started"] = time.time() - progress.get("elapsed_s", 0.0)
-    return progress
-
-
-def resume_rng(progress: dict) -> None:
-    """Restores the RNG states saved with a checkpoint (no-op for a fresh run)."""
-    state = progress.pop("rng", None)
-    if state is not None:
-        set_rng_state(state)
-
-
-class TrainingLoop:
-    """The bookkeeping every recipe's loop shares: resumable batches, logging, progress, checkpoints.
-
-    Iterating yields the collector's batches. Before each batch the env is re-seeded with
-    ``seed + iteration`` (the collector resets every env at each batch), and the RNG states of
-    a resumed run are restored right before the first one, so a run continued from a
-    checkpoint collects exactly what the uninterrupted run would have. :meth:`log` counts the
-    batch, appends its metrics row, advances the tqdm bar and checkpoints every
-    ``run.checkpoint_interval`` iterations and at the end.
-
-    Args:
-        run: the run directory.
-        cfg: the recipe config (``seed``, ``run``).
-        env: the collector's env (re-seeded before each batch).
-        collector: a collector from :func:`~torchrl_srpo.training.builders.make_collector`, or
-            ``None`` when a resumed run has no frames left (the loop then yields nothing).
-        state: the objects to checkpoint (name -> object with ``state_dict``).
-        progress: the counters from :func:`restore`.
-    """
-
-    def __init__(self, run: RunDirectory, cfg: Any, env: Any, collector: Any, state: Mapping[str, Any],
-                 progress: dict) -> None:
-        self.run, self.cfg, self.env, self.collector = run, cfg, env, collector
-        self.state, self.progress = state, progress
-        remaining = collector.total_frames if collector is not None else 0
-        if collector is None:
-            print(f"{cfg.recipe}: collector.total_frames={cfg.collector.total_frames} already trained "
-                  f"({progress['frames']} frames); finishing the run")
-        self.total_frames = remaining + progress["frames"]
-        self.bar = tqdm(total=self.total_frames, initial=progress["frames"], unit="frames",
-                        disable=not cfg.run.progress, dynamic_ncols=True)
-
-    def __iter__(self):
-        resume_rng(self.progress)
-        self.env.set_seed(self.cfg.seed + self.progress["iteration"])
-        try:
-            for data in self.collector if self.collector is not None else ():
-                yield data
-                self.env.set_seed(self.cfg.seed + self.progress["iteration"])
-        finally:
-            self.bar.close()
-            if self.collector is not None:
-                self.collector.shutdown()
-
-    def log(self, frames: int, row: Mapping[str, Any], **postfix: Any) -> None:
-        """Counts a batch of ``frames`` frames, logs ``row`` and checkpoints when due."""
-        progress = self.progress
-        progress["iteration"] += 1
-        progress["frames"] += int(frames)
-        self.run.log({"iteration": progress["iteration"], "frames": progress["frames"], **row})
-        self.bar.update(int(frames))
-        self.bar.set_postfix(ret=f"{row.get('episode_return', float('nan')):.1f}", **postfix)
-        if progress["iteration"] % self.cfg.run.checkpoint_interval == 0 or progress["frames"] >= self.total_frames:
-            save(self.run, self.state, progress)
-
-
 def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
     """Deterministic evaluation (ACC: nominal task, with the oracle unless ``quick``; highway: the
     Table I metrics on the nominal and, unless ``quick``, the adversarial test env)."""
     if cfg.env.name == "acc":
-        from torchrl_srpo.eval.acc import evaluate_acc
-
         return evaluate_acc(
             actor,
             to_dataclass(cfg.env.acc),
@@ -175,7 +61,7 @@ def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
             oracle_iterations=cfg.eval.oracle_iterations,
             device=cfg.device,
         )["nominal"]
-    from torchrl_srpo.eval.highway_metrics import evaluate_highway
+    from torchrl_srpo.eval.highway_metrics import evaluate_highway  # imports highway-env (pygame): lazily
 
     # highway-v0 steps ~25-70 times a second: a sixteenth of the ACC episode count.
     episodes = 2 if quick else max(1, cfg.eval.episodes // 16)
@@ -200,8 +86,6 @@ def evaluate_against_adversary(actor: nn.Module, adversary: nn.Module, cfg: Any)
         ``{"without_adversary": {...}, "with_adversary": {...}}``, each with ``return_mean``,
         ``return_std``, ``episodes`` and (where the env reports it) ``collision_rate``.
     """
-    from torchrl_srpo.training import builders  # builders imports the env stack: load it lazily
-
     episodes = int(cfg.rarl.eval_episodes)
     num_envs = episodes if cfg.env.name == "acc" else int(cfg.env.num_envs)
     env = builders.make_adversary_env(
@@ -238,22 +122,21 @@ def _simulator(cfg: Any) -> str:
     return f"{trained} (evaluated on highway-env)"
 
 
-def finish_run(
-    run: RunDirectory,
-    cfg: Any,
-    actor: nn.Module,
-    progress: Mapping[str, Any],
-    *,
-    adversary: nn.Module | None = None,
-) -> dict:
-    """Final evaluation, learning curve, ``summary.json`` and the printed summary.
+def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module | None = None) -> dict:
+    """Final evaluation, learning curve, ``summary.json`` and the printed summary of a trained run.
+
+    ``wall_time_s`` is the training time of all the run's segments (a resumed run adds to the
+    time saved with its checkpoint); ``segments`` lists each start and resume with the config
+    values it changed.
 
     Args:
+        experiment: the run.
+        actor: the trained policy.
         adversary: RARL's adversary; the protagonist is then also evaluated with and without it
             (:func:`evaluate_against_adversary`, under ``"adversarial_eval"``).
     """
+    cfg, run, state = experiment.cfg, experiment.run, experiment.state
     final = evaluate_policy(actor, cfg)
-    initial = progress["initial_eval"]
     method = method_label(cfg)
     run.plot_curve(ys=("episode_return",), title=f"{method} on {cfg.env.name} (seed {cfg.seed})")
     summary = {
@@ -261,10 +144,11 @@ def finish_run(
         "env": cfg.env.name,
         "simulator": _simulator(cfg),
         "seed": cfg.seed,
-        "frames": progress["frames"],
-        "iterations": progress["iteration"],
-        "wall_time_s": time.time() - progress["started"],
-        "initial_eval": initial,
+        "frames": state.frames,
+        "iterations": state.iteration,
+        "wall_time_s": state.tick(),
+        "segments": state.segments,
+        "initial_eval": state.initial_eval,
         "final_eval": final,
         "run_dir": str(run.path),
         "config": config_dict(cfg),

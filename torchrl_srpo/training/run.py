@@ -1,97 +1,229 @@
-"""Run directories: resolved config, metrics CSV, atomic checkpoints, resume, curve and summary.
+"""Run directories: the files of one run, written so that nothing in them is ever falsified.
 
-Layout of a run directory::
+Layout of a run directory (the names are :class:`RunFiles`, defined here only)::
 
-    config.yaml        the resolved config
-    metrics.csv        one row per iteration (also forwarded to torchrl's CSV/TensorBoard logger)
-    logs/              torchrl logger output
-    checkpoint.pt      the latest checkpoint (written to a temp file, then renamed)
+    config.yaml          the resolved config of the run (a resume changes only what it may)
+    metrics.csv          one row per iteration (also forwarded to torchrl's CSV/TensorBoard logger)
+    logs/                torchrl logger output
+    checkpoint.pt        the latest checkpoint, with a SHA-256 checksum of its payload
+    checkpoint.prev.pt   the one before it (a damaged latest checkpoint falls back to it)
     learning_curve.png
-    summary.json       final results
+    summary.json         final results
+    .lock                held by the process writing the run (one writer at a time)
+
+Every file is written to a temp file and renamed, so a crash leaves the previous version.
 """
 from __future__ import annotations
 
 import csv
+import fcntl
+import hashlib
+import io
 import json
 import os
-import random
+import multiprocessing
+import shutil
 import sys
-import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_srpo.training.config import ConfigError, load_config
+from torchrl_srpo.training.config import ConfigError
 
-__all__ = ["RunDirectory", "run_cli", "start_run", "rng_state", "set_rng_state"]
-
-CHECKPOINT = "checkpoint.pt"
+__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "run_cli"]
 
 
-def rng_state() -> dict:
-    """Every global RNG state a recipe draws from."""
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-    }
+class RunFiles:
+    """The file names of a run directory (see the module docstring)."""
+
+    CONFIG = "config.yaml"
+    METRICS = "metrics.csv"
+    LOGS = "logs"
+    CHECKPOINT = "checkpoint.pt"
+    PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
+    CURVE = "learning_curve.png"
+    SUMMARY = "summary.json"
+    LOCK = ".lock"
+    # what a run writes: a run that died before its first checkpoint left only (some of) these
+    WRITTEN = (CONFIG, METRICS, LOGS, CHECKPOINT, PREVIOUS_CHECKPOINT, CURVE, SUMMARY)
 
 
-def set_rng_state(state: Mapping) -> None:
-    torch.set_rng_state(state["torch"])
-    if state.get("cuda") and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+class CheckpointError(ConfigError):
+    """A checkpoint that is missing, truncated or damaged (its message names the file)."""
 
 
-def _atomic_write_bytes(path: Path, writer) -> None:
+class RunInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run at a safe point (a checkpoint was saved).
+
+    Attributes:
+        exit_code: ``128 + signal number`` (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+_MAGIC = b"torchrl-srpo checkpoint v1 sha256="
+
+
+def _atomic_write_bytes(path: Path, writer: Callable[[Any], Any]) -> None:
+    """Writes ``path`` through a temp file and a rename; an interrupted write leaves no temp file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as handle:
-        writer(handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as handle:
+            writer(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def encode_checkpoint(payload: Mapping[str, Any]) -> bytes:
+    """``payload`` serialised by ``torch.save``, behind a header holding its SHA-256."""
+    buffer = io.BytesIO()
+    torch.save(dict(payload), buffer)
+    body = buffer.getvalue()
+    return _MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Loads a checkpoint written by :meth:`RunDirectory.save_checkpoint`, checking its checksum.
+
+    Raises:
+        CheckpointError: one line naming the file: missing, truncated, or its bytes do not
+            match the checksum.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "checkpoint.pt"
+        >>> _ = path.write_bytes(encode_checkpoint({"x": 1}))
+        >>> read_checkpoint(path)["x"]
+        1
+        >>> _ = path.write_bytes(path.read_bytes()[:-10])
+        >>> read_checkpoint(path)
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.run.CheckpointError: checkpoint '...checkpoint.pt' is damaged: its bytes do not match its checksum (truncated or corrupted)
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint '{path}' does not exist")
+    data = path.read_bytes()
+    if data.startswith(_MAGIC):
+        header, _, body = data.partition(b"\n")
+        if hashlib.sha256(body).hexdigest().encode() != header[len(_MAGIC):]:
+            raise CheckpointError(
+                f"checkpoint '{path}' is damaged: its bytes do not match its checksum (truncated or corrupted)")
+    else:  # written before checkpoints carried a checksum: loaded as is
+        body = data
+    try:
+        checkpoint = torch.load(io.BytesIO(body), map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise CheckpointError(f"checkpoint '{path}' cannot be read: {str(err).splitlines()[0]}") from None
+    if not isinstance(checkpoint, dict) or "state" not in checkpoint:
+        raise CheckpointError(f"checkpoint '{path}' holds no training state")
+    return checkpoint
 
 
 class RunDirectory:
-    """One training run's folder (see the module docstring for its layout).
+    """The files of one training run (see the module docstring for its layout).
+
+    Open it with :meth:`create` (a fresh run) or :meth:`open` (a resume); both take the
+    directory's lock, so two processes never write the same run. :meth:`close` releases it.
 
     Args:
-        path: the folder.
+        path: the folder (it must exist).
         logger: ``"csv"``, ``"tensorboard"`` or ``"none"``: a torchrl logger fed the same rows.
 
     Examples:
         >>> import tempfile
-        >>> run = RunDirectory(tempfile.mkdtemp())
+        >>> run = RunDirectory.create(tempfile.mkdtemp() + "/run")
         >>> run.log({"iteration": 1, "frames": 100, "return": -3.0})
         >>> run.read_metrics()[0]["return"]
         '-3.0'
+        >>> run.close()
     """
 
     def __init__(self, path: str | Path, logger: str = "none") -> None:
         self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
+        self._logger_kind = logger
+        self._logger = None
         self._fieldnames: list[str] | None = None
-        self._logger = self._make_logger(logger)
+        self._lock = None
 
-    config_path = property(lambda self: self.path / "config.yaml")
-    metrics_path = property(lambda self: self.path / "metrics.csv")
-    checkpoint_path = property(lambda self: self.path / CHECKPOINT)
-    curve_path = property(lambda self: self.path / "learning_curve.png")
-    summary_path = property(lambda self: self.path / "summary.json")
+    config_path = property(lambda self: self.path / RunFiles.CONFIG)
+    metrics_path = property(lambda self: self.path / RunFiles.METRICS)
+    checkpoint_path = property(lambda self: self.path / RunFiles.CHECKPOINT)
+    previous_checkpoint_path = property(lambda self: self.path / RunFiles.PREVIOUS_CHECKPOINT)
+    curve_path = property(lambda self: self.path / RunFiles.CURVE)
+    summary_path = property(lambda self: self.path / RunFiles.SUMMARY)
 
-    def _make_logger(self, kind: str):
-        if kind == "none":
-            return None
-        from torchrl.record.loggers import get_logger
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def create(cls, path: str | Path, logger: str = "none") -> RunDirectory:
+        """Opens ``path`` for a fresh run.
 
-        backend = {"csv": "csv", "tensorboard": "tensorboard"}[kind]
-        return get_logger(backend, logger_name=str(self.path / "logs"), experiment_name="train")
+        A folder holding a checkpoint or a summary is refused (resume it, or pick another
+        name); the leftovers of a run that died before its first checkpoint (nothing to resume
+        from) are removed, so the new run's files never mix with the old ones.
+
+        Raises:
+            ConfigError: ``path`` holds a run, or is locked by another process.
+        """
+        run = cls(path, logger)
+        if (run.path / RunFiles.CHECKPOINT).exists() or (run.path / RunFiles.PREVIOUS_CHECKPOINT).exists() \
+                or (run.path / RunFiles.SUMMARY).exists():
+            raise ConfigError(
+                f"run.name: '{run.path}' already holds a run; pass resume={run.path} to continue it, or another run.name")
+        run.path.mkdir(parents=True, exist_ok=True)
+        run._acquire_lock()
+        leftovers = [name for name in RunFiles.WRITTEN if (run.path / name).exists()]
+        if leftovers:
+            print(f"{run.path}: removing {', '.join(leftovers)} of an earlier attempt that saved no checkpoint")
+            for name in leftovers:
+                target = run.path / name
+                shutil.rmtree(target) if target.is_dir() else target.unlink()
+        run._remove_temp_files()
+        return run
+
+    @classmethod
+    def open(cls, path: str | Path, logger: str = "none") -> RunDirectory:
+        """Opens an existing run directory to resume it (its lock taken, orphan temp files removed).
+
+        Raises:
+            ConfigError: not a run directory, or locked by another process.
+        """
+        run = cls(path, logger)
+        if not run.config_path.is_file():
+            raise ConfigError(f"resume: '{run.path}' is not a run directory (no {RunFiles.CONFIG})")
+        run._acquire_lock()
+        run._remove_temp_files()
+        return run
+
+    def _acquire_lock(self) -> None:
+        handle = open(self.path / RunFiles.LOCK, "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            raise ConfigError(f"run directory '{self.path}' is in use by another process") from None
+        self._lock = handle
+
+    def _remove_temp_files(self) -> None:
+        for tmp in self.path.glob(".*.tmp"):  # a write killed mid-way (SIGKILL) leaves its temp file
+            tmp.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        """Releases the lock (and closes the logger). Safe to call twice."""
+        if self._lock is not None:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
 
     # ------------------------------------------------------------------ config
     def save_config(self, cfg: Any) -> None:
@@ -116,11 +248,20 @@ class RunDirectory:
             if new_file:
                 writer.writeheader()
             writer.writerow(row)
-        if self._logger is not None:
+        logger = self._get_logger()
+        if logger is not None:
             step = int(row.get("frames", row.get("iteration", 0)))
             for key, value in row.items():
                 if isinstance(value, (int, float)) and key != "frames":
-                    self._logger.log_scalar(key, float(value), step=step)
+                    logger.log_scalar(key, float(value), step=step)
+
+    def _get_logger(self):
+        if self._logger is None and self._logger_kind != "none":
+            from torchrl.record.loggers import get_logger
+
+            self._logger = get_logger(self._logger_kind, logger_name=str(self.path / RunFiles.LOGS),
+                                      experiment_name="train")
+        return self._logger
 
     def _existing_fieldnames(self, row: Mapping[str, Any]) -> list[str]:
         with open(self.metrics_path, newline="") as handle:
@@ -134,22 +275,50 @@ class RunDirectory:
             return
         fieldnames = list(rows[0])
         kept = [row for row in rows if int(row["iteration"]) <= last_iteration]
-
-        def write(handle):
-            text = _rows_to_csv(fieldnames, kept)
-            handle.write(text.encode())
-
-        _atomic_write_bytes(self.metrics_path, write)
+        text = _rows_to_csv(fieldnames, kept)
+        _atomic_write_bytes(self.metrics_path, lambda handle: handle.write(text.encode()))
 
     # ------------------------------------------------------------------ checkpoints
-    def save_checkpoint(self, state: Mapping[str, Any]) -> None:
-        """Writes ``checkpoint.pt`` atomically: a crash mid-write leaves the previous one intact."""
-        _atomic_write_bytes(self.checkpoint_path, lambda handle: torch.save(dict(state), handle))
+    def save_checkpoint(self, payload: Mapping[str, Any]) -> None:
+        """Writes ``checkpoint.pt`` (checksummed) and keeps the one before as ``checkpoint.prev.pt``.
+
+        The new file is complete on disk before either rename, so a crash at any point leaves
+        at least one intact checkpoint: at most one checkpoint interval is lost.
+        """
+        data = encode_checkpoint(payload)
+        tmp = self.path / f".{RunFiles.CHECKPOINT}.tmp"
+        _atomic_write_bytes(tmp, lambda handle: handle.write(data))  # a complete temp file
+        if self.checkpoint_path.is_file():
+            os.replace(self.checkpoint_path, self.previous_checkpoint_path)
+        os.replace(tmp, self.checkpoint_path)
 
     def load_checkpoint(self) -> dict:
-        if not self.checkpoint_path.is_file():
-            raise ConfigError(f"resume: no checkpoint file '{self.checkpoint_path}' in the run directory")
-        return torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
+        """The latest intact checkpoint: ``checkpoint.pt``, else (damaged or missing) ``checkpoint.prev.pt``.
+
+        A damaged latest checkpoint is refused with one printed line naming it, renamed to
+        ``checkpoint.pt.damaged`` (kept for inspection) and the previous one is loaded.
+
+        Raises:
+            CheckpointError: no intact checkpoint (the message names each file and its fault).
+        """
+        errors = []
+        for path in (self.checkpoint_path, self.previous_checkpoint_path):
+            if not path.is_file():
+                continue
+            try:
+                checkpoint = read_checkpoint(path)
+            except CheckpointError as err:
+                errors.append(str(err))
+                continue
+            if errors:
+                print(f"warning: {errors[0]}; resuming from the previous checkpoint '{path}'")
+                os.replace(self.checkpoint_path, self.path / f"{RunFiles.CHECKPOINT}.damaged")
+                os.replace(path, self.checkpoint_path)
+            return checkpoint
+        if errors:
+            raise CheckpointError("; ".join(errors))
+        raise CheckpointError(f"resume: no checkpoint '{self.checkpoint_path}' in the run directory "
+                              "(the run stopped before its first save: start it again without resume=)")
 
     # ------------------------------------------------------------------ outputs
     def plot_curve(self, x: str = "frames", ys: Sequence[str] = ("episode_return",), title: str = "") -> Path | None:
@@ -172,7 +341,12 @@ class RunDirectory:
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        fig.savefig(self.curve_path, dpi=100)
+        tmp = self.path / f".{RunFiles.CURVE}.tmp.png"
+        try:
+            fig.savefig(tmp, dpi=100)
+            os.replace(tmp, self.curve_path)
+        finally:
+            tmp.unlink(missing_ok=True)
         return self.curve_path
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
@@ -181,8 +355,6 @@ class RunDirectory:
 
 
 def _rows_to_csv(fieldnames: list[str], rows: list[dict]) -> str:
-    import io
-
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=fieldnames, extrasaction="ignore")
     writer.writeheader()
@@ -190,52 +362,28 @@ def _rows_to_csv(fieldnames: list[str], rows: list[dict]) -> str:
     return buffer.getvalue()
 
 
-def start_run(schema: type, defaults_file: str | Path, argv: Sequence[str]) -> tuple[Any, RunDirectory | None, dict | None]:
-    """Parses the command line of a recipe and opens (or resumes) its run directory.
-
-    ``resume=<run dir>`` restores that run's saved config (command-line overrides still apply,
-    e.g. a larger ``collector.total_frames``) and returns its latest checkpoint.
-
-    Returns:
-        ``(cfg, run, checkpoint)``; ``run`` is ``None`` when ``print_config=true`` (the resolved
-        config was printed and nothing else should happen); ``checkpoint`` is ``None`` for a
-        fresh run.
-
-    Raises:
-        ConfigError: naming the key or file at fault, before anything is created or overwritten.
-    """
-    cfg = load_config(schema, defaults_file, argv)
-    checkpoint = None
-    if cfg.resume:
-        run_path = Path(cfg.resume)
-        saved = run_path / "config.yaml"
-        if not saved.is_file():
-            raise ConfigError(f"resume: '{run_path}' is not a run directory (no config.yaml)")
-        overrides = [item for item in argv if not item.startswith("resume=")]
-        cfg = load_config(schema, saved, overrides)
-        cfg.resume = str(run_path)
-    if cfg.print_config:
-        print(OmegaConf.to_yaml(cfg))
-        return cfg, None, None
-    if cfg.resume:
-        run = RunDirectory(cfg.resume, logger=cfg.run.logger)
-        checkpoint = run.load_checkpoint()
-        run.truncate_metrics(int(checkpoint["progress"]["iteration"]))
-    else:
-        name = cfg.run.name or f"{cfg.recipe}-{cfg.env.name}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-        path = Path(cfg.run.root) / name
-        if (path / CHECKPOINT).exists():
-            raise ConfigError(
-                f"run.name: '{path}' already holds a run; pass resume={path} to continue it, or another run.name"
-            )
-        run = RunDirectory(path, logger=cfg.run.logger)
-    run.save_config(cfg)
-    return cfg, run, checkpoint
-
-
 def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
-    """Runs a recipe's ``main`` as a command: a :class:`ConfigError` prints one line and exits 1."""
+    """Runs a recipe's ``main`` as a command, with one line (no traceback) for expected failures.
+
+    A :class:`ConfigError` (a bad config, a damaged checkpoint) exits 1 with ``error: ...``; a
+    :class:`RunInterrupted` (SIGINT / SIGTERM at a safe point) prints how to resume and exits
+    ``128 + signal``; a bare Ctrl-C exits 130. Any other error keeps its traceback. Worker
+    processes still alive after ``main`` (it should have closed them) are terminated, so the
+    command never hangs on exit.
+    """
+    code: int | str = 0
     try:
         main(**kwargs)
     except ConfigError as err:
-        sys.exit(f"error: {err}")
+        code = f"error: {err}"
+    except RunInterrupted as err:
+        code = err.exit_code
+        print(str(err), file=sys.stderr)
+    except KeyboardInterrupt:
+        code = 130
+        print("interrupted", file=sys.stderr)
+    finally:
+        for child in multiprocessing.active_children():
+            child.terminate()
+            child.join(timeout=5)
+    sys.exit(code)

@@ -8,12 +8,14 @@ interrupted one resumes from its checkpoint, so rerunning the command continues 
 from __future__ import annotations
 
 import csv
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
-__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "clear_stale", "plan_runs", "plot_training_curves"]
+from torchrl_srpo.training.recipes import get_recipe
+from torchrl_srpo.training.run import RunFiles
+
+__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves"]
 
 
 @dataclass(frozen=True)
@@ -21,12 +23,15 @@ class MethodSpec:
     """One compared method: the recipe that trains it and its config overrides.
 
     Attributes:
-        recipe: ``ppo_srpo``, ``ppo``, ``sac``, ``sac_srpo`` or ``rarl`` (the recipe's defaults file).
+        recipe: a name in :data:`~torchrl_srpo.training.recipes.RECIPES` (its script and defaults).
         overrides: ``key=value`` changes on top of the recipe's defaults.
     """
 
     recipe: str
     overrides: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        get_recipe(self.recipe)  # an unknown recipe fails when the table is built
 
 
 # The methods of the paper's comparisons (Sec. VI): SRPO, its trajectory-level shaping ablation,
@@ -101,7 +106,7 @@ def plan_runs(
     """The runs of a study and whether each is to be trained, resumed or skipped.
 
     A run directory without a checkpoint holds nothing resumable (the run died before its
-    first checkpoint): it is cleared and trained again.
+    first checkpoint): it is trained again (the recipe clears the leftovers).
 
     Args:
         study: the study.
@@ -115,9 +120,9 @@ def plan_runs(
         spec = METHODS[method]
         for seed in seeds:
             run_dir = root / f"{method}-seed{seed}"
-            if (run_dir / "summary.json").is_file():
+            if (run_dir / RunFiles.SUMMARY).is_file():
                 plans.append(RunPlan(method, seed, run_dir, "skip"))
-            elif (run_dir / "checkpoint.pt").is_file():
+            elif (run_dir / RunFiles.CHECKPOINT).is_file() or (run_dir / RunFiles.PREVIOUS_CHECKPOINT).is_file():
                 plans.append(RunPlan(method, seed, run_dir, "resume", [f"resume={run_dir}", "run.progress=false"]))
             else:
                 argv = [
@@ -134,12 +139,6 @@ def plan_runs(
     return plans
 
 
-def clear_stale(plan: RunPlan) -> None:
-    """Removes the leftovers of a run that died before its first checkpoint."""
-    if plan.action == "train" and plan.run_dir.exists():
-        shutil.rmtree(plan.run_dir)
-
-
 def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, title: str) -> Path:
     """Mean training episode return over frames per method, ± its std over seeds (Figs. 3 and 5)."""
     import numpy as np
@@ -150,7 +149,7 @@ def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, tit
     for method, dirs in run_dirs.items():
         curves = []
         for run_dir in dirs:
-            with open(Path(run_dir) / "metrics.csv", newline="") as handle:
+            with open(Path(run_dir) / RunFiles.METRICS, newline="") as handle:
                 rows = list(csv.DictReader(handle))
             curves.append(([float(r["frames"]) for r in rows], [float(r["episode_return"]) for r in rows]))
         length = min(len(frames) for frames, _ in curves)

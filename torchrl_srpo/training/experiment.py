@@ -1,0 +1,341 @@
+"""One owner for a training run: its config, run directory, state, checkpointed objects and resources.
+
+A recipe opens an :class:`Experiment` from its command line, registers what it builds and
+iterates its batches::
+
+    experiment = Experiment.from_command_line(argv, recipe="ppo_srpo")
+    with experiment:                                  # closes envs / collectors on every exit
+        env = experiment.closing(builders.make_env(...))
+        ...
+        experiment.track(actor=actor, optimizer=optimizer)   # restored from the checkpoint
+        for data in experiment.batches(env, collector):
+            ...
+            experiment.log(data.numel(), metrics)     # counts, logs, checkpoints when due
+        return finish_run(experiment, actor)
+
+The lifecycle never falsifies the run directory:
+
+* a fresh run refuses a folder that holds a run (and clears the leftovers of one that saved no
+  checkpoint); a resume checks the requested overrides against the run's config *before*
+  writing anything and refuses those that change what was trained (:data:`RESUMABLE_KEYS` may
+  change; each change is recorded as a new segment of :attr:`RunState.segments`);
+* checkpoints carry a checksum and the last two are kept (see :class:`RunDirectory`);
+* SIGINT / SIGTERM stop the run at the end of the current iteration with a last checkpoint and
+  one line saying how to resume; every exit, normal or not, closes the env worker processes.
+"""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from torchrl_srpo.training.config import ConfigError, load_config, to_container
+from torchrl_srpo.training.recipes import Recipe, get_recipe, read_run_config
+from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
+from torchrl_srpo.training.state import RunState
+
+__all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes"]
+
+RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval",
+                  "num_threads", "device", "compile", "eval.")
+"""Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
+_IGNORED_KEYS = ("resume", "print_config")
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in node.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def config_changes(saved: Any, requested: Any) -> dict[str, list]:
+    """``{key: [saved value, requested value]}`` for every leaf that differs between two configs.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
+        >>> config_changes(load_config(PPOTrainConfig), load_config(PPOTrainConfig, overrides=["seed=5"]))
+        {'seed': [0, 5]}
+    """
+    old, new = _flatten(to_container(saved)), _flatten(to_container(requested))
+    return {key: [old.get(key), new.get(key)] for key in sorted(set(old) | set(new))
+            if old.get(key) != new.get(key) and key not in _IGNORED_KEYS}
+
+
+def _is_resumable(key: str) -> bool:
+    return any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)
+
+
+def _argv_value(argv: Sequence[str], key: str) -> str | None:
+    values = [item.split("=", 1)[1] for item in argv if item.startswith(f"{key}=")]
+    return values[-1] if values else None
+
+
+class Experiment:
+    """A training run (BenchMARL's ``Experiment``): see the module docstring.
+
+    Build it with :meth:`from_command_line`. Use it as a context manager: leaving the block,
+    normally or by an error, closes every resource registered with :meth:`closing` (env worker
+    processes included) and releases the run directory.
+
+    Args:
+        recipe: the registered recipe it trains.
+        cfg: the resolved config.
+        run: the opened run directory.
+        checkpoint: the checkpoint to resume from (``None``: a fresh run).
+        changes: the config changes of this segment (``{key: [old, new]}``).
+
+    Attributes:
+        cfg: the config.
+        run: the :class:`RunDirectory`.
+        state: the :class:`RunState` (iteration, frames, clock, initial evaluation, RNG).
+    """
+
+    def __init__(self, recipe: Recipe, cfg: Any, run: RunDirectory, checkpoint: Mapping | None = None,
+                 changes: Mapping[str, list] | None = None) -> None:
+        self.recipe, self.cfg, self.run = recipe, cfg, run
+        self._checkpoint = checkpoint
+        self.state = RunState() if checkpoint is None else RunState.from_checkpoint(checkpoint)
+        self.state.start_segment(changes or {})
+        self._tracked: dict[str, Any] = {}
+        self._resources: list[Any] = []
+        self._saved_iteration = self.state.iteration if checkpoint is not None else -1
+        self._stop_signal: int | None = None
+        self._in_loop = False
+        self._previous_handlers: dict[int, Any] = {}
+        self.bar: tqdm | None = None
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def from_command_line(cls, argv: Sequence[str], recipe: str) -> Experiment | None:
+        """Parses a recipe's command line and opens (or resumes) its run directory.
+
+        ``recipe=<name>`` picks another recipe trained by the same script (e.g. ``recipe=ppo``
+        for ``recipes/ppo_srpo.py``: its YAML defaults). ``resume=<run dir>`` continues that
+        run from its last intact checkpoint: the saved config is used, overrides of
+        :data:`RESUMABLE_KEYS` apply (e.g. a larger ``collector.total_frames``) and any other
+        change is refused before anything is written.
+
+        Args:
+            argv: ``key=value`` overrides.
+            recipe: the script's own recipe (its default).
+
+        Returns:
+            The experiment, or ``None`` when ``print_config=true`` (the resolved config was
+            printed and nothing was created).
+
+        Raises:
+            ConfigError: naming the key or file at fault, before anything is created or
+                overwritten.
+        """
+        argv = list(argv)
+        own = get_recipe(recipe)
+        spec = get_recipe(_argv_value(argv, "recipe") or recipe, where="config key 'recipe' =")
+        if spec.script != own.script:
+            raise ConfigError(f"config key 'recipe' = {spec.name!r}: trained by recipes/{spec.script}, "
+                              f"not recipes/{own.script}")
+        resume = _argv_value(argv, "resume")
+        if resume:
+            return cls._resume(Path(resume), [item for item in argv if not item.startswith("resume=")], own)
+        cfg = load_config(spec.schema, spec.defaults, argv)
+        if cfg.print_config:
+            print(OmegaConf.to_yaml(cfg))
+            return None
+        name = cfg.run.name or f"{cfg.recipe}-{cfg.env.name}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run = RunDirectory.create(Path(cfg.run.root) / name, logger=cfg.run.logger)
+        try:
+            run.save_config(cfg)
+        except BaseException:
+            run.close()
+            raise
+        return cls(spec, cfg, run)
+
+    @classmethod
+    def _resume(cls, path: Path, overrides: list[str], own: Recipe) -> Experiment | None:
+        if not (path / RunFiles.CONFIG).is_file():
+            raise ConfigError(f"resume: '{path}' is not a run directory (no {RunFiles.CONFIG})")
+        saved = read_run_config(path)
+        spec = get_recipe(saved.recipe)
+        if spec.script != own.script:
+            raise ConfigError(f"resume: '{path}' is a '{spec.name}' run: resume it with "
+                              f"python recipes/{spec.script} resume={path}")
+        overrides = [item for item in overrides if not item.startswith("recipe=") or item == f"recipe={spec.name}"]
+        cfg = load_config(spec.schema, path / RunFiles.CONFIG, overrides)
+        cfg.resume = str(path)
+        changes = config_changes(saved, cfg)
+        refused = {key: change for key, change in changes.items() if not _is_resumable(key)}
+        if refused:
+            listed = ", ".join(f"{key}={new!r} (trained with {old!r})" for key, (old, new) in refused.items())
+            raise ConfigError(
+                f"resume: {listed} would change what '{path}' was trained with; a resume may only change "
+                f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
+                "start a new run (another run.name) to train with other values")
+        if cfg.print_config:
+            print(OmegaConf.to_yaml(cfg))
+            return None
+        run = RunDirectory.open(path, logger=cfg.run.logger)
+        try:
+            checkpoint = run.load_checkpoint()
+            trained = checkpoint.get("config")
+            if trained is not None:
+                mismatch = {k: v for k, v in config_changes(OmegaConf.create(trained), saved).items()
+                            if not _is_resumable(k)}
+                if mismatch:
+                    raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "
+                                      f"was trained with at {sorted(mismatch)}; restore it")
+            iteration = RunState.from_checkpoint(checkpoint).iteration
+            run.truncate_metrics(iteration)
+            if run.summary_path.is_file():  # describes an earlier end of the run, not what follows
+                run.summary_path.rename(run.path / f"summary_at_iteration_{iteration}.json")
+            run.save_config(cfg)
+        except BaseException:
+            run.close()
+            raise
+        return cls(spec, cfg, run, checkpoint, changes)
+
+    # ------------------------------------------------------------------ resources and state
+    def closing(self, resource: Any) -> Any:
+        """Registers ``resource`` (an env, a collector) to be shut down when the experiment exits."""
+        if resource is not None:
+            self._resources.append(resource)
+        return resource
+
+    def track(self, **objects: Any) -> None:
+        """Registers the objects to checkpoint (``None`` is skipped); a resumed run loads their state.
+
+        Raises:
+            CheckpointError: the checkpoint lacks one of them or its state does not fit, naming both.
+        """
+        self._tracked.update({name: obj for name, obj in objects.items() if obj is not None})
+        if self._checkpoint is None:
+            return
+        states = self._checkpoint["state"]
+        for name, obj in objects.items():
+            if obj is None:
+                continue
+            if name not in states:
+                raise CheckpointError(f"checkpoint '{self.run.checkpoint_path}' has no state '{name}' "
+                                      f"(it holds {sorted(states)})")
+            try:
+                obj.load_state_dict(states[name])
+            except (RuntimeError, KeyError, ValueError) as err:
+                raise CheckpointError(f"checkpoint '{self.run.checkpoint_path}': state '{name}' does not fit: "
+                                      f"{str(err).splitlines()[0]}") from None
+
+    def save(self) -> None:
+        """Checkpoints the tracked objects, the run state and the config (checksummed, atomically)."""
+        self.run.save_checkpoint({
+            "recipe": self.cfg.recipe,
+            "config": to_container(self.cfg),
+            "run_state": self.state.state_dict(),
+            "state": {name: obj.state_dict() for name, obj in self._tracked.items()},
+        })
+        self._saved_iteration = self.state.iteration
+
+    # ------------------------------------------------------------------ the loop
+    def batches(self, env: Any, collector: Any) -> Iterator[Any]:
+        """The collector's batches, resumable and interruptible.
+
+        Before each batch the env is re-seeded with ``seed + iteration`` (the collector resets
+        every env at each batch) and the RNG states of a resumed run are restored right before
+        the first one, so a resumed run collects exactly what the uninterrupted run would have.
+        After each batch (once :meth:`log` counted it) a pending SIGINT / SIGTERM stops the run.
+
+        Args:
+            env: the collector's env.
+            collector: a collector, or ``None`` when a resumed run has no frames left.
+        """
+        cfg, state = self.cfg, self.state
+        if collector is None:
+            print(f"{cfg.recipe}: collector.total_frames={cfg.collector.total_frames} already trained "
+                  f"({state.frames} frames); finishing the run")
+        total = state.frames + (collector.total_frames if collector is not None else 0)
+        self.bar = tqdm(total=total, initial=state.frames, unit="frames", disable=not cfg.run.progress,
+                        dynamic_ncols=True)
+        self._in_loop = True
+        try:
+            self._stop_if_asked()
+            state.restore_rng()
+            env.set_seed(cfg.seed + state.iteration)
+            for data in collector if collector is not None else ():
+                yield data
+                self._stop_if_asked()
+                env.set_seed(cfg.seed + state.iteration)
+            if state.iteration != self._saved_iteration:
+                self.save()
+        finally:
+            self._in_loop = False
+            self.bar.close()
+
+    def log(self, frames: int, row: Mapping[str, Any], **postfix: Any) -> None:
+        """Counts a batch of ``frames`` frames, logs ``row`` and checkpoints every ``run.checkpoint_interval``."""
+        state = self.state
+        state.advance(frames)
+        self.run.log({"iteration": state.iteration, "frames": state.frames, **row})
+        if self.bar is not None:
+            self.bar.update(int(frames))
+            self.bar.set_postfix(ret=f"{row.get('episode_return', float('nan')):.1f}", **postfix)
+        if state.iteration % self.cfg.run.checkpoint_interval == 0:
+            self.save()
+
+    @property
+    def resume_command(self) -> str:
+        return f"python recipes/{self.recipe.script} resume={self.run.path}"
+
+    # ------------------------------------------------------------------ signals and exit
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self._in_loop and self._stop_signal is None:
+            self._stop_signal = signum  # stop at the end of this iteration
+            return
+        self._stop_signal = signum
+        self._raise_interrupted()
+
+    def _stop_if_asked(self) -> None:
+        if self._stop_signal is None:
+            return
+        if self.state.iteration != self._saved_iteration and self._tracked:
+            self.save()
+        self._raise_interrupted()
+
+    def _raise_interrupted(self) -> None:
+        name = signal.Signals(self._stop_signal).name
+        if self._saved_iteration < 0:
+            message = "no checkpoint was saved yet: run the same command again to start over"
+        else:
+            message = f"last checkpoint at iteration {self._saved_iteration}; resume with: {self.resume_command}"
+        raise RunInterrupted(f"{name}: stopped at iteration {self.state.iteration}; {message}", 128 + self._stop_signal)
+
+    def __enter__(self) -> Experiment:
+        try:
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
+        except ValueError:  # not the main thread: no signal handling
+            self._previous_handlers.clear()
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+        self._previous_handlers.clear()
+        self.close()
+
+    def close(self) -> None:
+        """Shuts down every registered resource (latest first) and releases the run directory."""
+        while self._resources:
+            resource = self._resources.pop()
+            try:
+                if hasattr(resource, "shutdown"):
+                    resource.shutdown()
+                elif hasattr(resource, "close") and not getattr(resource, "is_closed", False):
+                    resource.close()
+            except Exception as err:  # keep closing the others
+                print(f"warning: closing {type(resource).__name__} failed: {err}")
+        self.run.close()

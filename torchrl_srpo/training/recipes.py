@@ -1,0 +1,167 @@
+"""The recipe registry: every recipe once, read by training, checkpoints, evaluation, studies and reports.
+
+A recipe is a named training setup: its config schema, its YAML defaults
+(``recipes/configs/<name>.yaml``), the script under ``recipes/`` that trains it, the base
+algorithm it is reported as, and how its policy is rebuilt from a run directory. Adding a
+recipe touches :data:`RECIPES`, its config dataclass and its YAML file (and a script, for a
+new algorithm)::
+
+    python recipes/ppo_srpo.py                # recipe ppo_srpo
+    python recipes/ppo_srpo.py recipe=ppo     # recipe ppo: same script, recipes/configs/ppo.yaml
+    python recipes/ppo.py                     # the same, as its own command
+
+=============  ====================  ===============  =========  =====================================
+recipe         config schema         script           algorithm  actor (state name in the checkpoint)
+=============  ====================  ===============  =========  =====================================
+``ppo_srpo``   ``PPOTrainConfig``    ``ppo_srpo.py``  PPO        ``make_ppo_actor_critic`` (``actor``)
+``ppo``        ``PPOTrainConfig``    ``ppo_srpo.py``  PPO        ``make_ppo_actor_critic`` (``actor``)
+``sac_srpo``   ``SACTrainConfig``    ``sac_srpo.py``  SAC        ``make_sac_actor_critic`` (``actor``)
+``sac``        ``SACTrainConfig``    ``sac_srpo.py``  SAC        ``make_sac_actor_critic`` (``actor``)
+``rarl``       ``RARLTrainConfig``   ``rarl.py``      RARL       the protagonist (``actor``)
+=============  ====================  ===============  =========  =====================================
+"""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import OmegaConf
+from torch import nn
+
+from torchrl_srpo.training import builders
+from torchrl_srpo.training.config import (
+    ConfigError,
+    PPOTrainConfig,
+    RARLTrainConfig,
+    SACTrainConfig,
+    load_config,
+)
+
+__all__ = ["RECIPES", "RECIPES_DIR", "Recipe", "exec_recipe", "get_recipe", "method_label", "read_run_config"]
+
+RECIPES_DIR = Path(__file__).resolve().parents[2] / "recipes"
+"""The recipe scripts (``recipes/*.py``) and their YAML defaults (``recipes/configs/``)."""
+
+
+def _ppo_actor(env: Any, cfg: Any) -> nn.Module:
+    return builders.make_ppo_actor_critic(env, cfg.ppo, "cpu")[0]
+
+
+def _sac_actor(env: Any, cfg: Any) -> nn.Module:
+    return builders.make_sac_actor_critic(env, cfg.sac, "cpu")[0]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One recipe (see the module docstring).
+
+    Attributes:
+        name: the ``recipe`` value of its configs.
+        schema: its config dataclass.
+        script: the file under ``recipes/`` that trains it.
+        algorithm: the base algorithm, as the paper names it (``method_label`` adds ``+SRPO``).
+        build_actor: ``(env, cfg) -> actor``: the policy network, for loading a checkpoint.
+        actor_state: the actor's name in a checkpoint's ``state``.
+    """
+
+    name: str
+    schema: type
+    script: str
+    algorithm: str
+    build_actor: Callable[[Any, Any], nn.Module]
+    actor_state: str = "actor"
+
+    @property
+    def defaults(self) -> Path:
+        """Its YAML defaults, ``recipes/configs/<name>.yaml``."""
+        return RECIPES_DIR / "configs" / f"{self.name}.yaml"
+
+    @property
+    def script_path(self) -> Path:
+        return RECIPES_DIR / self.script
+
+
+RECIPES: dict[str, Recipe] = {
+    recipe.name: recipe
+    for recipe in (
+        Recipe("ppo_srpo", PPOTrainConfig, "ppo_srpo.py", "PPO", _ppo_actor),
+        Recipe("ppo", PPOTrainConfig, "ppo_srpo.py", "PPO", _ppo_actor),
+        Recipe("sac_srpo", SACTrainConfig, "sac_srpo.py", "SAC", _sac_actor),
+        Recipe("sac", SACTrainConfig, "sac_srpo.py", "SAC", _sac_actor),
+        Recipe("rarl", RARLTrainConfig, "rarl.py", "RARL", _ppo_actor),
+    )
+}
+"""Recipe name -> :class:`Recipe`."""
+
+
+def get_recipe(name: Any, where: str = "recipe") -> Recipe:
+    """The registered recipe ``name``.
+
+    Raises:
+        ConfigError: an unknown name, naming ``where`` it came from and the known recipes.
+
+    Examples:
+        >>> get_recipe("ppo").script
+        'ppo_srpo.py'
+        >>> get_recipe("dqn")
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: recipe 'dqn' is unknown; known recipes: ['ppo', 'ppo_srpo', 'rarl', 'sac', 'sac_srpo']
+    """
+    if name not in RECIPES:
+        raise ConfigError(f"{where} {name!r} is unknown; known recipes: {sorted(RECIPES)}")
+    return RECIPES[name]
+
+
+def method_label(cfg: Any) -> str:
+    """The method a run's config trains, as the paper names it (e.g. ``"PPO+SRPO"``, ``"PPO"``).
+
+    The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
+    ``"<base>+traj. shaping"``.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
+        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.credit=uniform"]))
+        'PPO+traj. shaping'
+    """
+    recipe = str(cfg.recipe)
+    base = RECIPES[recipe].algorithm if recipe in RECIPES else recipe
+    srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
+    if srpo is None or not srpo.enabled:
+        return base
+    return f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
+
+
+def read_run_config(run_dir: str | Path) -> Any:
+    """The saved config of a run directory, typed by its recipe's schema.
+
+    Raises:
+        ConfigError: no such folder, no ``config.yaml``, no or an unknown ``recipe`` field.
+    """
+    from torchrl_srpo.training.run import RunFiles
+
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise ConfigError(f"run directory '{path}' does not exist")
+    config_path = path / RunFiles.CONFIG
+    if not config_path.is_file():
+        raise ConfigError(f"'{path}' is not a run directory: no {RunFiles.CONFIG}")
+    try:
+        recipe = OmegaConf.load(config_path).get("recipe")
+    except Exception as err:  # YAML syntax
+        raise ConfigError(f"config file '{config_path}' cannot be parsed: {err}") from None
+    spec = get_recipe(recipe, where=f"config file '{config_path}': recipe")
+    return load_config(spec.schema, config_path, check_device=False)
+
+
+def exec_recipe(name: str, argv: list[str] | None = None) -> None:
+    """Replaces this process by the script that trains recipe ``name`` (``recipe=<name>`` first).
+
+    ``recipes/ppo.py`` is ``exec_recipe("ppo")``: ``python recipes/ppo_srpo.py recipe=ppo ...``.
+    """
+    script = get_recipe(name).script_path
+    args = sys.argv[1:] if argv is None else argv
+    os.execv(sys.executable, [sys.executable, str(script), f"recipe={name}", *args])
