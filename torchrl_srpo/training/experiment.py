@@ -332,9 +332,11 @@ class Experiment:
         while self._resources:
             resource = self._resources.pop()
             try:
-                if hasattr(resource, "shutdown"):
-                    resource.shutdown()
-                elif hasattr(resource, "close") and not getattr(resource, "is_closed", False):
+                # Class-level lookups only: an attribute lookup on a closed ParallelEnv starts
+                # its workers again (torchrl's lazy start).
+                if callable(getattr(type(resource), "shutdown", None)):
+                    resource.shutdown()  # a collector: also closes its env
+                elif not resource.is_closed:
                     resource.close()
             except Exception as err:  # keep closing the others
                 print(f"warning: closing {type(resource).__name__} failed: {err}")

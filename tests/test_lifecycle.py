@@ -1,0 +1,224 @@
+"""The run lifecycle: a run directory is never falsified, damaged checkpoints are refused, every exit is clean."""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import ppo_srpo
+from recipe_helpers import ROOT, TINY_COMMON, read_rows
+
+from torchrl_srpo.training.checkpoints import load_run
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, _atomic_write_bytes, read_checkpoint
+
+TINY = TINY_COMMON + ["ppo.minibatch_size=100", "ppo.epochs=1", "eval.oracle_episodes=0"]
+FRAMES_PER_ITERATION = 4 * 50  # env.num_envs=4 x env.acc.horizon=50
+
+
+def run_files(run_dir: Path) -> dict[str, bytes]:
+    """Every file of a run directory and its bytes (the lock file aside)."""
+    return {str(p.relative_to(run_dir)): p.read_bytes() for p in sorted(run_dir.rglob("*"))
+            if p.is_file() and p.name != RunFiles.LOCK}
+
+
+def recipe(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Runs ``recipes/ppo_srpo.py`` as a command."""
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@pytest.fixture
+def trained(tmp_path) -> Path:
+    """A finished 3-iteration PPO+SRPO run (a checkpoint every iteration)."""
+    ppo_srpo.main(TINY + [f"collector.total_frames={3 * FRAMES_PER_ITERATION}", f"run.root={tmp_path}", "run.name=run"])
+    return tmp_path / "run"
+
+
+# ---------------------------------------------------------------------------------------- resume
+@pytest.mark.parametrize("overrides", [["ppo.hidden_sizes=[32,32]"], ["seed=5"], ["srpo.enabled=false"],
+                                       ["env.name=highway", "env.num_envs=2"], ["run.name=other"]])
+def test_resume_refuses_changes_to_what_was_trained_and_writes_nothing(trained, overrides):
+    before = run_files(trained)
+    with pytest.raises(ConfigError, match=r"resume: .*would change what .* was trained with"):
+        ppo_srpo.main([f"resume={trained}", *overrides])
+    assert run_files(trained) == before  # config.yaml, summary.json, metrics, checkpoints untouched
+    # a plain resume still works (nothing left to train: it finishes the run again)
+    summary = ppo_srpo.main([f"resume={trained}"])
+    assert summary["frames"] == 3 * FRAMES_PER_ITERATION and summary["config"]["seed"] == 0
+
+
+def test_failed_highway_resume_command_exits_at_once_with_one_line(trained):
+    started = time.time()
+    result = recipe(f"resume={trained}", "env.name=highway", "env.num_envs=2")
+    assert result.returncode == 1 and time.time() - started < 60
+    assert result.stderr.strip().startswith("error: resume: env.name='highway'") and "Traceback" not in result.stderr
+
+
+def test_resume_records_allowed_changes_as_a_segment(trained):
+    first = json.loads((trained / RunFiles.SUMMARY).read_text())
+    summary = ppo_srpo.main([f"resume={trained}", f"collector.total_frames={5 * FRAMES_PER_ITERATION}",
+                             "eval.episodes=2"])
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4, 5]
+    assert "total_frames: 1000" in (trained / RunFiles.CONFIG).read_text()  # config.yaml describes the run
+    assert [s["iteration"] for s in summary["segments"]] == [0, 3]
+    assert summary["segments"][1]["changes"] == {"collector.total_frames": [600, 1000], "eval.episodes": [4, 2]}
+    # the summary of the earlier end is kept under its own name; the clock adds up over segments
+    assert json.loads((trained / "summary_at_iteration_3.json").read_text()) == first
+    assert summary["wall_time_s"] > first["wall_time_s"] > 0
+    assert read_checkpoint(trained / RunFiles.CHECKPOINT)["run_state"]["elapsed_s"] > first["wall_time_s"]
+
+
+def test_resume_from_another_recipe_script_is_refused(trained):
+    import rarl
+
+    with pytest.raises(ConfigError, match=r"is a 'ppo_srpo' run: resume it with python recipes/ppo_srpo.py"):
+        rarl.main([f"resume={trained}"])
+
+
+# ---------------------------------------------------------------------------------------- fresh runs
+def test_rerun_after_a_death_before_the_first_checkpoint_starts_clean(tmp_path, capsys):
+    # What a first attempt killed before its first checkpoint leaves behind: a config and 4 rows.
+    dead = RunDirectory.create(tmp_path / "run")
+    dead.save_config({"recipe": "ppo_srpo"})
+    for iteration in range(1, 5):
+        dead.log({"iteration": iteration, "frames": 200 * iteration, "episode_return": -1.0})
+    dead.close()
+    ppo_srpo.main(TINY + [f"collector.total_frames={2 * FRAMES_PER_ITERATION}", f"run.root={tmp_path}",
+                          "run.name=run"])
+    assert "removing config.yaml, metrics.csv of an earlier attempt" in capsys.readouterr().out
+    assert [int(r["iteration"]) for r in read_rows(tmp_path / "run")] == [1, 2]  # never 1 2 3 4 1 2
+
+
+def test_fresh_run_into_a_run_is_refused(trained):
+    before = run_files(trained)
+    with pytest.raises(ConfigError, match="already holds a run; pass resume="):
+        ppo_srpo.main(TINY + [f"run.root={trained.parent}", "run.name=run"])
+    assert run_files(trained) == before
+
+
+def test_one_writer_per_run_directory(trained):
+    holder = RunDirectory.open(trained)
+    try:
+        with pytest.raises(ConfigError, match="is in use by another process"):
+            ppo_srpo.main([f"resume={trained}"])
+    finally:
+        holder.close()
+
+
+@pytest.mark.parametrize("override, key", [("seed=-1", "seed"), ("device=cuda:7", "device"),
+                                           ("env.highway.lanes_count=0", "env.highway")])
+def test_bad_values_fail_before_the_run_directory_exists(tmp_path, override, key):
+    result = recipe(override, f"run.root={tmp_path}", "run.name=never")
+    assert result.returncode == 1
+    assert result.stderr.strip().startswith(f"error: config key '{key}") and "Traceback" not in result.stderr
+    assert not (tmp_path / "never").exists()
+
+
+# ---------------------------------------------------------------------------------------- checkpoints
+def test_the_last_two_checkpoints_are_kept(trained):
+    latest = read_checkpoint(trained / RunFiles.CHECKPOINT)
+    previous = read_checkpoint(trained / RunFiles.PREVIOUS_CHECKPOINT)
+    assert (latest["run_state"]["iteration"], previous["run_state"]["iteration"]) == (3, 2)
+    assert latest["config"]["seed"] == 0 and latest["recipe"] == "ppo_srpo"
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_a_damaged_checkpoint_is_refused_and_the_previous_one_resumes(trained, damage, capsys):
+    path = trained / RunFiles.CHECKPOINT
+    data = bytearray(path.read_bytes())
+    if damage == "truncate":
+        data = data[: len(data) // 2]
+    else:
+        data[len(data) // 2] ^= 0x01  # one flipped bit in the payload
+    path.write_bytes(bytes(data))
+
+    with pytest.raises(CheckpointError, match=r"checkpoint '.*checkpoint\.pt' is damaged"):
+        load_run(trained)  # evaluation never silently falls back to an older policy
+    summary = ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    out = capsys.readouterr().out
+    assert "checkpoint.pt' is damaged" in out and "resuming from the previous checkpoint" in out
+    assert summary["iterations"] == 4  # lost one interval (iteration 3), redone from iteration 2
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4]
+    assert (trained / "checkpoint.pt.damaged").is_file()
+
+
+def test_both_checkpoints_damaged_is_one_line_naming_the_files(trained):
+    for name in (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT):
+        path = trained / name
+        path.write_bytes(path.read_bytes()[:100])
+    before = run_files(trained)
+    result = recipe(f"resume={trained}")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "checkpoint.pt' is damaged" in lines[0] and "checkpoint.prev.pt' is damaged" in lines[0]
+    assert run_files(trained) == before
+
+
+def test_an_interrupted_write_leaves_no_temp_file(tmp_path):
+    def writer(handle):
+        handle.write(b"half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _atomic_write_bytes(tmp_path / "checkpoint.pt", writer)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_orphan_temp_file_is_removed_on_resume(trained):
+    orphan = trained / f".{RunFiles.CHECKPOINT}.tmp"  # what a SIGKILL mid-write leaves
+    orphan.write_bytes(b"partial")
+    ppo_srpo.main([f"resume={trained}"])
+    assert not orphan.exists()
+
+
+# ---------------------------------------------------------------------------------------- exits
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_at_the_next_iteration_with_a_checkpoint(tmp_path, signum):
+    run_dir = tmp_path / "run"
+    args = [a for a in TINY if not a.startswith("run.checkpoint_interval")] + [
+        "run.checkpoint_interval=1000", "collector.total_frames=2000000", f"run.root={tmp_path}", "run.name=run"]
+    process = subprocess.Popen([sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), *args], text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.time() + 120
+        while not ((run_dir / RunFiles.METRICS).is_file() and len(read_rows(run_dir)) >= 3):
+            assert time.time() < deadline and process.poll() is None, "the run did not get going"
+            time.sleep(0.05)
+        process.send_signal(signum)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 128 + signum
+    assert "Traceback" not in stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(f"{signal.Signals(signum).name}: stopped at iteration")
+    assert last.endswith(f"resume with: python recipes/ppo_srpo.py resume={run_dir}")
+    saved = read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"]
+    assert saved == len(read_rows(run_dir)) >= 3  # nothing logged is lost
+    assert not list(run_dir.glob(".*.tmp"))
+
+
+def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch):
+    def fail(*args, **kwargs):
+        raise RuntimeError("boom after the first batch")
+
+    monkeypatch.setattr(ppo_srpo, "batch_metrics", fail)
+    started = time.time()
+    with pytest.raises(RuntimeError, match="boom"):
+        ppo_srpo.main(["env.name=highway", "env.num_envs=2", "env.highway.duration=3", "collector.total_frames=12",
+                       "run.progress=false", "eval.episodes=16", f"run.root={tmp_path}", "run.name=hw"])
+    assert multiprocessing.active_children() == []  # the ParallelEnv workers are gone
+    assert time.time() - started < 120
+    assert not (tmp_path / "hw" / RunFiles.CHECKPOINT).exists()
+    torch.set_num_threads(1)
