@@ -101,7 +101,7 @@ def read_checkpoint(path: str | Path) -> dict:
     Examples:
         >>> import tempfile, pathlib
         >>> path = pathlib.Path(tempfile.mkdtemp()) / "checkpoint.pt"
-        >>> _ = path.write_bytes(encode_checkpoint({"x": 1}))
+        >>> _ = path.write_bytes(encode_checkpoint({"state": {}, "x": 1}))
         >>> read_checkpoint(path)["x"]
         1
         >>> _ = path.write_bytes(path.read_bytes()[:-10])

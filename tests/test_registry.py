@@ -1,0 +1,59 @@
+"""The recipe registry is the one table of recipes; recipes do not import each other; eval does not import training."""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+
+import pytest
+from omegaconf import OmegaConf
+from recipe_helpers import ROOT
+
+from torchrl_srpo.training.config import load_config
+from torchrl_srpo.training.recipes import RECIPES, RECIPES_DIR, method_label
+from torchrl_srpo.training.studies import METHODS
+
+
+def imported_modules(path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_every_recipe_has_its_script_defaults_and_label(name):
+    recipe = RECIPES[name]
+    assert recipe.script_path.is_file() and recipe.defaults.is_file()
+    assert OmegaConf.load(recipe.defaults).recipe == name  # the YAML names its recipe
+    cfg = load_config(recipe.schema, recipe.defaults)
+    assert method_label(cfg).startswith(recipe.algorithm)
+
+
+def test_study_methods_use_registered_recipes():
+    assert {spec.recipe for spec in METHODS.values()} <= set(RECIPES)
+
+
+def test_recipes_do_not_import_each_other():
+    scripts = {path.stem for path in RECIPES_DIR.glob("*.py")}
+    for path in RECIPES_DIR.glob("*.py"):
+        assert not imported_modules(path) & scripts, path.name
+
+
+def test_eval_does_not_import_training():
+    for path in (ROOT / "torchrl_srpo" / "eval").glob("*.py"):
+        assert not any(m.startswith("torchrl_srpo.training") for m in imported_modules(path)), path.name
+    code = "import sys, torchrl_srpo.eval; print(any(m.startswith('torchrl_srpo.training') for m in sys.modules))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.stdout.strip() == "False", result.stderr
+
+
+def test_baseline_commands_run_their_recipe():
+    result = subprocess.run([sys.executable, str(RECIPES_DIR / "ppo.py"), "print_config=true", "seed=4"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "recipe: ppo\n" in result.stdout and "seed: 4" in result.stdout and "enabled: false" in result.stdout
