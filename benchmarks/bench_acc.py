@@ -3,7 +3,8 @@
 Measures env steps per second (random policy) of
 
 - :class:`~torchrl_srpo.envs.acc.ACCEnv` at batch 1, 64, 1024, 4096, through ``env.rollout``
-  and through a bare ``step_and_maybe_reset`` loop;
+  and through a bare ``step_and_maybe_reset`` loop, and through ``env.rollout`` without its
+  per-step action check (shape + one ``isfinite().all()``: the check's cost is the gap);
 - a trivial 4-state ``EnvBase`` (TorchRL's own per-step floor) through ``env.rollout``;
 - the gymnasium twin ``torchrl_srpo/ACC-v0``, one env stepped at a time;
 - a plain numpy single-env loop of the same equations (what a user would otherwise write);
@@ -19,11 +20,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
@@ -31,6 +33,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+import torchrl_srpo.envs.acc as acc_module
 from torchrl_srpo.envs import ACC_GYM_ID, ACCConfig, ACCEnv
 
 GOAL_STEPS_PER_SECOND = 5e6
@@ -116,6 +119,17 @@ def _time(run: Callable[[], int], repeats: int) -> float:
     return best
 
 
+@contextlib.contextmanager
+def without_action_check() -> Iterator[None]:
+    """ACCEnv steps without its action check (shape and NaN/inf), to measure what the check costs."""
+    check = acc_module.check_batched_action
+    acc_module.check_batched_action = lambda *args: None
+    try:
+        yield
+    finally:
+        acc_module.check_batched_action = check
+
+
 def bench_rollout(env: EnvBase, steps: int, repeats: int) -> float:
     env.rollout(3, break_when_any_done=False)  # warm-up
     return _time(lambda: env.rollout(steps, break_when_any_done=False).numel(), repeats)
@@ -173,10 +187,13 @@ def main() -> None:
         steps = max(args.batched_steps, 2000 // batch) if not args.quick else args.batched_steps
         default_env = ACCEnv(config, batch_size=batch, seed=0)
         lean_env = ACCEnv(config, batch_size=batch, seed=0, reward_terms_keys=None, collision_key=None)
+        with without_action_check():
+            unchecked = bench_rollout(default_env, steps, args.repeats)
         rows.append(
             {
                 "batch": batch,
                 "rollout": bench_rollout(default_env, steps, args.repeats),
+                "rollout_unchecked": unchecked,
                 "rollout_lean": bench_rollout(lean_env, steps, args.repeats),
                 "step_loop": bench_step_loop(default_env, steps, args.repeats),
                 "trivial_rollout": bench_rollout(TrivialEnv(batch), steps, args.repeats),
@@ -188,12 +205,13 @@ def main() -> None:
           f"{os.cpu_count()} cores (load average {load}), {torch.get_num_threads()} torch thread(s), "
           f"torch {torch.__version__}")
     print(f"numpy single-env loop: {numpy_sps:,.0f} steps/s; gymnasium twin: {gym_sps:,.0f} steps/s\n")
-    print("| batch | ACCEnv rollout | ACCEnv rollout (no info keys) | ACCEnv step loop | trivial EnvBase rollout "
-          "| rollout / numpy | rollout / gym twin |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | ACCEnv rollout | without the action check | ACCEnv rollout (no info keys) | ACCEnv step loop "
+          "| trivial EnvBase rollout | rollout / numpy | rollout / gym twin |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for row in rows:
         print(
-            f"| {row['batch']} | {row['rollout']:,.0f} | {row['rollout_lean']:,.0f} | {row['step_loop']:,.0f} "
+            f"| {row['batch']} | {row['rollout']:,.0f} | {row['rollout_unchecked']:,.0f} "
+            f"| {row['rollout_lean']:,.0f} | {row['step_loop']:,.0f} "
             f"| {row['trivial_rollout']:,.0f} | {row['rollout'] / numpy_sps:.1f}x | {row['rollout'] / gym_sps:.1f}x |"
         )
     largest = max(rows, key=lambda row: row["batch"])

@@ -6,6 +6,7 @@ configs from these dataclasses cheaply. Public names are re-exported by
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 HIGHWAY_BACKENDS: tuple[str, ...] = ("batched", "highway_env")
@@ -151,8 +152,19 @@ class HighwayConfig:
     def __post_init__(self) -> None:
         if self.backend not in HIGHWAY_BACKENDS:
             raise ValueError(f"HighwayConfig.backend must be one of {HIGHWAY_BACKENDS}, got {self.backend!r}")
+        for name in ("lanes_count", "vehicles_count", "duration", "simulation_frequency", "policy_frequency",
+                     "observed_vehicles"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"HighwayConfig.{name} must be an integer, got {value!r}")
+        for name in ("vehicles_density", "ego_spacing", "acceleration_limit", "steering_limit"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"HighwayConfig.{name} must be a finite number, got {value!r}")
         positive = (
             "lanes_count",
+            "vehicles_density",  # highway-env divides by it
+            "ego_spacing",
             "duration",
             "simulation_frequency",
             "policy_frequency",

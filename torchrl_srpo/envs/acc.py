@@ -65,6 +65,7 @@ from torchrl_srpo.envs._acc_dynamics import (
     sample_initial_state,
     step_dynamics,
 )
+from torchrl_srpo.envs._action_checks import check_batched_action
 
 __all__ = ["ACCConfig", "ACCEnv"]
 
@@ -294,7 +295,11 @@ class ACCEnv(EnvBase):
         return self._output(self._state, perception_noise, fields)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(self.action_key_name).reshape(self.batch_size)
+        action = tensordict.get(self.action_key_name)
+        # one isfinite().all() reduction per step (its cost: benchmarks/bench_acc.py): a NaN
+        # action would make the sub-env's state NaN from here on
+        check_batched_action(action, (*self.batch_size, 1), "ACCEnv", self.action_key_name)
+        action = action.reshape(self.batch_size)
         disturbance = tensordict.get(self.lead_disturbance_key, None)
         if disturbance is not None:
             disturbance = disturbance.reshape(self.batch_size)

@@ -103,8 +103,13 @@ class ACCGymEnv(gym.Env):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Applies the pedal ``action`` (shape ``(1,)``, in [-1, 1]) for one ``dt``."""
+        action = np.asarray(action, dtype=np.float32)
+        if action.size != 1:
+            raise ValueError(f"ACC-v0: the action must have shape (1,) (the pedal), got shape {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"ACC-v0: non-finite action {action.tolist()}: the state would be NaN from here on")
         with torch.no_grad():
-            action_tensor = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1)
+            action_tensor = torch.as_tensor(action).reshape(1)
             lead_noise = torch.randn(1, generator=self._generator) if self.params.has_lead_noise else None
             result = step_dynamics(self._state, action_tensor, lead_noise, self.params)
             self._state = result.next_state

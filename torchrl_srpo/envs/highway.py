@@ -26,6 +26,7 @@ from torchrl.envs import EnvBase, ParallelEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.envs.libs.gym import GymWrapper
 
+from torchrl_srpo.envs._action_checks import check_batched_action
 from torchrl_srpo.envs._highway_config import (
     HighwayAdversaryConfig,
     HighwayConfig,
@@ -44,6 +45,7 @@ __all__ = [
     "HighwayAdversaryConfig",
     "HighwayConfig",
     "HighwayEnvFactory",
+    "HighwayParallelEnv",
     "HighwayRewardConfig",
     "HighwayRewardTermsReader",
     "NoisyIDMVehicle",
@@ -189,6 +191,19 @@ class HighwayEnvFactory:
         )
 
 
+class HighwayParallelEnv(ParallelEnv):
+    """A ``ParallelEnv`` of highway workers that checks the actions before sending them out.
+
+    A wrong shape or a NaN / inf action raises a ``ValueError`` in the main process naming the
+    sub-envs (one ``isfinite().all()`` reduction per step), instead of killing a worker.
+    """
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key in self.action_keys:
+            check_batched_action(tensordict.get(key), tuple(self.full_action_spec[key].shape), "highway", key)
+        return super()._step(tensordict)
+
+
 def make_highway_parallel_env(
     num_workers: int,
     config: HighwayConfig | None = None,
@@ -228,7 +243,7 @@ def make_highway_parallel_env(
         reward_terms_key=reward_terms_key,
     )
     parallel_env_kwargs.setdefault("use_buffers", False)
-    env = ParallelEnv(num_workers, factory, **parallel_env_kwargs)
+    env = HighwayParallelEnv(num_workers, factory, **parallel_env_kwargs)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence, TypeVar
@@ -332,7 +333,8 @@ def _check_dataclass(node: Any, key: str) -> None:
         if hasattr(obj, "validate"):
             obj.validate()
     except (ValueError, TypeError) as err:
-        raise ConfigError(f"config key '{key}': {err}") from None
+        field_name = re.match(r"^[A-Za-z]+Config\.(\w+) ", str(err))  # e.g. "HighwayConfig.lanes_count must ..."
+        raise ConfigError(f"config key '{key}{'.' + field_name.group(1) if field_name else ''}': {err}") from None
 
 
 def validate_config(cfg: Any, check_device: bool = True) -> None:

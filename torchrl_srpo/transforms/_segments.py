@@ -123,7 +123,8 @@ def segment_batch(
         The :class:`TrajectorySegments` of the batch.
 
     Raises:
-        ValueError: if the batch has no batch dimension, or neither trajectory ids nor any done key.
+        ValueError: if the batch has no batch dimension, no step (e.g. ``[0, T]``, ``[B, 0]``), or
+            neither trajectory ids nor any done key.
 
     Examples:
         >>> import torch
@@ -139,6 +140,11 @@ def segment_batch(
             "SRPO transforms need a time dimension: got a TensorDict with batch_size=[] "
             f"and keys {list(tensordict.keys(True, True))[:8]}. Pass a batch of shape [*B, T] "
             "(time last) or a flat batch of whole trajectories with ('collector', 'traj_ids')."
+        )
+    if batch_shape.numel() == 0:
+        raise ValueError(
+            f"SRPO transforms got an empty batch (batch_size={list(batch_shape)}): every batch dimension, "
+            "time included, needs at least one step."
         )
     step_traj_ids = tensordict.get(traj_key, None) if traj_key is not None else None
     flags = {key: tensordict.get(key, None) for key in done_keys}
@@ -263,6 +269,7 @@ def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite
 
     Raises:
         KeyError: naming the key when it is missing.
+        TypeError: naming the key and dtype when it is not floating point (int or bool).
         ValueError: naming the key when it holds NaN/inf or more than one value per step.
     """
     value = tensordict.get(key, None)
@@ -276,6 +283,11 @@ def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite
         raise ValueError(
             f"SRPO: key {key!r} must hold one value per step (shape {tuple(tensordict.batch_size)} "
             f"or {tuple(tensordict.batch_size) + (1,)}), got shape {tuple(value.shape)}."
+        )
+    if not value.is_floating_point():
+        raise TypeError(
+            f"SRPO: key {key!r} holds {value.dtype} values; it must be floating point (cast it, e.g. with "
+            "torchrl's DTypeCastTransform, or .float())."
         )
     flat = value.reshape(-1)
     # A finite sum proves every value finite; only otherwise (NaN/inf, or overflow) look closer.
