@@ -222,3 +222,27 @@ def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch
     assert time.time() - started < 120
     assert not (tmp_path / "hw" / RunFiles.CHECKPOINT).exists()
     torch.set_num_threads(1)
+
+
+def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
+    """Ctrl-C reaches the whole process group; the workers ignore it and the run stops cleanly."""
+    run_dir = tmp_path / "hw"
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), "env.name=highway", "env.num_envs=2",
+         "env.highway.duration=5", "collector.total_frames=100000", "run.progress=false", "eval.episodes=16",
+         "run.checkpoint_interval=1000", f"run.root={tmp_path}", "run.name=hw"],
+        text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.time() + 180
+        while not ((run_dir / RunFiles.METRICS).is_file() and len(read_rows(run_dir)) >= 2):
+            assert time.time() < deadline and process.poll() is None, "the run did not get going"
+            time.sleep(0.1)
+        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 130 and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1].endswith(f"resume with: python recipes/ppo_srpo.py resume={run_dir}")
+    assert read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"] == len(read_rows(run_dir))

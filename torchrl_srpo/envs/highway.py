@@ -16,6 +16,8 @@ Examples:
 """
 from __future__ import annotations
 
+import signal
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -195,8 +197,19 @@ class HighwayParallelEnv(ParallelEnv):
     """A ``ParallelEnv`` of highway workers that checks the actions before sending them out.
 
     A wrong shape or a NaN / inf action raises a ``ValueError`` in the main process naming the
-    sub-envs (one ``isfinite().all()`` reduction per step), instead of killing a worker.
+    sub-envs (one ``isfinite().all()`` reduction per step), instead of killing a worker. The
+    workers ignore SIGINT: Ctrl-C (sent to the whole process group) reaches the main process
+    only, which stops at its next safe point and closes them.
     """
+
+    def _start_workers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return super()._start_workers()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by the spawned workers
+        try:
+            super()._start_workers()
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         for key in self.action_keys:
