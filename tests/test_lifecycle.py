@@ -246,3 +246,22 @@ def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
     assert stderr.strip().splitlines()[-1].endswith(f"resume with: python recipes/ppo_srpo.py resume={run_dir}")
     assert read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"] == len(read_rows(run_dir))
+
+
+def test_a_run_directory_of_the_previous_format_still_loads_and_resumes(trained):
+    """Before RunState: an unchecked torch.save with 'progress' and 'rng', a config with the removed keys."""
+    checkpoint = read_checkpoint(trained / RunFiles.CHECKPOINT)
+    run_state = checkpoint["run_state"]
+    legacy = {"state": checkpoint["state"], "rng": run_state["rng"],
+              "progress": {"iteration": run_state["iteration"], "frames": run_state["frames"],
+                           "initial_eval": run_state["initial_eval"], "elapsed_s": 0.0}}
+    torch.save(legacy, trained / RunFiles.CHECKPOINT)
+    (trained / RunFiles.PREVIOUS_CHECKPOINT).unlink()
+    config = (trained / RunFiles.CONFIG).read_text()
+    config = config.replace("  init_log_std:", "  anneal_lr: false\n  init_log_std:")
+    config = config.replace("  sigma_beta: 0.9\n", "  sigma_beta: 0.9\n  eval_episodes: 0\n")
+    (trained / RunFiles.CONFIG).write_text(config)
+    assert "anneal_lr" in config and "eval_episodes: 0" in config
+    assert load_run(trained).state.frames == 3 * FRAMES_PER_ITERATION
+    summary = ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert summary["iterations"] == 4 and "anneal_lr" not in (trained / RunFiles.CONFIG).read_text()

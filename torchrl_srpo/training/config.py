@@ -420,6 +420,20 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
                "needs the tensorboard package (pip install 'torchrl-srpo[tensorboard]')")
 
 
+REMOVED_KEYS = ("ppo.anneal_lr", "srpo.eval_episodes")
+"""Keys that did nothing and were removed: dropped from files written before (``config.yaml`` of
+older runs), refused on the command line."""
+
+
+def _without_removed_keys(node: DictConfig) -> DictConfig:
+    for key in REMOVED_KEYS:
+        parent, _, leaf = key.rpartition(".")
+        section = OmegaConf.select(node, parent) if parent else node
+        if isinstance(section, DictConfig) and leaf in section:
+            section.pop(leaf)
+    return node
+
+
 def _format_omegaconf_error(err: OmegaConfBaseException, source: str) -> ConfigError:
     key = getattr(err, "full_key", None) or getattr(err, "key", None)
     message = str(err).split("\n")[0]
@@ -460,7 +474,7 @@ def load_config(
         if not path.is_file():
             raise ConfigError(f"config file '{path}' does not exist")
         try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+            cfg = OmegaConf.merge(cfg, _without_removed_keys(OmegaConf.load(path)))
         except OmegaConfBaseException as err:
             raise _format_omegaconf_error(err, f"in {path}") from None
         except Exception as err:  # YAML syntax errors
