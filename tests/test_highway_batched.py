@@ -78,20 +78,20 @@ def test_seed_makes_resets_reproducible_and_scenes_differ():
 
 # ---------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
-    "config, field",
+    "fields, field",
     [
-        (HighwayConfig(vehicles_density=0.0), "vehicles_density"),
-        (HighwayConfig(lanes_count=2.5), "lanes_count"),
-        (HighwayConfig(duration=400), "duration"),
-        (HighwayConfig(adversary=HighwayAdversaryConfig(noise_resampling="policy_step")), None),
+        ({"vehicles_density": 0.0}, "vehicles_density"),  # refused by HighwayConfig itself
+        ({"lanes_count": 2.5}, "lanes_count"),  # refused by HighwayConfig itself
+        ({"duration": 400}, "duration"),
+        ({"adversary": HighwayAdversaryConfig(noise_resampling="policy_step")}, None),
     ],
 )
-def test_config_checks_name_the_field(config, field):
+def test_config_checks_name_the_field(fields, field):
     if field is None:
-        BatchedHighwayEnv(config, batch_size=1)
+        BatchedHighwayEnv(HighwayConfig(**fields), batch_size=1)
         return
     with pytest.raises(ValueError, match=f"HighwayConfig.{field}"):
-        BatchedHighwayEnv(config, batch_size=1)
+        BatchedHighwayEnv(HighwayConfig(**fields), batch_size=1)
 
 
 def test_bad_actions_are_refused_naming_the_sub_envs():

@@ -45,7 +45,7 @@ def trained(tmp_path) -> Path:
 
 # ---------------------------------------------------------------------------------------- resume
 @pytest.mark.parametrize("overrides", [["ppo.hidden_sizes=[32,32]"], ["seed=5"], ["srpo.enabled=false"],
-                                       ["env.name=highway", "env.num_envs=2"], ["run.name=other"]])
+                                       ["env.name=highway", "env.num_envs=2"], ["run.name=other"], ["recipe=ppo"]])
 def test_resume_refuses_changes_to_what_was_trained_and_writes_nothing(trained, overrides):
     before = run_files(trained)
     with pytest.raises(ConfigError, match=r"resume: .*would change what .* was trained with"):
@@ -216,7 +216,7 @@ def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch
     monkeypatch.setattr(ppo_srpo, "batch_metrics", fail)
     started = time.time()
     with pytest.raises(RuntimeError, match="boom"):
-        ppo_srpo.main(["env.name=highway", "env.num_envs=2", "env.highway.duration=3", "collector.total_frames=12",
+        ppo_srpo.main(["env.name=highway", "env.highway.backend=highway_env", "env.num_envs=2", "env.highway.duration=3", "collector.total_frames=12",
                        "run.progress=false", "eval.episodes=16", f"run.root={tmp_path}", "run.name=hw"])
     assert multiprocessing.active_children() == []  # the ParallelEnv workers are gone
     assert time.time() - started < 120
@@ -228,7 +228,7 @@ def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
     """Ctrl-C reaches the whole process group; the workers ignore it and the run stops cleanly."""
     run_dir = tmp_path / "hw"
     process = subprocess.Popen(
-        [sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), "env.name=highway", "env.num_envs=2",
+        [sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), "env.name=highway", "env.highway.backend=highway_env", "env.num_envs=2",
          "env.highway.duration=5", "collector.total_frames=100000", "run.progress=false", "eval.episodes=16",
          "run.checkpoint_interval=1000", f"run.root={tmp_path}", "run.name=hw"],
         text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,

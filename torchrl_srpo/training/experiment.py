@@ -167,7 +167,6 @@ class Experiment:
         if spec.script != own.script:
             raise ConfigError(f"resume: '{path}' is a '{spec.name}' run: resume it with "
                               f"python recipes/{spec.script} resume={path}")
-        overrides = [item for item in overrides if not item.startswith("recipe=") or item == f"recipe={spec.name}"]
         cfg = load_config(spec.schema, path / RunFiles.CONFIG, overrides)
         cfg.resume = str(path)
         changes = config_changes(saved, cfg)
@@ -191,10 +190,11 @@ class Experiment:
                 if mismatch:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "
                                       f"was trained with at {sorted(mismatch)}; restore it")
-            iteration = RunState.from_checkpoint(checkpoint).iteration
-            run.truncate_metrics(iteration)
-            if run.summary_path.is_file():  # describes an earlier end of the run, not what follows
-                run.summary_path.rename(run.path / f"summary_at_iteration_{iteration}.json")
+            state = RunState.from_checkpoint(checkpoint)
+            run.truncate_metrics(state.iteration)
+            if run.summary_path.is_file() and cfg.collector.total_frames > state.frames:
+                # it describes an earlier end of the run, not the training that follows
+                run.summary_path.rename(run.path / f"summary_at_iteration_{state.iteration}.json")
             run.save_config(cfg)
         except BaseException:
             run.close()
