@@ -155,9 +155,10 @@ def highway_run(path):
     env = builders.make_env(cfg.env, seed=0, num_envs=1)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
     env.close()
-    run = RunDirectory(path)
+    run = RunDirectory.create(path)
     run.save_config(cfg)
-    run.save_checkpoint({"state": {"actor": actor.state_dict()}, "progress": {"frames": 0}})
+    run.save_checkpoint({"state": {"actor": actor.state_dict()}, "run_state": {"iteration": 0, "frames": 0}})
+    run.close()
     return run.path
 
 

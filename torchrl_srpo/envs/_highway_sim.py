@@ -316,14 +316,14 @@ class SRPOHighwayEnv(HighwayEnv):
         return self._format_observation(observation), info
 
     def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (2,):
+        wide = np.asarray(action, dtype=np.float64)
+        if wide.shape != (2,):
             raise ValueError(f"SRPOHighwayEnv: the action must have shape (2,) (acceleration, steering), "
-                             f"got shape {action.shape}")
-        if not np.isfinite(action).all():
-            raise ValueError(f"SRPOHighwayEnv: non-finite action {action.tolist()} (acceleration, steering)")
+                             f"got shape {wide.shape}")
+        if not np.isfinite(wide).all():
+            raise ValueError(f"SRPOHighwayEnv: non-finite action {wide.tolist()} (acceleration, steering)")
         self._lane_id_before_step = self.vehicle.lane_index[2]
-        self._command = self.action_type.get_action(action)
+        self._command = self.action_type.get_action(wide)
         observation, reward, terminated, truncated, info = super().step(action)
         self._previous_acceleration = float(self._command["acceleration"])
         return self._format_observation(observation), reward, terminated, truncated, info
