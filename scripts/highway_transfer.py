@@ -23,8 +23,8 @@ import torch
 from scipy import stats
 
 from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.eval.checkpoints import load_run
 from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS, highway_episodes
+from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import to_dataclass
 
 def lane_keeping_policy(td):
@@ -67,7 +67,7 @@ def main() -> None:
         if run.cfg.env.name != "highway":
             sys.exit(f"highway_transfer: {args.run} trained on {run.cfg.env.name!r}, not highway")
         config, policy = to_dataclass(run.cfg.env.highway), run.actor
-        method, frames = run.method, run.progress.get("frames")
+        method, frames = run.method, run.state.frames
     results = {"run": str(args.run), "method": method, "frames": frames,
                "episodes": args.episodes, "seed": args.seed,
                "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
