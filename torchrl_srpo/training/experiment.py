@@ -288,6 +288,7 @@ class Experiment:
 
     @property
     def resume_command(self) -> str:
+        """The command that continues this run (printed when a signal stops it)."""
         return f"python recipes/{self.recipe.script} resume={self.run.path}"
 
     # ------------------------------------------------------------------ signals and exit
