@@ -77,6 +77,13 @@ def test_resume_records_allowed_changes_as_a_segment(trained):
     assert read_checkpoint(trained / RunFiles.CHECKPOINT)["run_state"]["elapsed_s"] > first["wall_time_s"]
 
 
+def test_resume_below_the_trained_frames_is_refused(trained):
+    before = run_files(trained)
+    with pytest.raises(ConfigError, match="collector.total_frames=200 is below the 600 frames"):
+        ppo_srpo.main([f"resume={trained}", "collector.total_frames=200"])
+    assert run_files(trained) == before
+
+
 def test_resume_from_another_recipe_script_is_refused(trained):
     import rarl
 

@@ -191,6 +191,9 @@ class Experiment:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "
                                       f"was trained with at {sorted(mismatch)}; restore it")
             state = RunState.from_checkpoint(checkpoint)
+            if cfg.collector.total_frames < state.frames:
+                raise ConfigError(f"resume: collector.total_frames={cfg.collector.total_frames} is below the "
+                                  f"{state.frames} frames '{path}' has already trained")
             run.truncate_metrics(state.iteration)
             if run.summary_path.is_file() and cfg.collector.total_frames > state.frames:
                 # it describes an earlier end of the run, not the training that follows
