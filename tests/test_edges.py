@@ -1,6 +1,7 @@
 """Edge cases of the transforms, the envs and the configs: each gets a clear error naming the key, shape or value."""
 from __future__ import annotations
 
+import re
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -36,7 +37,7 @@ TRANSFORMS = {
 @pytest.mark.parametrize("name", sorted(TRANSFORMS))
 @pytest.mark.parametrize("shape", [[0, 5], [3, 0], [0]])
 def test_an_empty_batch_is_named(name, shape):
-    with pytest.raises(ValueError, match=rf"empty batch \(batch_size={list(shape)}\)".replace("[", r"\[").replace("]", r"\]")):
+    with pytest.raises(ValueError, match=re.escape(f"empty batch (batch_size={list(shape)})")):
         TRANSFORMS[name]()(batch(shape))
 
 

@@ -9,15 +9,14 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 import evaluate
 import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
 from torchrl_srpo.eval.acc import ACCTestSuite
-from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training import builders
+from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass
 from torchrl_srpo.training.run import RunDirectory, encode_checkpoint, read_checkpoint
 

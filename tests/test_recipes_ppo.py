@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 import ppo_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows

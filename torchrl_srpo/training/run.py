@@ -176,10 +176,10 @@ class RunDirectory:
             ConfigError: ``path`` holds a run, or is locked by another process.
         """
         run = cls(path, logger)
-        if (run.path / RunFiles.CHECKPOINT).exists() or (run.path / RunFiles.PREVIOUS_CHECKPOINT).exists() \
-                or (run.path / RunFiles.SUMMARY).exists():
-            raise ConfigError(
-                f"run.name: '{run.path}' already holds a run; pass resume={run.path} to continue it, or another run.name")
+        if any((run.path / name).exists() for name in (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT,
+                                                        RunFiles.SUMMARY)):
+            raise ConfigError(f"run.name: '{run.path}' already holds a run; pass resume={run.path} to continue it, "
+                              "or another run.name")
         run.path.mkdir(parents=True, exist_ok=True)
         run._acquire_lock()
         leftovers = [name for name in RunFiles.WRITTEN if (run.path / name).exists()]
