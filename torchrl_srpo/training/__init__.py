@@ -1,1 +1,5 @@
-"""Shared pieces of the recipes: configs, builders, run directories."""
+"""Training: configs, builders, the recipe registry, the run lifecycle (``Experiment``), reporting.
+
+Layering: ``training`` imports ``eval`` (for the initial and final evaluation), never the
+reverse.
+"""
