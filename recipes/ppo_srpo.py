@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
         train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
-        experiment.track(actor=actor, critic=critic, optimizer=optimizer, reference=reference)  # resume loads them
+        experiment.track(actor=actor, critic=critic, optimizer=optimizer, reference=reference,
+                         shaping=shaping)  # resume loads them; shaping: the relative clip's running scales
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -55,6 +56,8 @@ def main(argv: list[str] | None = None) -> dict | None:
             if shaping is not None:
                 data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
             losses = builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
+            if shaping is not None:
+                shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
             if reference is not None:
                 reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
             experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
         experiment.track(actor=actor, critic=critic, adversary=adversary, adversary_critic=adversary_critic,
                          optimizer=optimizers["protagonist"], adversary_optimizer=optimizers["adversary"],
-                         reference=reference)  # resume loads them
+                         reference=reference, shaping=shaping)  # resume loads them
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> dict | None:
             if player == "protagonist" and shaping is not None:
                 data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
             losses = builders.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
+            if player == "protagonist" and shaping is not None:
+                shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
             if player == "protagonist" and reference is not None:
                 reference.step()
             experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference),

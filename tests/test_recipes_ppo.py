@@ -35,7 +35,7 @@ def test_ppo_srpo_smoke(tmp_path):
     assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO"
     assert "normalized" in summary["final_eval"]
     checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
-    assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference"}
+    assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference", "shaping"}
 
 
 def test_ppo_baseline_has_no_shaping(tmp_path):
@@ -155,3 +155,14 @@ def test_ppo_srpo_on_highway_smoke(tmp_path, backend, num_envs):
     assert set(summary["final_eval"]) == {"nominal", "adversarial"}
     for metrics in summary["final_eval"].values():
         assert metrics["episodes"] == 1 and metrics["distance_violation_mean"] >= 0
+
+
+def test_advantage_relative_clip_in_the_recipe(tmp_path):
+    ppo_srpo.main(TINY + ["collector.total_frames=400", "srpo.lam=100", "srpo.max_shaping_advantage_multiple=0.05",
+                          f"run.root={tmp_path}", "run.name=clip"])
+    state = read_checkpoint(tmp_path / "clip" / "checkpoint.pt")["state"]["shaping"]
+    credit = {key.rsplit(".", 1)[-1]: value for key, value in state.items()}
+    assert int(credit["advantage_scale_count"]) == 2 and float(credit["advantage_scale"]) > 0  # fed after GAE
+    rows = read_rows(tmp_path / "clip")
+    # batch 2 is clipped to 0.05 x |A| of batch 1, which is <= (running |A| after batch 2) / 0.9
+    assert 0 < float(rows[1]["srpo_shaping_abs"]) <= 0.05 * float(credit["advantage_scale"]) / 0.9 + 1e-6

@@ -417,3 +417,83 @@ def test_lam_in_units_of_sigma():
     )
     with pytest.raises(TypeError, match="sigma_j"):
         RankCreditAssignment(lam=1.0, lam_scale=object())
+
+
+# ----------------------------------------------------------------------------- advantage-relative clip
+def _shaping(td):
+    return (td["next", "shaped_reward"] - td["next", "reward"]).squeeze(-1)
+
+
+def test_advantage_relative_clip_binds_at_c_times_running_abs_advantage():
+    scored = SelfReflectionScore(reference_stub(j_ref=-100.0), gamma=GAMMA)(flat_batch([[0.0, 1.0, 2.0, 3.0], [5.0, 4.0]]))
+    unclipped = _shaping(RankCreditAssignment(lam=1.0)(scored.clone()))  # g = 2: lam g w = 2 w
+    credit = RankCreditAssignment(lam=1.0, max_shaping_advantage_multiple=0.5)
+    credit.observe_advantage(torch.tensor([0.6, -0.6, 0.3, -0.3]))  # mean |A| = 0.45: bound 0.225
+    clipped = _shaping(credit(scored.clone()))
+    bound = 0.5 * 0.45
+    binds = unclipped > bound
+    assert binds.any() and (~binds).any()  # the case exercises both sides of the bound
+    torch.testing.assert_close(clipped[binds], torch.full_like(clipped[binds], bound))
+    torch.testing.assert_close(clipped[~binds], unclipped[~binds])
+    # negative scores are clipped from below, symmetrically
+    scored_neg = SelfReflectionScore(reference_stub(j_ref=100.0), gamma=GAMMA)(flat_batch([[0.0, 1.0, 2.0, 3.0]]))
+    negative = _shaping(credit(scored_neg))
+    assert negative.min() == pytest.approx(-bound) and (negative < 0).all()
+
+
+def test_advantage_relative_clip_statistics_update():
+    credit = RankCreditAssignment(lam=50.0, max_shaping_advantage_multiple=1.0, advantage_scale_beta=0.9)
+    assert credit.shaping_bound_scale is None
+    rewards = [0.0, 1.0, 2.0, 5.0]
+    td = SelfReflectionScore(reference_stub(j_ref=-100.0), gamma=GAMMA)(flat_batch([rewards]))
+    # No advantage yet: the running per-step reward scale, mean |r - mean r| = 1.5, bounds the shaping.
+    out = _shaping(credit(td.clone()))
+    assert float(credit.reward_scale) == pytest.approx(1.5) and int(credit.advantage_scale_count) == 0
+    assert out.max() == pytest.approx(1.5)
+    credit(td.clone())  # same batch again: EMA of equal values stays put, the count moves
+    assert float(credit.reward_scale) == pytest.approx(1.5) and int(credit.reward_scale_count) == 2
+    # A batch carrying the advantage feeds the running |A|, which then takes over from the reward scale.
+    with_adv = td.clone()
+    with_adv["advantage"] = torch.tensor([[2.0], [-2.0], [2.0], [-2.0]])
+    out = _shaping(credit(with_adv))
+    assert float(credit.advantage_scale) == pytest.approx(2.0) and out.max() == pytest.approx(2.0)
+    credit.observe_advantage(TensorDict({"advantage": torch.full((3, 1), 4.0)}, [3]))  # EMA: 0.9 * 2 + 0.1 * 4
+    assert float(credit.advantage_scale) == pytest.approx(2.2) and int(credit.advantage_scale_count) == 2
+    assert _shaping(credit(td.clone())).max() == pytest.approx(2.2)
+    # Off by default: no statistic is kept and nothing is clipped.
+    plain = RankCreditAssignment(lam=50.0)
+    assert _shaping(plain(td.clone())).max() > 10 and int(plain.reward_scale_count) == 0
+
+
+def test_advantage_relative_clip_state_round_trips():
+    from torchrl_srpo.training import builders
+    from torchrl_srpo.training.config import PPOTrainConfig, load_config
+
+    cfg = load_config(PPOTrainConfig, overrides=["srpo.lam=50", "srpo.max_shaping_advantage_multiple=0.25"])
+    actor = torch.nn.Linear(1, 1)
+    shaping, reference = builders.make_srpo(cfg.srpo, actor, GAMMA)
+    assert shaping[-1].max_shaping_advantage_multiple == 0.25
+    reference.observe(torch.tensor([-100.0, -90.0]))
+    batch = flat_batch([[0.0, 1.0, 2.0, 5.0], [1.0, 1.5]])
+    shaping(batch.clone())
+    shaping[-1].observe_advantage(torch.tensor([3.0, -1.0]))
+    restored, restored_reference = builders.make_srpo(cfg.srpo, actor, GAMMA)
+    restored.load_state_dict(shaping.state_dict())
+    restored_reference.load_state_dict(reference.state_dict())
+    for name in ("advantage_scale", "advantage_scale_count", "reward_scale", "reward_scale_count"):
+        assert torch.equal(getattr(restored[-1], name), getattr(shaping[-1], name)), name
+    torch.testing.assert_close(restored(batch.clone())["next", "shaped_reward"],
+                               shaping(batch.clone())["next", "shaped_reward"])
+
+
+@pytest.mark.parametrize("override, key", [
+    ("srpo.max_shaping_advantage_multiple=0", "srpo.max_shaping_advantage_multiple"),
+    ("srpo.max_shaping_advantage_multiple=-2", "srpo.max_shaping_advantage_multiple"),
+    ("srpo.advantage_scale_beta=1.0", "srpo.advantage_scale_beta"),
+    ("srpo.max_shaping_advantage_multiple=large", "srpo.max_shaping_advantage_multiple"),
+])
+def test_advantage_relative_clip_config_errors_name_the_key(override, key):
+    from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
+
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(PPOTrainConfig, overrides=[override])

@@ -28,5 +28,8 @@ srpo:
   enabled: true
   lam: 1.0
   credit: rank
+  # Clip lambda g w to this multiple of the running mean |advantage| (paper note iii; SAC has no
+  # advantage: the running per-step reward scale). null = off.
+  max_shaping_advantage_multiple: null
   reference_mode: hard
   update_interval: 5

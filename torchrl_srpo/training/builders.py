@@ -189,7 +189,10 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
 
     Returns:
         ``(shaping, reference)``: ``Compose(SelfReflectionScore, RankCreditAssignment)``,
-        which writes ``("next", "shaped_reward")``, and the :class:`ReferencePolicy`.
+        which writes ``("next", "shaped_reward")``, and the :class:`ReferencePolicy`. The
+        chain's ``state_dict`` holds the running scales of ``srpo.max_shaping_advantage_multiple``
+        (checkpoint it); ``shaping[-1].observe_advantage(batch)`` after GAE feeds the running
+        ``|A|``.
     """
     if not srpo_cfg.enabled:
         return None, None
@@ -211,6 +214,8 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
             gamma=gamma,
             lam_scale=reference if srpo_cfg.lam_units == "sigma" else None,
             max_shaping=srpo_cfg.max_shaping,
+            max_shaping_advantage_multiple=srpo_cfg.max_shaping_advantage_multiple,
+            advantage_scale_beta=srpo_cfg.advantage_scale_beta,
             out_keys=["srpo_weight", ("next", SHAPED_REWARD_KEY)],
         ),
     )

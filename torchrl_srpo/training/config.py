@@ -161,7 +161,12 @@ class SRPOConfig:
         proxy: rank proxy: ``reward``, ``return_to_go`` or ``advantage``.
         power: exponent ``p`` of ``rho(k) = k**p``.
         credit: ``rank`` or ``uniform`` (trajectory-level shaping ablation).
-        max_shaping: optional clip of ``lambda g w``.
+        max_shaping: optional clip of ``lambda g w``, in reward units.
+        max_shaping_advantage_multiple: optional clip of ``lambda g w`` to this multiple ``c`` of
+            the running mean advantage magnitude ``|A|`` (the paper's practical note iii; the
+            running per-step reward scale where no advantage is computed, e.g. SAC). See
+            :class:`~torchrl_srpo.RankCreditAssignment`.
+        advantage_scale_beta: EMA coefficient of that running magnitude, in ``[0, 1)``.
         reference_mode: ``hard`` (copy every ``update_interval``) or ``ema``.
         update_interval: ``K``.
         beta: EMA coefficient of the reference parameters.
@@ -177,6 +182,8 @@ class SRPOConfig:
     power: float = 1.0
     credit: str = "rank"
     max_shaping: Optional[float] = None
+    max_shaping_advantage_multiple: Optional[float] = None
+    advantage_scale_beta: float = 0.9
     reference_mode: str = "hard"
     update_interval: int = 5
     beta: float = 0.95
@@ -406,6 +413,10 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     _check(s.credit in CREDITS, "srpo.credit", s.credit, f"must be one of {CREDITS}")
     if s.max_shaping is not None:
         _check(s.max_shaping > 0, "srpo.max_shaping", s.max_shaping, "must be > 0 or null")
+    if s.max_shaping_advantage_multiple is not None:
+        _check(s.max_shaping_advantage_multiple > 0, "srpo.max_shaping_advantage_multiple",
+               s.max_shaping_advantage_multiple, "must be > 0 (a multiple of the running |A|) or null")
+    _check(0 <= s.advantage_scale_beta < 1, "srpo.advantage_scale_beta", s.advantage_scale_beta, "must be in [0, 1)")
     _check(s.reference_mode in REFERENCE_MODES, "srpo.reference_mode", s.reference_mode,
            f"must be one of {REFERENCE_MODES}")
     _check(s.update_interval >= 1, "srpo.update_interval", s.update_interval, "must be >= 1")

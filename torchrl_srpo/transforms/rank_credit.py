@@ -137,7 +137,20 @@ class RankCreditAssignment(TrajectoryBatchTransform):
             unclipped), whatever the reward scale. ``None`` (default): ``lam`` in reward units,
             as in the paper.
         max_shaping: if given, ``lam * g * w`` is clipped to ``[-max_shaping, max_shaping]``
-            (the paper's practical note iii).
+            (an absolute bound, in reward units).
+        max_shaping_advantage_multiple: if given (``c > 0``), ``lam * g * w`` is clipped to
+            ``[-c * m, c * m]`` with ``m`` a running mean of the advantage magnitude ``|A|``
+            (the paper's practical note iii: "clip to a small multiple of the typical
+            advantage magnitude"). ``m`` is an EMA, over calls, of the batch's mean ``|A|``:
+            fed by batches that carry ``advantage_key`` when they reach this transform, and by
+            :meth:`observe_advantage` (call it after the advantage is computed, e.g. after GAE
+            on the shaped reward, so the next batch is clipped to it). Until an advantage has
+            been seen (always, for off-policy losses that compute none), ``m`` is the running
+            per-step reward scale instead: an EMA of the batch's mean absolute deviation
+            ``mean |r - mean(r)|``. Both statistics are buffers, so ``state_dict`` holds them.
+            Both bounds apply when both are given.
+        advantage_scale_beta: EMA coefficient, in ``[0, 1)``, of the two running scales (the
+            first observation sets a scale directly).
         in_keys: ``[reward_key, score_key, valid_key]``. Defaults to
             ``[("next", "reward"), "srpo_score", "srpo_valid"]``. A missing valid key means all
             steps are valid.
@@ -165,6 +178,14 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         tensor([0.1667, 0.5000, 0.3333])
         >>> td["next", "shaped_reward"].squeeze(-1)
         tensor([0.2500, 2.7500, 1.5000])
+
+        Clipped to ``c = 0.5`` times the running advantage magnitude (here ``mean |A| = 1``):
+
+        >>> credit = RankCreditAssignment(lam=1.0, max_shaping_advantage_multiple=0.5)
+        >>> credit.observe_advantage(torch.tensor([1.0, -1.0]))
+        >>> td = credit(td)
+        >>> (td["next", "shaped_reward"] - td["next", "reward"]).squeeze(-1)
+        tensor([0.2500, 0.5000, 0.5000])
     """
 
     def __init__(
@@ -177,6 +198,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         gamma: float | None = None,
         lam_scale: object | None = None,
         max_shaping: float | None = None,
+        max_shaping_advantage_multiple: float | None = None,
+        advantage_scale_beta: float = 0.9,
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
         advantage_key: NestedKey = "advantage",
@@ -198,6 +221,15 @@ class RankCreditAssignment(TrajectoryBatchTransform):
             raise ValueError(f"RankCreditAssignment: gamma must be in [0, 1], got gamma={gamma}.")
         if max_shaping is not None and not max_shaping > 0:
             raise ValueError(f"RankCreditAssignment: max_shaping must be > 0, got max_shaping={max_shaping}.")
+        if max_shaping_advantage_multiple is not None and not max_shaping_advantage_multiple > 0:
+            raise ValueError(
+                "RankCreditAssignment: max_shaping_advantage_multiple must be > 0, got "
+                f"max_shaping_advantage_multiple={max_shaping_advantage_multiple}."
+            )
+        if not 0.0 <= advantage_scale_beta < 1.0:
+            raise ValueError(
+                f"RankCreditAssignment: advantage_scale_beta must be in [0, 1), got {advantage_scale_beta}."
+            )
         in_keys = list(in_keys) if in_keys is not None else [("next", "reward"), "srpo_score", "srpo_valid"]
         out_keys = list(out_keys) if out_keys is not None else ["srpo_weight", ("next", "shaped_reward")]
         if len(in_keys) != 3 or len(out_keys) != 2:
@@ -219,6 +251,16 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         # Not a module attribute: a ReferencePolicy must not be registered (and saved) twice.
         self.__dict__["lam_scale"] = lam_scale
         self.max_shaping = None if max_shaping is None else float(max_shaping)
+        self.max_shaping_advantage_multiple = (
+            None if max_shaping_advantage_multiple is None else float(max_shaping_advantage_multiple)
+        )
+        self.advantage_scale_beta = float(advantage_scale_beta)
+        # Running scales of the relative clip (checkpointed with the module's state_dict); a
+        # count of 0 means "not observed yet".
+        self.register_buffer("advantage_scale", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("advantage_scale_count", torch.zeros((), dtype=torch.long))
+        self.register_buffer("reward_scale", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("reward_scale_count", torch.zeros((), dtype=torch.long))
         self.advantage_key = advantage_key
         self.done_keys = tuple(done_keys) if done_keys is not None else (
             ("next", "done"),
@@ -246,6 +288,55 @@ class RankCreditAssignment(TrajectoryBatchTransform):
     @property
     def shaped_reward_key(self) -> NestedKey:
         return self.out_keys[1]
+
+    @staticmethod
+    @torch.no_grad()
+    def _update_scale(scale: torch.Tensor, count: torch.Tensor, value: torch.Tensor, beta: float) -> None:
+        value = value.to(scale)
+        if bool(count == 0):
+            scale.copy_(value)
+        else:
+            scale.mul_(beta).add_((1.0 - beta) * value)
+        count.add_(1)
+
+    def observe_advantage(self, advantage: torch.Tensor | TensorDictBase) -> None:
+        """Feeds the running advantage magnitude with a batch's mean ``|A|``.
+
+        Args:
+            advantage: the advantages, or a tensordict holding them at ``advantage_key``.
+                Non-finite entries (none in a sound batch) are ignored.
+        """
+        if isinstance(advantage, TensorDictBase):
+            advantage = advantage.get(self.advantage_key)
+        magnitude = advantage.detach().abs().reshape(-1)
+        magnitude = magnitude[torch.isfinite(magnitude)]
+        if magnitude.numel():
+            self._update_scale(self.advantage_scale, self.advantage_scale_count, magnitude.mean(),
+                               self.advantage_scale_beta)
+
+    @property
+    def shaping_bound_scale(self) -> torch.Tensor | None:
+        """The scale ``m`` the relative clip multiplies: running ``|A|``, else the reward scale, else ``None``."""
+        if bool(self.advantage_scale_count > 0):
+            return self.advantage_scale
+        if bool(self.reward_scale_count > 0):
+            return self.reward_scale
+        return None
+
+    def _clip_relative(
+        self, tensordict: TensorDictBase, rewards: torch.Tensor, shaping: torch.Tensor, steps: torch.Tensor
+    ) -> torch.Tensor:
+        if self.advantage_key in tensordict.keys(True):
+            self.observe_advantage(read_step_tensor(tensordict, self.advantage_key)[steps])
+        real = rewards[steps]
+        if real.numel():
+            self._update_scale(self.reward_scale, self.reward_scale_count, (real - real.mean()).abs().mean(),
+                               self.advantage_scale_beta)
+        scale = self.shaping_bound_scale
+        if scale is None:
+            return shaping
+        bound = (self.max_shaping_advantage_multiple * scale).to(shaping)
+        return torch.maximum(torch.minimum(shaping, bound), -bound)
 
     def _proxy_values(
         self, tensordict: TensorDictBase, rewards: torch.Tensor, segments: TrajectorySegments
@@ -278,6 +369,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         shaping = lam * scores * weights
         if self.max_shaping is not None:
             shaping = shaping.clamp(-self.max_shaping, self.max_shaping)
+        if self.max_shaping_advantage_multiple is not None:
+            shaping = self._clip_relative(tensordict, rewards, shaping, ~segments.broadcast(segments.padding))
         write_step_tensor(tensordict, self.weight_key, weights, like=self.reward_key)
         write_step_tensor(tensordict, self.shaped_reward_key, rewards + shaping, like=self.reward_key)
         return tensordict
@@ -285,5 +378,6 @@ class RankCreditAssignment(TrajectoryBatchTransform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(lam={self.lam}, proxy={self.proxy!r}, power={self.power}, "
-            f"credit={self.credit!r}, max_shaping={self.max_shaping})"
+            f"credit={self.credit!r}, max_shaping={self.max_shaping}, "
+            f"max_shaping_advantage_multiple={self.max_shaping_advantage_multiple})"
         )
