@@ -1,4 +1,4 @@
-"""Sample efficiency and wall time on ACC: PPO vs PPO+SRPO (ours) vs Stable-Baselines3's PPO.
+"""Sample efficiency and wall time on ACC: PPO vs PPO+SRPO (ours) vs Stable-Baselines3's PPO, and SAC+SRPO variants.
 
 For every method and seed, trains until the deterministic policy reaches the target score on a
 fixed evaluation set, and records the frames (env steps) and the wall time it took.
@@ -31,6 +31,15 @@ Usage::
     python benchmarks/bench_learning.py --seeds 0 --methods ppo_srpo --max-frames 200000
     python benchmarks/bench_learning.py --quick                # smoke run (under a minute)
     python benchmarks/bench_learning.py --report               # print the table of --out and exit
+    python benchmarks/bench_learning.py --methods sac_srpo sac_srpo_probe --seeds 0 1 2 3 4 \
+        --max-frames 64000 --out benchmarks/results/learning_sac_probe.json   # SRPO's off-policy variants
+
+**SAC+SRPO** (``recipes/sac_srpo.py``'s loop and defaults, one iteration = 16 x 200 frames):
+``sac_srpo`` shapes each trajectory with its own score when it is written to the replay
+buffer; ``sac_srpo_probe`` (``srpo.probe_episodes=8``) scores the current policy by 8 on-policy
+probe episodes every ``srpo.update_interval`` = 5 iterations (and once before training) and
+shapes replayed minibatches with the latest probe's score. Probe frames are counted in the
+frames to target, and their rollouts in the wall time.
 """
 from __future__ import annotations
 
@@ -45,7 +54,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from types import SimpleNamespace
+
 import torch
+from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,9 +66,18 @@ CONFIGS = ROOT / "recipes" / "configs"
 from torchrl_srpo.envs._acc_dynamics import ACCConfig  # noqa: E402
 from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
 from torchrl_srpo.training import builders  # noqa: E402
-from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass  # noqa: E402
+from torchrl_srpo.training.config import (  # noqa: E402
+    ConfigError,
+    PPOTrainConfig,
+    SACTrainConfig,
+    load_config,
+    to_dataclass,
+)
+from torchrl_srpo.training.probes import OnPolicyProbes  # noqa: E402
 
-METHODS = {"ppo": "PPO (ours)", "ppo_srpo": "PPO+SRPO (ours)", "sb3_ppo": "SB3 PPO"}
+METHODS = {"ppo": "PPO (ours)", "ppo_srpo": "PPO+SRPO (ours)", "sb3_ppo": "SB3 PPO",
+           "sac_srpo": "SAC+SRPO, write-time scores (ours)", "sac_srpo_probe": "SAC+SRPO, probe scores (ours)"}
+SAC_METHODS = {"sac_srpo": [], "sac_srpo_probe": ["srpo.probe_episodes=8"]}  # overrides of sac_srpo.yaml
 GOAL_FRAME_RATIO = 0.7  # PPO+SRPO frames <= 0.7 x PPO frames
 GOAL_SB3_SPEEDUP = 5.0  # PPO+SRPO wall time >= 5x faster than SB3's PPO
 GOAL_WALL_S = 60.0  # PPO+SRPO under 60 s
@@ -131,6 +152,66 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     return _result(method, seed, reached, frames, time.perf_counter() - start, evaluator.seconds, best, curve,
                    time.process_time() - cpu_start - evaluator.cpu_seconds,
                    {"num_envs": cfg.env.num_envs, "frames_per_batch": data.numel(), "cap": args.max_frames})
+
+
+def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluator, bar: tqdm) -> dict:
+    """SAC+SRPO, write-time or probe scoring, built from the recipe's builders (the loop of ``recipes/sac_srpo.py``)."""
+    cfg = load_config(SACTrainConfig, CONFIGS / "sac_srpo.yaml",
+                      [f"seed={seed}", f"collector.total_frames={args.max_frames}", *SAC_METHODS[method]])
+    start, cpu_start = time.perf_counter(), time.process_time()
+    evaluator.reset_clock()
+    torch.manual_seed(cfg.seed)
+    env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
+    actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)
+    frames_per_batch = builders.episode_steps(cfg.env) * cfg.env.num_envs
+    probes = None
+    if cfg.srpo.probe_episodes > 0:
+        score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)
+        probe_env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device, num_envs=cfg.srpo.probe_episodes)
+        probes = OnPolicyProbes(probe_env, score, shaping, episodes=cfg.srpo.probe_episodes,
+                                steps=builders.episode_steps(cfg.env),
+                                interval=cfg.srpo.probe_interval or cfg.srpo.update_interval, seed=cfg.seed)
+        iterations = probes.planned_iterations(cfg.collector.total_frames, frames_per_batch)
+    else:
+        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
+        iterations = math.ceil(cfg.collector.total_frames / frames_per_batch)
+    replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
+    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=True)
+    target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr)
+    collector = builders.make_collector(
+        env, actor, SimpleNamespace(total_frames=iterations * frames_per_batch, rollout_steps=None), cfg.env, cfg.device)
+    curve, frames, probe_frames, iteration, best, reached = [], 0, 0, 0, -math.inf, False
+    env.set_seed(cfg.seed)
+    for data in collector:
+        probed = 0
+        if probes is not None and not reference.initialized:
+            probed += probes(actor, iteration).numel()
+        replay_buffer.extend(data.reshape(-1))
+        steps = round(cfg.sac.utd_ratio * data.numel()) if len(replay_buffer) >= cfg.sac.warmup_frames else 0
+        builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
+        if probes is not None and probes.due_after(iteration, iterations):
+            probed += probes(actor, iteration + 1).numel()
+        reference.step()
+        iteration += 1
+        frames += data.numel() + probed
+        probe_frames += probed
+        bar.update(data.numel() + probed)
+        if iteration % args.eval_every == 0 or iteration == iterations:
+            score_value, mean_return = evaluator.score(actor)
+            best = max(best, score_value)
+            train_s = time.perf_counter() - start - evaluator.seconds
+            curve.append({"frames": frames, "train_s": round(train_s, 3), "score": round(score_value, 4)})
+            bar.set_postfix(score=f"{score_value:.3f}", ret=f"{mean_return:.1f}")
+            if score_value >= args.target:
+                reached = True
+                break
+        env.set_seed(cfg.seed + iteration)
+    collector.shutdown()
+    return _result(method, seed, reached, frames, time.perf_counter() - start, evaluator.seconds, best, curve,
+                   time.process_time() - cpu_start - evaluator.cpu_seconds,
+                   {"num_envs": cfg.env.num_envs, "frames_per_batch": frames_per_batch, "cap": args.max_frames,
+                    "probe_frames": probe_frames, "config_overrides": SAC_METHODS[method]})
 
 
 def run_sb3(seed: int, args: argparse.Namespace, evaluator: Evaluator, bar: tqdm) -> dict:
@@ -263,6 +344,17 @@ def summarize(results: list[dict], target: float, override: list[str] | None = N
         value, met, exact = goals["sb3_speedup"]
         notes.append(f"- SB3 PPO wall / PPO+SRPO wall = {value:.1f}x{'' if exact else ' (SB3 at its cap: a lower bound)'}"
                      f" (goal ≥ {GOAL_SB3_SPEEDUP:g}x): {'met' if met else 'NOT met'}")
+    if "sac_srpo" in stats and "sac_srpo_probe" in stats:
+        write, probe = by_method["sac_srpo"], by_method["sac_srpo_probe"]
+        paired = {r["seed"]: r["frames"] for r in write}
+        diffs = [r["frames"] - paired[r["seed"]] for r in probe if r["seed"] in paired]
+        spread = f" ± {statistics.stdev(diffs):,.0f}" if len(diffs) > 1 else ""
+        notes.append(f"- SAC+SRPO probe / write-time frames to target = "
+                     f"{stats['sac_srpo_probe']['frames'] / stats['sac_srpo']['frames']:.2f}, wall "
+                     f"{stats['sac_srpo_probe']['wall_s'] / stats['sac_srpo']['wall_s']:.2f}; paired per-seed "
+                     f"difference {statistics.mean(diffs):,.0f}{spread} frames over {len(diffs)} seed(s)"
+                     + ("" if not (stats["sac_srpo"]["censored"] or stats["sac_srpo_probe"]["censored"])
+                        else " (some runs hit the cap: bounds)"))
     if "wall" in goals:
         value, met, _ = goals["wall"]
         notes.append(f"- PPO+SRPO train wall time to target = {value:.1f} s (goal < {GOAL_WALL_S:g} s): "
@@ -369,6 +461,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                   position=1) as bar:
             if method == "sb3_ppo":
                 row = run_sb3(seed, args, evaluator, bar)
+            elif method in SAC_METHODS:
+                row = run_sac(method, seed, args, evaluator, bar)
             else:
                 row = run_ours(method, seed, args, evaluator, bar)
         row["oracle_mean"], row["random_mean"] = evaluator.oracle_mean, evaluator.random_mean

@@ -11,6 +11,7 @@ from torchrl_srpo.modules import ReferencePolicy
 from torchrl_srpo.transforms import (
     AdversarialPerturbation,
     BoundsShaping,
+    ProbeScoreShaping,
     RankCreditAssignment,
     SelfReflectionScore,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "ACCEnv",
     "AdversarialPerturbation",
     "BoundsShaping",
+    "ProbeScoreShaping",
     "RankCreditAssignment",
     "ReferencePolicy",
     "SelfReflectionScore",

@@ -23,7 +23,7 @@ from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 from torchrl_srpo.envs.acc import ACCEnv
 from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.training.config import to_dataclass
-from torchrl_srpo.transforms import RankCreditAssignment, SelfReflectionScore
+from torchrl_srpo.transforms import ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "make_env",
     "make_ppo_actor_critic",
     "make_ppo_loss",
+    "make_probe_srpo",
     "make_replay_buffer",
     "make_sac_actor_critic",
     "make_sac_loss",
@@ -181,6 +182,17 @@ def make_ppo_actor_critic(env: EnvBase, ppo_cfg: Any, device: str | torch.device
     return actor, critic
 
 
+def _make_reference(srpo_cfg: Any, actor: nn.Module, gamma: float) -> ReferencePolicy:
+    return ReferencePolicy(
+        actor,
+        mode=srpo_cfg.reference_mode,
+        update_interval=srpo_cfg.update_interval,
+        beta=srpo_cfg.beta,
+        sigma_beta=srpo_cfg.sigma_beta,
+        gamma=gamma,
+    )
+
+
 def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     """The SRPO shaping chain and its reference policy, or ``(None, None)`` when disabled.
 
@@ -196,14 +208,7 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     """
     if not srpo_cfg.enabled:
         return None, None
-    reference = ReferencePolicy(
-        actor,
-        mode=srpo_cfg.reference_mode,
-        update_interval=srpo_cfg.update_interval,
-        beta=srpo_cfg.beta,
-        sigma_beta=srpo_cfg.sigma_beta,
-        gamma=gamma,
-    )
+    reference = _make_reference(srpo_cfg, actor, gamma)
     shaping = Compose(
         SelfReflectionScore(reference, gamma=gamma, g_max=srpo_cfg.g_max, eps=srpo_cfg.eps, update_reference=True),
         RankCreditAssignment(
@@ -220,6 +225,32 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
         ),
     )
     return shaping, reference
+
+
+def make_probe_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
+    """Off-policy SRPO scored by on-policy probes (``srpo.probe_episodes > 0``), or ``None``s when disabled.
+
+    Returns:
+        ``(score, shaping, reference)``: the :class:`SelfReflectionScore` that scores each probe
+        batch (and feeds the probe's returns to the reference), the
+        :class:`~torchrl_srpo.ProbeScoreShaping` that goes in the replay buffer *not*
+        inverted (``make_replay_buffer(..., invert=False)``), and the :class:`ReferencePolicy`.
+    """
+    if not srpo_cfg.enabled:
+        return None, None, None
+    reference = _make_reference(srpo_cfg, actor, gamma)
+    score = SelfReflectionScore(reference, gamma=gamma, g_max=srpo_cfg.g_max, eps=srpo_cfg.eps, update_reference=True)
+    shaping = ProbeScoreShaping(
+        lam=srpo_cfg.lam,
+        proxy=srpo_cfg.proxy,
+        power=srpo_cfg.power,
+        credit=srpo_cfg.credit,
+        gamma=gamma,
+        lam_scale=reference if srpo_cfg.lam_units == "sigma" else None,
+        max_shaping=srpo_cfg.max_shaping,
+        out_keys=["srpo_weight_pos", "srpo_weight_neg", ("next", SHAPED_REWARD_KEY)],
+    )
+    return score, shaping, reference
 
 
 def make_ppo_loss(
@@ -418,7 +449,7 @@ def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any, *, shaped: 
     return loss
 
 
-def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None) -> TensorDictReplayBuffer:
+def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None, *, invert: bool = True) -> TensorDictReplayBuffer:
     """A uniform replay buffer of ``sac.buffer_size`` transitions, sampling ``sac.batch_size``.
 
     With ``shaping`` (the SRPO chain of :func:`make_srpo`), the chain runs when a batch is
@@ -426,13 +457,16 @@ def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None) -> Tensor
     trajectories just collected, and the stored ``("next", "shaped_reward")`` is never
     recomputed on sampled minibatches (the paper's off-policy note). Extend it with whole
     trajectories: a flattened ``[num_envs * rollout_steps]`` collector batch.
+
+    ``invert=False`` appends ``shaping`` as is: a :class:`~torchrl_srpo.ProbeScoreShaping`
+    then stores rank weights at write time and shapes with the latest probe score at sample time.
     """
     replay_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(int(sac_cfg.buffer_size)),
         batch_size=int(sac_cfg.batch_size),
     )
     if shaping is not None:
-        replay_buffer.append_transform(shaping, invert=True)
+        replay_buffer.append_transform(shaping, invert=invert)
     return replay_buffer
 
 

@@ -171,6 +171,16 @@ class SRPOConfig:
         update_interval: ``K``.
         beta: EMA coefficient of the reference parameters.
         sigma_beta: EMA coefficient of ``sigma_J``.
+        probe_episodes: off-policy recipes (``sac_srpo``): 0 (default) shapes each trajectory
+            with its own score when it is written to the replay buffer; ``> 0`` scores the
+            policy instead by this many on-policy probe episodes every ``probe_interval``
+            iterations (and once before training, for ``pi_0``'s ``J_ref``), and shapes
+            replayed data with the latest probe's score when it is sampled (the paper's
+            note ii; see :class:`~torchrl_srpo.ProbeScoreShaping`). Probe frames count in
+            ``collector.total_frames`` and in the logged ``frames``.
+        probe_interval: iterations between probes; ``null`` = ``update_interval``, so that
+            each probe of the current policy is what the next reference copy's ``J_ref``
+            comes from.
     """
 
     enabled: bool = True
@@ -188,6 +198,8 @@ class SRPOConfig:
     update_interval: int = 5
     beta: float = 0.95
     sigma_beta: float = 0.9
+    probe_episodes: int = 0
+    probe_interval: Optional[int] = None
 
 
 @dataclass
@@ -422,6 +434,16 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     _check(s.update_interval >= 1, "srpo.update_interval", s.update_interval, "must be >= 1")
     _check(0 < s.beta < 1, "srpo.beta", s.beta, "must be in (0, 1)")
     _check(0 <= s.sigma_beta < 1, "srpo.sigma_beta", s.sigma_beta, "must be in [0, 1)")
+    _check(s.probe_episodes >= 0, "srpo.probe_episodes", s.probe_episodes, "must be >= 0 (0: no probes)")
+    if s.probe_interval is not None:
+        _check(s.probe_interval >= 1, "srpo.probe_interval", s.probe_interval, "must be >= 1 or null")
+    if s.enabled and s.probe_episodes > 0:
+        _check("sac" in c, "srpo.probe_episodes", s.probe_episodes,
+               "probe scoring is an option of the off-policy recipe (sac_srpo); on-policy batches score themselves")
+        _check(s.proxy != "advantage", "srpo.proxy", s.proxy,
+               "cannot be 'advantage' with srpo.probe_episodes > 0 (no advantage when replay data is written)")
+        _check(s.max_shaping_advantage_multiple is None, "srpo.max_shaping_advantage_multiple",
+               s.max_shaping_advantage_multiple, "is not supported with srpo.probe_episodes > 0 (use srpo.max_shaping)")
     _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
     _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
     _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")

@@ -1,16 +1,18 @@
-"""SRPO as TorchRL transforms: the self-reflection score, rank credit assignment, bounds shaping."""
+"""SRPO as TorchRL transforms: the self-reflection score, rank credit assignment, probe-score shaping, bounds shaping."""
 from __future__ import annotations
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import TrajectorySegments, segment_batch
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 from torchrl_srpo.transforms.bounds import BoundsShaping
+from torchrl_srpo.transforms.probe import ProbeScoreShaping
 from torchrl_srpo.transforms.rank_credit import RankCreditAssignment, average_ranks, rank_weights
 from torchrl_srpo.transforms.self_reflection import ReturnReference, SelfReflectionScore
 
 __all__ = [
     "AdversarialPerturbation",
     "BoundsShaping",
+    "ProbeScoreShaping",
     "RankCreditAssignment",
     "ReturnReference",
     "SelfReflectionScore",

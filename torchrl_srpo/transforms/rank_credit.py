@@ -16,7 +16,7 @@ from torchrl_srpo.transforms._segments import (
     write_step_tensor,
 )
 
-__all__ = ["RankCreditAssignment", "average_ranks", "rank_weights"]
+__all__ = ["RankCreditAssignment", "average_ranks", "proxy_values", "rank_weights"]
 
 PROXIES = ("reward", "return_to_go", "advantage")
 CREDITS = ("rank", "uniform")
@@ -48,6 +48,33 @@ def _sorted_groups(values: torch.Tensor, segment_ids: torch.Tensor) -> tuple[tor
     new_group = torch.ones_like(sorted_segments, dtype=torch.bool)
     new_group[1:] = (sorted_segments[1:] != sorted_segments[:-1]) | (sorted_values[1:] != sorted_values[:-1])
     return order, sorted_segments, new_group
+
+
+def proxy_values(
+    tensordict: TensorDictBase,
+    rewards: torch.Tensor,
+    segments: TrajectorySegments,
+    proxy: str,
+    *,
+    gamma: float | None = None,
+    advantage_key: NestedKey = "advantage",
+) -> torch.Tensor:
+    """``[M]`` per-step values that order the steps of each trajectory (the rank proxy ``s``).
+
+    Args:
+        tensordict: the batch (read for the ``"advantage"`` proxy).
+        rewards: ``[M]`` flat rewards.
+        segments: the batch's segmentation.
+        proxy: ``"reward"``, ``"return_to_go"`` (discounted with ``gamma`` within each segment)
+            or ``"advantage"`` (read from ``advantage_key``).
+    """
+    if proxy == "reward":
+        return rewards
+    if proxy == "advantage":
+        return read_step_tensor(tensordict, advantage_key)
+    segment_end = torch.zeros_like(rewards, dtype=torch.bool)
+    segment_end[segments.ends] = True
+    return reward2go(rewards.unsqueeze(-1), segment_end.unsqueeze(-1), gamma).reshape(-1)
 
 
 def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.Tensor:
@@ -341,13 +368,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
     def _proxy_values(
         self, tensordict: TensorDictBase, rewards: torch.Tensor, segments: TrajectorySegments
     ) -> torch.Tensor:
-        if self.proxy == "reward":
-            return rewards
-        if self.proxy == "advantage":
-            return read_step_tensor(tensordict, self.advantage_key)
-        segment_end = torch.zeros_like(rewards, dtype=torch.bool)
-        segment_end[segments.ends] = True
-        return reward2go(rewards.unsqueeze(-1), segment_end.unsqueeze(-1), self.gamma).reshape(-1)
+        return proxy_values(tensordict, rewards, segments, self.proxy, gamma=self.gamma,
+                            advantage_key=self.advantage_key)
 
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         rewards = read_step_tensor(tensordict, self.reward_key)
