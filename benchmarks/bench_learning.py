@@ -447,7 +447,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,
                "torch": torch.__version__, "python": sys.version.split()[0]}
     done = {(r["method"], r["seed"]) for r in results}
-    todo = [(m, s) for m in args.methods for s in args.seeds if (m, s) not in done]
+    # Seed-major: the methods of one seed run back to back, so they share the machine's load.
+    todo = [(m, s) for s in args.seeds for m in args.methods if (m, s) not in done]
     print(f"{len(done)} run(s) already in {args.out}, {len(todo)} to do. Target: normalised score >= {args.target} "
           f"(0 = random, 1 = oracle) of the deterministic policy on {args.eval_episodes} fixed nominal ACC scenarios.")
     if todo:
