@@ -165,3 +165,16 @@ def test_observe_probe_reads_configured_keys():
                         "my_valid": torch.tensor([[True]])}, [1])
     shaping.observe_probe(probe)
     assert float(shaping.probe_score) == pytest.approx(0.4)
+
+
+def test_lam_in_units_of_sigma_at_sample_time():
+    reference = stub(sigma=4.0)
+    relative = ProbeScoreShaping(lam=0.5, lam_scale=reference)
+    absolute = ProbeScoreShaping(lam=2.0)
+    for shaping in (relative, absolute):
+        shaping.probe_score.fill_(-1.0)
+    a, b = buffer_with(relative, flat_batch(TRAJS)), buffer_with(absolute, flat_batch(TRAJS))
+    torch.testing.assert_close(a[:]["next", "shaped_reward"], b[:]["next", "shaped_reward"])
+    reference.sigma_j = 2.0  # read when sampled
+    torch.testing.assert_close(a[:]["next", "shaped_reward"] - a[:]["next", "reward"],
+                               (b[:]["next", "shaped_reward"] - b[:]["next", "reward"]) / 2)

@@ -33,3 +33,8 @@ srpo:
   max_shaping_advantage_multiple: null
   reference_mode: hard
   update_interval: 5
+  # On-policy probe scoring (paper note ii): > 0 = this many probe episodes of the current policy
+  # score it every probe_interval iterations (null = update_interval) and replayed minibatches are
+  # shaped with the latest probe's score; 0 = each trajectory scored when written to the buffer.
+  probe_episodes: 0
+  probe_interval: null

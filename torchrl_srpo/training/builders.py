@@ -455,7 +455,7 @@ def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None, *, invert
     With ``shaping`` (the SRPO chain of :func:`make_srpo`), the chain runs when a batch is
     *written* (``append_transform(..., invert=True)``): it scores the whole on-policy
     trajectories just collected, and the stored ``("next", "shaped_reward")`` is never
-    recomputed on sampled minibatches (the paper's off-policy note). Extend it with whole
+    recomputed on sampled minibatches (scores of on-policy data only, never of replayed data). Extend it with whole
     trajectories: a flattened ``[num_envs * rollout_steps]`` collector batch.
 
     ``invert=False`` appends ``shaping`` as is: a :class:`~torchrl_srpo.ProbeScoreShaping`
