@@ -34,7 +34,8 @@ Usage::
     python benchmarks/bench_learning.py --methods sac_srpo sac_srpo_probe --seeds 0 1 2 3 4 \
         --max-frames 64000 --out benchmarks/results/learning_sac_probe.json   # SRPO's off-policy variants
 
-**SAC+SRPO** (``recipes/sac_srpo.py``'s loop and defaults, one iteration = 16 x 200 frames):
+**SAC+SRPO** (``recipes/sac_srpo.py``'s loop and defaults, one iteration = 16 x 200 frames;
+``sac`` is the same loop without SRPO):
 ``sac_srpo`` shapes each trajectory with its own score when it is written to the replay
 buffer; ``sac_srpo_probe`` (``srpo.probe_episodes=8``) scores the current policy by 8 on-policy
 probe episodes every ``srpo.update_interval`` = 5 iterations (and once before training) and
@@ -76,8 +77,9 @@ from torchrl_srpo.training.config import (  # noqa: E402
 from torchrl_srpo.training.probes import OnPolicyProbes  # noqa: E402
 
 METHODS = {"ppo": "PPO (ours)", "ppo_srpo": "PPO+SRPO (ours)", "sb3_ppo": "SB3 PPO",
-           "sac_srpo": "SAC+SRPO, write-time scores (ours)", "sac_srpo_probe": "SAC+SRPO, probe scores (ours)"}
-SAC_METHODS = {"sac_srpo": [], "sac_srpo_probe": ["srpo.probe_episodes=8"]}  # overrides of sac_srpo.yaml
+           "sac": "SAC (ours, no SRPO)", "sac_srpo": "SAC+SRPO, write-time scores (ours)",
+           "sac_srpo_probe": "SAC+SRPO, probe scores (ours)"}
+SAC_METHODS = {"sac": ["srpo.enabled=false"], "sac_srpo": [], "sac_srpo_probe": ["srpo.probe_episodes=8"]}  # of sac_srpo.yaml
 GOAL_FRAME_RATIO = 0.7  # PPO+SRPO frames <= 0.7 x PPO frames
 GOAL_SB3_SPEEDUP = 5.0  # PPO+SRPO wall time >= 5x faster than SB3's PPO
 GOAL_WALL_S = 60.0  # PPO+SRPO under 60 s
@@ -165,7 +167,7 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)
     frames_per_batch = builders.episode_steps(cfg.env) * cfg.env.num_envs
     probes = None
-    if cfg.srpo.probe_episodes > 0:
+    if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:
         score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)
         probe_env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device, num_envs=cfg.srpo.probe_episodes)
         probes = OnPolicyProbes(probe_env, score, shaping, episodes=cfg.srpo.probe_episodes,
@@ -176,7 +178,7 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
         shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
         iterations = math.ceil(cfg.collector.total_frames / frames_per_batch)
     replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
-    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=True)
+    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
     target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr)
     collector = builders.make_collector(
@@ -192,7 +194,8 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
         builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
         if probes is not None and probes.due_after(iteration, iterations):
             probed += probes(actor, iteration + 1).numel()
-        reference.step()
+        if reference is not None:
+            reference.step()
         iteration += 1
         frames += data.numel() + probed
         probe_frames += probed
