@@ -206,13 +206,19 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
             train_s = time.perf_counter() - start - evaluator.seconds
             curve.append({"frames": frames, "train_s": round(train_s, 3), "score": round(score_value, 4)})
             bar.set_postfix(score=f"{score_value:.3f}", ret=f"{mean_return:.1f}")
-            if score_value >= args.target:
+            if score_value >= args.target and not reached:
                 reached = True
-                break
+                at_target = (frames, time.perf_counter() - start, evaluator.seconds,
+                             time.process_time() - cpu_start - evaluator.cpu_seconds, probe_frames)
+                if not args.fixed_budget:
+                    break
         env.set_seed(cfg.seed + iteration)
     collector.shutdown()
-    return _result(method, seed, reached, frames, time.perf_counter() - start, evaluator.seconds, best, curve,
-                   time.process_time() - cpu_start - evaluator.cpu_seconds,
+    if not reached:
+        at_target = (frames, time.perf_counter() - start, evaluator.seconds,
+                     time.process_time() - cpu_start - evaluator.cpu_seconds, probe_frames)
+    frames, total_s, eval_s, cpu_s, probe_frames = at_target
+    return _result(method, seed, reached, frames, total_s, eval_s, best, curve, cpu_s,
                    {"num_envs": cfg.env.num_envs, "frames_per_batch": frames_per_batch, "cap": args.max_frames,
                     "probe_frames": probe_frames, "config_overrides": SAC_METHODS[method]})
 
@@ -358,6 +364,16 @@ def summarize(results: list[dict], target: float, override: list[str] | None = N
                      f"difference {statistics.mean(diffs):,.0f}{spread} frames over {len(diffs)} seed(s)"
                      + ("" if not (stats["sac_srpo"]["censored"] or stats["sac_srpo_probe"]["censored"])
                         else " (some runs hit the cap: bounds)"))
+    for method in [m for m in SAC_METHODS if m in by_method]:
+        rows = sorted(by_method[method], key=lambda r: r["seed"])
+        if all(r["curve"] and r["curve"][-1]["frames"] >= r["cap"] for r in rows):  # trained to the budget
+            finals = [r["curve"][-1]["score"] for r in rows]
+            means = [statistics.mean(point["score"] for point in r["curve"]) for r in rows]
+            spread = (lambda v: f" ± {statistics.stdev(v):.3f}" if len(v) > 1 else "")
+            notes.append(f"- {METHODS[method]}: score at the budget ({rows[0]['curve'][-1]['frames']:,} frames) "
+                         f"{statistics.mean(finals):.3f}{spread(finals)}; mean score over the run's evaluations "
+                         f"{statistics.mean(means):.3f}{spread(means)} (per seed: "
+                         + ", ".join(f"s{r['seed']}: {f:.3f}" for r, f in zip(rows, finals)) + ")")
     if "wall" in goals:
         value, met, _ = goals["wall"]
         notes.append(f"- PPO+SRPO train wall time to target = {value:.1f} s (goal < {GOAL_WALL_S:g} s): "
@@ -384,6 +400,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fresh", action="store_true", help="ignore (overwrite) existing results in --out")
     parser.add_argument("--report", action="store_true", help="print the table of the results in --out and exit")
     parser.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny budgets, separate --out")
+    parser.add_argument("--fixed-budget", action="store_true",
+                        help="SAC methods: train the whole --max-frames budget (frames to target are still those "
+                             "of the first evaluation at the target; the curve goes on to the budget)")
     args = parser.parse_args(argv)
     if args.quick:
         args.seeds, args.max_frames, args.sb3_max_frames = [0], 25_600, 4096
@@ -402,7 +421,10 @@ def settings_of(args: argparse.Namespace) -> dict:
     """What makes results comparable: a rerun with other settings starts afresh."""
     keys = ("target", "max_frames", "sb3_max_frames", "eval_every", "eval_episodes", "eval_seed",
             "oracle_iterations", "threads", "override")
-    return {key: getattr(args, key) for key in keys}
+    settings = {key: getattr(args, key) for key in keys}
+    if args.fixed_budget:  # only when set, so that earlier results files still match their settings
+        settings["fixed_budget"] = True
+    return settings
 
 
 def load_results(args: argparse.Namespace) -> list[dict]:
