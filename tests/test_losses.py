@@ -155,3 +155,23 @@ def test_short_srpo_training_run_lowers_the_critic_loss(name):
     assert all(b < a for a, b in zip(iteration_means, iteration_means[1:])), iteration_means
     # on-policy critics regress smooth-L1 / L2 on returns of ~ -10: slower than the TD(0) Q fits
     assert iteration_means[-1] < (0.95 if name in ON_POLICY else 0.75) * iteration_means[0], iteration_means
+
+
+@pytest.mark.parametrize("name", ["sac", "td3"])
+def test_probe_scored_replay_reaches_the_off_policy_target(name):
+    """With ProbeScoreShaping in the buffer, the sampled target moves by lam g_probe w exactly."""
+    from torchrl_srpo import ProbeScoreShaping
+
+    torch.manual_seed(0)
+    env = make_env()
+    loss, policy = make_loss(name, env)
+    shaping = ProbeScoreShaping(lam=2.0)
+    replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1_000), batch_size=64)
+    replay_buffer.append_transform(shaping)  # weights at write time, the probe's score at sample time
+    replay_buffer.extend(collect(env, policy).reshape(-1))
+    unshaped = value_target(name, loss, replay_buffer[:])  # no probe yet: g_probe = 0
+    shaping.probe_score.fill_(-1.5)
+    stored = replay_buffer[:]
+    change = value_target(name, loss, stored) - unshaped
+    torch.testing.assert_close(change, 2.0 * -1.5 * stored["srpo_weight_neg"].squeeze(-1), rtol=0, atol=1e-4)
+    assert (change < 0).any()
