@@ -180,7 +180,7 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
     replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
     loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
     target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # as recipes/sac_srpo.py
     collector = builders.make_collector(
         env, actor, SimpleNamespace(total_frames=iterations * frames_per_batch, rollout_steps=None), cfg.env, cfg.device)
     curve, frames, probe_frames, iteration, best, reached = [], 0, 0, 0, -math.inf, False
