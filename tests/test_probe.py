@@ -16,6 +16,7 @@ from test_transforms import flat_batch
 from torchrl_srpo import ACCEnv, ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, SACTrainConfig, load_config
 from torchrl_srpo.training.probes import OnPolicyProbes
+from torchrl_srpo.training.run import read_checkpoint
 
 TINY = TINY_COMMON + ["sac.batch_size=64", "sac.utd_ratio=0.05", "sac.warmup_frames=200", "sac.hidden_sizes=[32,32]"]
 PROBE = ["srpo.probe_episodes=2", "srpo.update_interval=2"]
@@ -128,7 +129,7 @@ def test_sac_recipe_with_probes_counts_their_frames(tmp_path):
     assert float(rows[0]["probe_score"]) == pytest.approx(0.0, abs=1e-5)  # pi_0 against its own J_ref
     assert any(float(r["probe_score"]) != 0 for r in rows[2:])  # a later probe scores the new policy
     assert all(float(r["srpo_shaping_abs"]) == 0 for r in rows[:2])
-    checkpoint = torch.load(tmp_path / "probe" / "checkpoint.pt", weights_only=False)
+    checkpoint = read_checkpoint(tmp_path / "probe" / "checkpoint.pt")
     transforms = checkpoint["state"]["replay_buffer"]["_transforms"]
     assert any(key.endswith("probe_score") for key in transforms)  # saved with the buffer
 

@@ -186,7 +186,7 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
         """
         segments = segment_batch(probe, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key)
         scores = read_step_tensor(probe, self.probe_keys[0])[segments.starts]
-        valid = read_step_tensor(probe, self.probe_keys[1])[segments.starts].bool() & ~segments.padding
+        valid = probe.get(self.probe_keys[1]).reshape(-1)[segments.starts].bool() & ~segments.padding
         if valid.any():
             self.probe_score.copy_(scores[valid].double().mean())
             self.num_probes += 1
