@@ -136,6 +136,7 @@ def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module
             (:func:`evaluate_against_adversary`, under ``"adversarial_eval"``).
     """
     cfg, run, state = experiment.cfg, experiment.run, experiment.state
+    wall_time = state.tick()  # training time only: a resume restarts from the checkpoint's clock
     final = evaluate_policy(actor, cfg)
     method = method_label(cfg)
     run.plot_curve(ys=("episode_return",), title=f"{method} on {cfg.env.name} (seed {cfg.seed})")
@@ -146,7 +147,7 @@ def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module
         "seed": cfg.seed,
         "frames": state.frames,
         "iterations": state.iteration,
-        "wall_time_s": state.tick(),
+        "wall_time_s": wall_time,
         "segments": state.segments,
         "initial_eval": state.initial_eval,
         "final_eval": final,
