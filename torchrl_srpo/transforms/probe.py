@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, segment_batch, write_step_tensor
-from torchrl_srpo.transforms.rank_credit import CREDITS, average_ranks, proxy_values, rank_weights
+from torchrl_srpo.transforms.rank_credit import average_ranks, check_credit_arguments, proxy_values, rank_weights
 
 __all__ = ["ProbeScoreShaping"]
 
@@ -113,23 +113,15 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
         init_key: NestedKey | None = "is_init",
     ) -> None:
         name = type(self).__name__
-        if not lam >= 0:
-            raise ValueError(f"{name}: lam must be >= 0, got lam={lam}.")
         if proxy not in PROBE_PROXIES:
             raise ValueError(
                 f"{name}: proxy must be one of {PROBE_PROXIES} (no advantage exists when data is written), "
                 f"got proxy={proxy!r}."
             )
-        if credit not in CREDITS:
-            raise ValueError(f"{name}: credit must be one of {CREDITS}, got credit={credit!r}.")
-        if not power > 0:
-            raise ValueError(f"{name}: power must be > 0, got power={power}.")
-        if proxy == "return_to_go" and gamma is None:
-            raise ValueError(f"{name}: proxy='return_to_go' needs gamma.")
-        if max_shaping is not None and not max_shaping > 0:
-            raise ValueError(f"{name}: max_shaping must be > 0, got max_shaping={max_shaping}.")
-        if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
-            raise TypeError(f"{name}: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'.")
+        check_credit_arguments(
+            name, lam=lam, proxy=proxy, proxies=PROBE_PROXIES, credit=credit, power=power, gamma=gamma,
+            max_shaping=max_shaping, lam_scale=lam_scale,
+        )
         in_keys = list(in_keys) if in_keys is not None else [("next", "reward")]
         out_keys = (
             list(out_keys) if out_keys is not None

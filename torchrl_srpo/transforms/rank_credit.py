@@ -133,6 +133,44 @@ def rank_weights(
     return torch.where(scores == 0, 1.0 / lengths, weights)
 
 
+def check_credit_arguments(
+    name: str,
+    *,
+    lam: float,
+    proxy: str,
+    proxies: Sequence[str],
+    credit: str,
+    power: float,
+    gamma: float | None,
+    max_shaping: float | None,
+    lam_scale: object | None,
+) -> None:
+    """The argument checks shared by the transforms that spread a score by rank weights.
+
+    Raises:
+        ValueError / TypeError: naming the transform and the argument at fault.
+    """
+    if not lam >= 0:
+        raise ValueError(f"{name}: lam must be >= 0, got lam={lam}.")
+    if proxy not in proxies:
+        raise ValueError(f"{name}: proxy must be one of {tuple(proxies)}, got proxy={proxy!r}.")
+    if credit not in CREDITS:
+        raise ValueError(f"{name}: credit must be one of {CREDITS}, got credit={credit!r}.")
+    if not power > 0:
+        raise ValueError(f"{name}: power must be > 0, got power={power}.")
+    if proxy == "return_to_go" and gamma is None:
+        raise ValueError(f"{name}: proxy='return_to_go' needs gamma.")
+    if gamma is not None and not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"{name}: gamma must be in [0, 1], got gamma={gamma}.")
+    if max_shaping is not None and not max_shaping > 0:
+        raise ValueError(f"{name}: max_shaping must be > 0, got max_shaping={max_shaping}.")
+    if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
+        raise TypeError(
+            f"{name}: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
+            "pass a ReferencePolicy (or an object exposing sigma_j) or None."
+        )
+
+
 class RankCreditAssignment(TrajectoryBatchTransform):
     """Spreads each trajectory's self-reflection score over its steps and shapes the reward.
 
@@ -234,20 +272,10 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
-        if not lam >= 0:
-            raise ValueError(f"RankCreditAssignment: lam must be >= 0, got lam={lam}.")
-        if proxy not in PROXIES:
-            raise ValueError(f"RankCreditAssignment: proxy must be one of {PROXIES}, got proxy={proxy!r}.")
-        if credit not in CREDITS:
-            raise ValueError(f"RankCreditAssignment: credit must be one of {CREDITS}, got credit={credit!r}.")
-        if not power > 0:
-            raise ValueError(f"RankCreditAssignment: power must be > 0, got power={power}.")
-        if proxy == "return_to_go" and gamma is None:
-            raise ValueError("RankCreditAssignment: proxy='return_to_go' needs gamma.")
-        if gamma is not None and not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"RankCreditAssignment: gamma must be in [0, 1], got gamma={gamma}.")
-        if max_shaping is not None and not max_shaping > 0:
-            raise ValueError(f"RankCreditAssignment: max_shaping must be > 0, got max_shaping={max_shaping}.")
+        check_credit_arguments(
+            "RankCreditAssignment", lam=lam, proxy=proxy, proxies=PROXIES, credit=credit, power=power,
+            gamma=gamma, max_shaping=max_shaping, lam_scale=lam_scale,
+        )
         if max_shaping_advantage_multiple is not None and not max_shaping_advantage_multiple > 0:
             raise ValueError(
                 "RankCreditAssignment: max_shaping_advantage_multiple must be > 0, got "
@@ -270,11 +298,6 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         self.power = float(power)
         self.credit = credit
         self.gamma = None if gamma is None else float(gamma)
-        if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
-            raise TypeError(
-                f"RankCreditAssignment: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
-                "pass a ReferencePolicy (or an object exposing sigma_j) or None."
-            )
         # Not a module attribute: a ReferencePolicy must not be registered (and saved) twice.
         self.__dict__["lam_scale"] = lam_scale
         self.max_shaping = None if max_shaping is None else float(max_shaping)
