@@ -208,29 +208,39 @@ class _Kinematics:
 
     x: torch.Tensor
     speed: torch.Tensor
-    vx: torch.Tensor
-    vy: torch.Tensor
-    cos: torch.Tensor
-    sin: torch.Tensor
+    heading: torch.Tensor
     delta: torch.Tensor
     target_speed: torch.Tensor
     num_vehicles: int
 
     @classmethod
     def of(cls, scenes: HighwayScenes) -> _Kinematics:
-        cos, sin = torch.cos(scenes.heading), torch.sin(scenes.heading)
-        speed = scenes.speed
         return cls(
             x=scenes.x.reshape(-1),
-            speed=speed.reshape(-1),
-            vx=(speed * cos).reshape(-1),
-            vy=(speed * sin).reshape(-1),
-            cos=cos.reshape(-1),
-            sin=sin.reshape(-1),
+            speed=scenes.speed.reshape(-1),
+            heading=scenes.heading.reshape(-1),
             delta=scenes.delta.reshape(-1),
             target_speed=scenes.target_speed.clamp(0, SPEED_LIMIT).reshape(-1),
             num_vehicles=scenes.num_vehicles,
         )
+
+
+def _idm(
+    delta: torch.Tensor,
+    ego_speed: torch.Tensor,
+    ego_heading: torch.Tensor,
+    target_speed: torch.Tensor,
+    front_speed: torch.Tensor,
+    front_heading: torch.Tensor,
+    gap: torch.Tensor,
+    has_front: torch.Tensor,
+) -> torch.Tensor:
+    """The IDM acceleration from gathered quantities (``target_speed`` already clipped to the limit)."""
+    ratio = ego_speed.clamp(min=0) / not_zero(target_speed).abs()
+    acceleration = COMFORT_ACC_MAX * (1 - torch.pow(ratio, delta))
+    desired = desired_gap(ego_speed, ego_heading, front_speed, front_heading)
+    interaction = COMFORT_ACC_MAX * torch.pow(desired / not_zero(gap), 2)
+    return torch.where(has_front, acceleration - interaction, acceleration)
 
 
 def idm_acceleration(
@@ -245,14 +255,10 @@ def idm_acceleration(
     base = scene * kin.num_vehicles
     e = base + ego.clamp(min=0)
     f = base + front.clamp(min=0)
-    ego_speed = kin.speed[e]
-    ratio = ego_speed.clamp(min=0) / not_zero(kin.target_speed[e]).abs()
-    acceleration = COMFORT_ACC_MAX * (1 - torch.pow(ratio, kin.delta[base + evaluator]))
-    ego_cos, ego_sin = kin.cos[e], kin.sin[e]
-    dv = (kin.vx[e] - kin.vx[f]) * ego_cos + (kin.vy[e] - kin.vy[f]) * ego_sin
-    desired = DISTANCE_WANTED + ego_speed * TIME_WANTED + ego_speed * dv / _TWO_SQRT_AB
-    interaction = COMFORT_ACC_MAX * torch.pow(desired / not_zero(kin.x[f] - kin.x[e]), 2)
-    acceleration = torch.where(front >= 0, acceleration - interaction, acceleration)
+    acceleration = _idm(
+        kin.delta[base + evaluator], kin.speed[e], kin.heading[e], kin.target_speed[e],
+        kin.speed[f], kin.heading[f], kin.x[f] - kin.x[e], front >= 0,
+    )
     return torch.where(ego >= 0, acceleration, 0.0)
 
 
@@ -260,16 +266,17 @@ def _idm_dense(scenes: HighwayScenes, me: torch.Tensor, front: torch.Tensor) -> 
     """``IDMVehicle.acceleration`` of every vehicle for itself (``[B, V]`` ``me``) behind
     ``front`` (``[B, Q]``, Q a multiple of V: several fronts per vehicle; -1: none)."""
     repeats = front.shape[1] // me.shape[1]
-    speed = scenes.speed.repeat(1, repeats)
-    heading = scenes.heading.repeat(1, repeats)
-    target_speed = scenes.target_speed.clamp(0, SPEED_LIMIT).repeat(1, repeats)
-    ratio = speed.clamp(min=0) / not_zero(target_speed).abs()
-    acceleration = COMFORT_ACC_MAX * (1 - torch.pow(ratio, scenes.delta.repeat(1, repeats)))
     f = front.clamp(min=0)
-    desired = desired_gap(speed, heading, scenes.speed.gather(1, f), scenes.heading.gather(1, f))
-    gap = scenes.x.gather(1, f) - scenes.x.repeat(1, repeats)
-    interaction = COMFORT_ACC_MAX * torch.pow(desired / not_zero(gap), 2)
-    return torch.where(front >= 0, acceleration - interaction, acceleration)
+    return _idm(
+        scenes.delta.repeat(1, repeats),
+        scenes.speed.repeat(1, repeats),
+        scenes.heading.repeat(1, repeats),
+        scenes.target_speed.clamp(0, SPEED_LIMIT).repeat(1, repeats),
+        scenes.speed.gather(1, f),
+        scenes.heading.gather(1, f),
+        scenes.x.gather(1, f) - scenes.x.repeat(1, repeats),
+        front >= 0,
+    )
 
 
 def desired_gap(
