@@ -193,6 +193,23 @@ def _make_reference(srpo_cfg: Any, actor: nn.Module, gamma: float) -> ReferenceP
     )
 
 
+def _make_score(srpo_cfg: Any, reference: ReferencePolicy, gamma: float) -> SelfReflectionScore:
+    return SelfReflectionScore(reference, gamma=gamma, g_max=srpo_cfg.g_max, eps=srpo_cfg.eps, update_reference=True)
+
+
+def _credit_arguments(srpo_cfg: Any, reference: ReferencePolicy, gamma: float) -> dict:
+    """The rank-weight arguments shared by ``RankCreditAssignment`` and ``ProbeScoreShaping``."""
+    return {
+        "lam": srpo_cfg.lam,
+        "proxy": srpo_cfg.proxy,
+        "power": srpo_cfg.power,
+        "credit": srpo_cfg.credit,
+        "gamma": gamma,
+        "lam_scale": reference if srpo_cfg.lam_units == "sigma" else None,
+        "max_shaping": srpo_cfg.max_shaping,
+    }
+
+
 def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     """The SRPO shaping chain and its reference policy, or ``(None, None)`` when disabled.
 
@@ -210,15 +227,9 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
         return None, None
     reference = _make_reference(srpo_cfg, actor, gamma)
     shaping = Compose(
-        SelfReflectionScore(reference, gamma=gamma, g_max=srpo_cfg.g_max, eps=srpo_cfg.eps, update_reference=True),
+        _make_score(srpo_cfg, reference, gamma),
         RankCreditAssignment(
-            lam=srpo_cfg.lam,
-            proxy=srpo_cfg.proxy,
-            power=srpo_cfg.power,
-            credit=srpo_cfg.credit,
-            gamma=gamma,
-            lam_scale=reference if srpo_cfg.lam_units == "sigma" else None,
-            max_shaping=srpo_cfg.max_shaping,
+            **_credit_arguments(srpo_cfg, reference, gamma),
             max_shaping_advantage_multiple=srpo_cfg.max_shaping_advantage_multiple,
             advantage_scale_beta=srpo_cfg.advantage_scale_beta,
             out_keys=["srpo_weight", ("next", SHAPED_REWARD_KEY)],
@@ -239,15 +250,9 @@ def make_probe_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     if not srpo_cfg.enabled:
         return None, None, None
     reference = _make_reference(srpo_cfg, actor, gamma)
-    score = SelfReflectionScore(reference, gamma=gamma, g_max=srpo_cfg.g_max, eps=srpo_cfg.eps, update_reference=True)
+    score = _make_score(srpo_cfg, reference, gamma)
     shaping = ProbeScoreShaping(
-        lam=srpo_cfg.lam,
-        proxy=srpo_cfg.proxy,
-        power=srpo_cfg.power,
-        credit=srpo_cfg.credit,
-        gamma=gamma,
-        lam_scale=reference if srpo_cfg.lam_units == "sigma" else None,
-        max_shaping=srpo_cfg.max_shaping,
+        **_credit_arguments(srpo_cfg, reference, gamma),
         out_keys=["srpo_weight_pos", "srpo_weight_neg", ("next", SHAPED_REWARD_KEY)],
     )
     return score, shaping, reference
