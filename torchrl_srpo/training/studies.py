@@ -116,9 +116,9 @@ def plan_runs(
         extra: ``key=value`` overrides for every method, after the study's own.
     """
     plans = []
-    for method in methods:
-        spec = METHODS[method]
-        for seed in seeds:
+    for seed in seeds:  # seed-major: an interrupted grid holds every method for its first seeds
+        for method in methods:
+            spec = METHODS[method]
             run_dir = root / f"{method}-seed{seed}"
             if (run_dir / RunFiles.SUMMARY).is_file():
                 plans.append(RunPlan(method, seed, run_dir, "skip"))
