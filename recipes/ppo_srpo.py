@@ -23,6 +23,7 @@ import time
 
 import torch
 
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
@@ -37,7 +38,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         cfg = experiment.cfg
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
-        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device,
+                                                      encoder=make_observation_encoder(cfg.env))
         shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
         loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters

@@ -25,6 +25,7 @@ import time
 import torch
 from tensordict.nn import TensorDictSequential
 
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
@@ -40,8 +41,10 @@ def main(argv: list[str] | None = None) -> dict | None:
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_adversary_env(
             builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl))
-        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
-        adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device)
+        encoder = make_observation_encoder(cfg.env)
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device, encoder=encoder)
+        adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device,
+                                                                           encoder=encoder)
         shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
         players = {
             "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),

@@ -40,6 +40,7 @@ from types import SimpleNamespace
 import torch
 from torchrl.objectives import SoftUpdate
 
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.probes import OnPolicyProbes
@@ -55,7 +56,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         cfg = experiment.cfg
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
-        actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)
+        actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device,
+                                                      encoder=make_observation_encoder(cfg.env))
         probes = None
         if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:  # scores from on-policy probes, shaping at sample time
             score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)

@@ -15,6 +15,7 @@ import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
 from torchrl_srpo.eval.acc import ACCTestSuite
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config, to_dataclass
@@ -92,7 +93,7 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     cfg = load_config(PPOTrainConfig, ROOT / "recipes" / "configs" / "ppo_srpo.yaml",
                       ["env.name=highway", "env.num_envs=1", "env.highway.duration=2", "seed=3"])
     env = builders.make_env(cfg.env, seed=0, num_envs=1)
-    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
+    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo, encoder=make_observation_encoder(cfg.env))
     env.close()
     run = RunDirectory.create(tmp_path / "highway-run")
     run.save_config(cfg)

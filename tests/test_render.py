@@ -26,6 +26,7 @@ from torchrl_srpo.eval.render import (
     record_highway_episodes,
     render_highway_scene,
 )
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
 from torchrl_srpo.training.run import RunDirectory
@@ -153,7 +154,7 @@ def highway_run(path):
                       ["env.name=highway", "env.num_envs=1", "env.highway.duration=2",
                        "env.highway.simulation_frequency=5", "env.highway.vehicles_count=3"])
     env = builders.make_env(cfg.env, seed=0, num_envs=1)
-    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
+    actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo, encoder=make_observation_encoder(cfg.env))
     env.close()
     run = RunDirectory.create(path)
     run.save_config(cfg)

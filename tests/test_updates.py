@@ -105,8 +105,8 @@ def test_ppo_update_reads_one_host_value_per_term(monkeypatch):
         monkeypatch.setattr(torch.Tensor, name, counting)
     builders.ppo_update(loss, optimizer, data, PPO_CFG)
     steps = PPO_CFG.epochs * (data.numel() // PPO_CFG.minibatch_size)
-    # one tolist() of the stacked terms, one float() of the mean advantage (was 6 floats a step)
-    assert steps >= 9 and calls["tolist"] == 1 and calls["__float__"] == 1
+    # one tolist() of the stacked terms, one of the advantage's mean and mean |.| (was 6 floats a step)
+    assert steps >= 9 and calls["tolist"] == 2 and calls["__float__"] == 0
 
 
 def test_sac_loss_without_vmap_is_the_vmapped_loss():

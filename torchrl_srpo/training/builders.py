@@ -155,14 +155,44 @@ class _StateIndependentScale(nn.Module):
         return loc, self.log_std.clamp(-5.0, 2.0).exp().expand_as(loc)
 
 
-def make_ppo_actor_critic(env: EnvBase, ppo_cfg: Any, device: str | torch.device = "cpu"):
+def _input_size(env: EnvBase, observation_key: NestedKey, encoder: nn.Module | None) -> int:
+    return encoder.out_features if encoder is not None else env.observation_spec[observation_key].shape[-1]
+
+
+def _encoded(net: nn.Module, encoder: nn.Module | None) -> nn.Module:
+    """``net`` reading the encoded observation (``net`` itself without an encoder: same parameter names)."""
+    return net if encoder is None else nn.Sequential(encoder, net)
+
+
+class _EncodedQValue(nn.Module):
+    """``Q(encoder(obs), a)``: the Q network's MLP concatenates the encoded observation and the action."""
+
+    def __init__(self, encoder: nn.Module, net: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.net = net
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(self.encoder(observation), action)
+
+
+def make_ppo_actor_critic(
+    env: EnvBase, ppo_cfg: Any, device: str | torch.device = "cpu", *, encoder: nn.Module | None = None
+):
     """A TanhNormal Gaussian actor and a value critic, both MLPs on ``"observation"``.
+
+    Args:
+        env: the env (its observation and action specs size the networks).
+        ppo_cfg: the ``ppo`` config node.
+        device: the networks' device.
+        encoder: a fixed module both networks apply to the observation first
+            (:func:`~torchrl_srpo.modules.encoders.make_observation_encoder`); ``None``: the raw observation.
 
     Returns:
         ``(actor, critic)``: a :class:`~torchrl.modules.ProbabilisticActor` writing
         ``"action"`` and ``"sample_log_prob"``, and a :class:`~torchrl.modules.ValueOperator`.
     """
-    obs_dim = env.observation_spec["observation"].shape[-1]
+    obs_dim = _input_size(env, "observation", encoder)
     action_spec = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
     action_dim = action_spec.shape[-1]
     loc_net = _mlp(obs_dim, action_dim, ppo_cfg.hidden_sizes, device)
@@ -171,14 +201,14 @@ def make_ppo_actor_critic(env: EnvBase, ppo_cfg: Any, device: str | torch.device
         loc_net[-1].bias.zero_()
     policy_net = _StateIndependentScale(loc_net, action_dim, ppo_cfg.init_log_std).to(device)
     actor = ProbabilisticActor(
-        TensorDictModule(policy_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        TensorDictModule(_encoded(policy_net, encoder), in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
         spec=action_spec,
         return_log_prob=True,
     )
-    critic = ValueOperator(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), in_keys=["observation"])
+    critic = ValueOperator(_encoded(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), encoder), in_keys=["observation"])
     return actor, critic
 
 
@@ -362,7 +392,8 @@ def ppo_update(
         ppo_cfg: the ``ppo`` config node (``epochs``, ``minibatch_size``, ``max_grad_norm``).
 
     Returns:
-        Mean of each loss term over the update, and the mean advantage before normalisation.
+        Mean of each loss term over the update, and the mean and mean absolute advantage before
+        normalisation.
 
     Examples:
         >>> from torchrl_srpo.training.config import PPOConfig
@@ -375,7 +406,7 @@ def ppo_update(
         ...     data = env.rollout(20, actor)  # [4, 20], like a collector batch
         >>> stats = ppo_update(loss, optimizer, data, cfg)
         >>> sorted(stats)
-        ['advantage_mean', 'clip_fraction', 'entropy', 'kl_approx', 'loss_critic', 'loss_entropy', 'loss_objective']
+        ['advantage_abs', 'advantage_mean', 'clip_fraction', 'entropy', 'kl_approx', 'loss_critic', 'loss_entropy', 'loss_objective']
     """
     _estimate_advantage(loss, data)
     flat = data.select(*ppo_minibatch_keys(loss)).reshape(-1)
@@ -396,7 +427,8 @@ def ppo_update(
             history.append(torch.stack([terms[key].detach() for key in logged]))
     means = torch.stack(history).mean(0).tolist() if history else [float("nan")] * len(logged)
     stats = dict(zip(logged, means))
-    stats["advantage_mean"] = float(data[loss.tensor_keys.advantage].mean())
+    advantage = data[loss.tensor_keys.advantage]  # |advantage|: the scale SRPO's |lambda g w| is compared with
+    stats["advantage_mean"], stats["advantage_abs"] = torch.stack((advantage.mean(), advantage.abs().mean())).tolist()
     return stats
 
 
@@ -408,8 +440,11 @@ def make_sac_actor_critic(
     *,
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
+    encoder: nn.Module | None = None,
 ):
     """SAC's TanhNormal actor (state-dependent scale) and a Q-value network ``Q(s, a)``.
+
+    ``encoder`` (see :func:`make_ppo_actor_critic`) is applied to the observation by both.
 
     Returns:
         ``(actor, qvalue)``: a :class:`~torchrl.modules.ProbabilisticActor` writing
@@ -417,10 +452,11 @@ def make_sac_actor_critic(
         ``(observation_key, action_key)`` and writing ``"state_action_value"``. ``SACLoss``
         makes its own twin copies of ``qvalue``.
     """
-    obs_dim = env.observation_spec[observation_key].shape[-1]
+    obs_dim = _input_size(env, observation_key, encoder)
     action_spec = env.action_spec_unbatched
     action_dim = action_spec.shape[-1]
     actor_net = nn.Sequential(
+        *([encoder] if encoder is not None else []),
         MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=list(sac_cfg.hidden_sizes),
             activation_class=nn.ReLU, device=device),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
@@ -435,6 +471,8 @@ def make_sac_actor_critic(
     )
     qvalue_net = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(sac_cfg.hidden_sizes),
                      activation_class=nn.ReLU, device=device)  # MLP concatenates its inputs
+    if encoder is not None:
+        qvalue_net = _EncodedQValue(encoder, qvalue_net)
     qvalue = ValueOperator(qvalue_net, in_keys=[observation_key, action_key])
     return actor, qvalue
 
@@ -567,15 +605,18 @@ def make_adversary_actor_critic(
     device: str | torch.device = "cpu",
     keys: PlayerKeys = ADVERSARY_KEYS,
     observation_key: NestedKey = "observation",
+    encoder: nn.Module | None = None,
 ):
     """The adversary's Gaussian actor on ``[-1, 1]`` and its own value critic (PPO networks).
+
+    ``encoder`` (see :func:`make_ppo_actor_critic`) is applied to the observation by both.
 
     Returns:
         ``(actor, critic)``: a :class:`~torchrl.modules.ProbabilisticActor` writing
         ``keys.action`` and ``keys.log_prob``, and a :class:`~torchrl.modules.ValueOperator`
         writing ``keys.value``, both reading the protagonist's observation.
     """
-    obs_dim = env.observation_spec[observation_key].shape[-1]
+    obs_dim = _input_size(env, observation_key, encoder)
     action_spec = env.full_state_spec_unbatched[keys.action]
     action_dim = action_spec.shape[-1]
     loc_net = _mlp(obs_dim, action_dim, ppo_cfg.hidden_sizes, device)
@@ -584,7 +625,7 @@ def make_adversary_actor_critic(
         loc_net[-1].bias.zero_()
     policy_net = _StateIndependentScale(loc_net, action_dim, rarl_cfg.adversary_init_log_std).to(device)
     actor = ProbabilisticActor(
-        TensorDictModule(policy_net, in_keys=[observation_key], out_keys=[keys.loc, keys.scale]),
+        TensorDictModule(_encoded(policy_net, encoder), in_keys=[observation_key], out_keys=[keys.loc, keys.scale]),
         in_keys={"loc": keys.loc, "scale": keys.scale},
         out_keys=[keys.action],
         distribution_class=TanhNormal,
@@ -593,8 +634,8 @@ def make_adversary_actor_critic(
         return_log_prob=True,
         log_prob_key=keys.log_prob,
     )
-    critic = ValueOperator(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), in_keys=[observation_key],
-                           out_keys=[keys.value])
+    critic = ValueOperator(_encoded(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), encoder),
+                           in_keys=[observation_key], out_keys=[keys.value])
     return actor, critic
 
 

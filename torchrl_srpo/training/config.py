@@ -24,6 +24,7 @@ import torch
 
 from torchrl_srpo.envs._acc_dynamics import ACCConfig
 from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.modules.encoders import ENCODERS
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
 from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES
 
@@ -63,12 +64,17 @@ class EnvConfig:
         name: ``"acc"`` (our batched ACC simulator) or ``"highway"`` (highway-v0).
         num_envs: ACC and batched highway: scenes of one batched env; highway with
             ``highway.backend=highway_env``: ``ParallelEnv`` workers (1 = no subprocess).
+        observation_encoder: the fixed encoder the networks apply to the observation
+            (:mod:`torchrl_srpo.modules.encoders`): ``auto`` (``ego_relative`` on highway,
+            ``none`` on ACC), ``none`` or ``ego_relative`` (highway's absolute Kinematics rows
+            as ego-relative, unit-scale features).
         acc: the ACC task parameters.
         highway: the highway task parameters.
     """
 
     name: str = "acc"
     num_envs: int = 64
+    observation_encoder: str = "auto"
     acc: ACCConfig = field(default_factory=ACCConfig)
     highway: HighwayConfig = field(default_factory=HighwayConfig)
 
@@ -371,6 +377,10 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     _check(0 <= c.seed <= MAX_SEED, "seed", c.seed, f"must be in [0, {MAX_SEED}]")
     _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
     _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")
+    _check(c.env.observation_encoder in ENCODERS, "env.observation_encoder", c.env.observation_encoder,
+           f"must be one of {list(ENCODERS)}")
+    _check(c.env.observation_encoder in ("auto", "none") or c.env.name == "highway", "env.observation_encoder",
+           c.env.observation_encoder, "reads highway's Kinematics observation: it needs env.name=highway")
     _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")
     if c.collector.rollout_steps is not None:
         _check(c.collector.rollout_steps >= 1, "collector.rollout_steps", c.collector.rollout_steps, "must be >= 1")
