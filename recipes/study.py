@@ -2,6 +2,7 @@
 
     python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II (~10 min / seed)
     python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I (hours: run it in the background)
+    python recipes/study.py acc_sensitivity seeds=0,1,2,3,4   # lambda (reward / sigma_J units) and proxy vs PPO
     python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
 
@@ -17,7 +18,11 @@ drawn on the same evaluation episode into ``episodes/``, to compare the methods 
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
 method (the adversarial test env).
 
-Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all),
+The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare PPO with PPO+SRPO at
+``lambda`` = 0.1, 1, 10 in reward units and in ``sigma_J`` units and with each rank proxy
+(``srpo-lam0.1sigma``, ``srpo-advantage``, ...; see ``torchrl_srpo/training/studies.py``).
+
+Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``); any dotted ``key=value`` is passed to every recipe (it must exist in
@@ -38,9 +43,9 @@ from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, load_config
 from torchrl_srpo.training.recipes import RECIPES
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.training.studies import METHODS, STUDIES, plan_runs, plot_training_curves
+from torchrl_srpo.training.studies import STUDIES, plan_runs, plot_training_curves
 
-OPTIONS = {"seeds": "0,1,2", "methods": ",".join(METHODS), "root": "studies", "episodes": "64", "oracle_episodes": "16",
+OPTIONS = {"seeds": "0,1,2", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
            "render_episodes": "1", "video_format": "mp4"}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
@@ -66,10 +71,11 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
         int(options["episodes"]), int(options["oracle_episodes"]), int(options["render_episodes"])
     except ValueError as err:
         raise ConfigError(f"seeds, episodes, oracle_episodes and render_episodes take integers: {err}") from None
-    options["methods"] = options["methods"].split(",")
-    unknown = [m for m in options["methods"] if m not in METHODS]
+    known = list(STUDIES[names[0]].methods)
+    options["methods"] = options["methods"].split(",") if options["methods"] else known
+    unknown = [m for m in options["methods"] if m not in known]
     if unknown:
-        raise ConfigError(f"option 'methods': unknown method(s) {unknown}; known: {list(METHODS)}")
+        raise ConfigError(f"option 'methods': unknown method(s) {unknown}; study '{names[0]}' has {known}")
     return names[0], options, extra
 
 
@@ -101,7 +107,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     for plan in plans:  # every config is checked before any training starts
         if plan.action == "train":
-            recipe = RECIPES[METHODS[plan.method].recipe]
+            recipe = RECIPES[study.methods[plan.method].recipe]
             load_config(recipe.schema, recipe.defaults, plan.argv)
     evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}", *study.evaluation]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
@@ -114,7 +120,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for plan in tqdm(plans, desc=f"study {name}", unit="run"):
         if plan.action == "skip":
             continue
-        recipe = RECIPES[METHODS[plan.method].recipe]  # a fresh run clears an earlier attempt's leftovers
+        recipe = RECIPES[study.methods[plan.method].recipe]  # a fresh run clears an earlier attempt's leftovers
         run_command([sys.executable, str(recipe.script_path), f"recipe={recipe.name}", *plan.argv],
                     f"run '{plan.run_dir}'")
 

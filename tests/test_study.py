@@ -57,3 +57,22 @@ def test_study_errors_before_training(tmp_path, argv, match):
     with pytest.raises(ConfigError, match=match):
         study.main([*argv, f"root={tmp_path}"])
     assert not any(tmp_path.rglob("checkpoint.pt"))
+
+
+def test_sensitivity_study_plans_distinct_settings_with_distinct_labels(tmp_path):
+    from torchrl_srpo.training.config import load_config
+    from torchrl_srpo.training.recipes import RECIPES, method_label
+    from torchrl_srpo.training.studies import STUDIES, plan_runs
+
+    grid = STUDIES["acc_sensitivity"]
+    plans = plan_runs(grid, tmp_path, [0, 1], list(grid.methods))
+    assert len(plans) == 2 * len(grid.methods) == 18 and [p.seed for p in plans[:9]] == [0] * 9
+    labels = set()
+    for plan in plans[:9]:
+        recipe = RECIPES[grid.methods[plan.method].recipe]
+        cfg = load_config(recipe.schema, recipe.defaults, plan.argv)
+        assert cfg.collector.total_frames == 150_000
+        labels.add(method_label(cfg))
+    assert len(labels) == 9 and "PPO+SRPO (lambda=10 sigma_J)" in labels and "PPO+SRPO (proxy=advantage)" in labels
+    with pytest.raises(ConfigError, match="study 'acc' has"):
+        study.parse_arguments(["acc", "methods=srpo-advantage"])

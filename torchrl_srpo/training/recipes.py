@@ -38,6 +38,7 @@ from torchrl_srpo.training.config import (
     PPOTrainConfig,
     RARLTrainConfig,
     SACTrainConfig,
+    SRPOConfig,
     load_config,
 )
 
@@ -121,19 +122,29 @@ def method_label(cfg: Any) -> str:
     """The method a run's config trains, as the paper names it (e.g. ``"PPO+SRPO"``, ``"PPO"``).
 
     The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
-    ``"<base>+traj. shaping"``.
+    ``"<base>+traj. shaping"``. A non-default ``lambda``, its units or the rank proxy are named
+    in brackets, so that the settings of a sensitivity study stay apart.
 
     Examples:
         >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
         >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.credit=uniform"]))
         'PPO+traj. shaping'
+        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.lam=0.1", "srpo.lam_units=sigma"]))
+        'PPO+SRPO (lambda=0.1 sigma_J)'
     """
     recipe = str(cfg.recipe)
     base = RECIPES[recipe].algorithm if recipe in RECIPES else recipe
     srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
     if srpo is None or not srpo.enabled:
         return base
-    return f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
+    label = f"{base}+traj. shaping" if srpo.credit == "uniform" else f"{base}+SRPO"
+    default = SRPOConfig()
+    settings = []
+    if (srpo.lam, srpo.lam_units) != (default.lam, default.lam_units):
+        settings.append(f"lambda={srpo.lam:g}" + (" sigma_J" if srpo.lam_units == "sigma" else ""))
+    if srpo.proxy != default.proxy:
+        settings.append(f"proxy={srpo.proxy}")
+    return f"{label} ({', '.join(settings)})" if settings else label
 
 
 def read_run_config(run_dir: str | Path) -> Any:

@@ -15,7 +15,8 @@ from typing import Mapping, Sequence
 from torchrl_srpo.training.recipes import get_recipe
 from torchrl_srpo.training.run import RunFiles
 
-__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves"]
+__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves",
+           "sensitivity_methods"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,19 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
+def sensitivity_methods() -> dict[str, MethodSpec]:
+    """PPO against PPO+SRPO at a decade either side of the default ``lambda`` (in reward and in
+    ``sigma_J`` units) and with each rank proxy: the issue's sensitivity grid."""
+    settings = {"ppo": METHODS["ppo"], "srpo": METHODS["srpo"]}
+    for units in ("reward", "sigma"):
+        for lam in (0.1, 1.0, 10.0):
+            if (units, lam) != ("reward", 1.0):  # the default: "srpo"
+                settings[f"srpo-lam{lam:g}{units}"] = MethodSpec("ppo_srpo", (f"srpo.lam={lam}", f"srpo.lam_units={units}"))
+    for proxy in ("return_to_go", "advantage"):
+        settings[f"srpo-{proxy}"] = MethodSpec("ppo_srpo", (f"srpo.proxy={proxy}",))
+    return settings
+
+
 @dataclass(frozen=True)
 class Study:
     """A study of the paper.
@@ -52,14 +66,15 @@ class Study:
     Attributes:
         description: what it reproduces.
         env: ``acc`` or ``highway``.
-        methods: names in :data:`METHODS`.
+        methods: the compared methods by name (run folders are ``<name>-seed<k>``);
+            default: the paper's five, :data:`METHODS`.
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
         evaluation: options of ``recipes/evaluate.py``.
     """
 
     description: str
     env: str
-    methods: tuple[str, ...] = tuple(METHODS)
+    methods: Mapping[str, MethodSpec] = field(default_factory=lambda: dict(METHODS))
     overrides: tuple[str, ...] = ()
     evaluation: tuple[str, ...] = ()
 
@@ -77,6 +92,21 @@ STUDIES: dict[str, Study] = {
         env="highway",
         # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
         overrides=("env.num_envs=64", "collector.total_frames=300000"),
+    ),
+    "acc_sensitivity": Study(
+        "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
+        "rank proxy (reward / return-to-go / advantage), against PPO (nominal task and the noise/OOD tests)",
+        env="acc",
+        methods=sensitivity_methods(),
+        overrides=("collector.total_frames=150000",),
+        evaluation=("conditions=all",),
+    ),
+    "highway_sensitivity": Study(
+        "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "
+        "evaluated on highway-env",
+        env="highway",
+        methods=sensitivity_methods(),
+        overrides=("env.num_envs=64", "collector.total_frames=100000"),
     ),
 }
 
@@ -112,13 +142,13 @@ def plan_runs(
         study: the study.
         root: the study's folder (``<root>/<study name>``).
         seeds: the seeds.
-        methods: names in :data:`METHODS`.
+        methods: names in ``study.methods``.
         extra: ``key=value`` overrides for every method, after the study's own.
     """
     plans = []
     for seed in seeds:  # seed-major: an interrupted grid holds every method for its first seeds
         for method in methods:
-            spec = METHODS[method]
+            spec = study.methods[method]
             run_dir = root / f"{method}-seed{seed}"
             if (run_dir / RunFiles.SUMMARY).is_file():
                 plans.append(RunPlan(method, seed, run_dir, "skip"))
