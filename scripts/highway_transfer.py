@@ -2,6 +2,8 @@
 
     python scripts/highway_transfer.py runs/<highway run> --episodes 100 --out docs/results/highway_transfer.json
     python scripts/highway_transfer.py lane_keeping --episodes 100     # a fixed controller instead
+    python scripts/highway_transfer.py idm --episodes 100              # (lane_keeping, idm, road_exit:
+                                                                       #  torchrl_srpo/eval/highway_controllers.py)
 
 Evaluates the run's deterministic policy on the nominal and the adversarial test env of both
 simulators (``--episodes`` each, same seed), and for the return, the crash rate, the episode
@@ -23,18 +25,10 @@ import torch
 from scipy import stats
 
 from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.eval.highway_controllers import REFERENCE_CONTROLLERS
 from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS, highway_episodes
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import to_dataclass
-
-def lane_keeping_policy(td):
-    """The alignment tests' lane-keeping P-controller (``lane_keeping_action``), batched."""
-    ego = td["observation"].reshape(*td.batch_size, -1, 4)[..., 0, :].double()
-    lane_y = torch.round(ego[..., 1] / 4) * 4
-    steering = (-0.02 * (ego[..., 1] - lane_y) - 0.05 * ego[..., 3]) / 0.2
-    acceleration = 0.5 * (27.0 - ego[..., 2]) / 6.0
-    return td.set("action", torch.stack((acceleration, steering), -1).clamp(-1, 1).float())
-
 
 QUANTITIES = ("return", "crashed", "steps", *HIGHWAY_METRIC_TERMS)
 
@@ -49,7 +43,8 @@ def interval(values: np.ndarray) -> tuple[float, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", type=Path, help="a highway run directory, or 'lane_keeping' for a fixed controller")
+    parser.add_argument("run", type=Path, help="a highway run directory, or a fixed controller: "
+                        + ", ".join(REFERENCE_CONTROLLERS))
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=10_000)
     parser.add_argument("--out", type=Path, default=None)
@@ -57,8 +52,9 @@ def main() -> None:
     if args.episodes < 2:
         parser.error(f"--episodes must be >= 2, got {args.episodes}")
     torch.set_num_threads(1)
-    if str(args.run) == "lane_keeping":
-        config, policy, method, frames = HighwayConfig(), lane_keeping_policy, "lane-keeping controller", 0
+    if str(args.run) in REFERENCE_CONTROLLERS:
+        config = HighwayConfig()
+        policy, method, frames = REFERENCE_CONTROLLERS[str(args.run)](config), f"{args.run} controller", 0
     else:
         try:
             run = load_run(args.run)
