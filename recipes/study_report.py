@@ -1,0 +1,79 @@
+"""Writes (or rewrites) the statistics report of a study from its results: nothing is trained or evaluated.
+
+    python recipes/study_report.py studies/acc                  # -> studies/acc/report/
+    python recipes/study_report.py studies/highway out=docs/results/study_highway reps=10000
+
+The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval.csv`` (from
+``recipes/evaluate.py``), the run directories ``<method>-seed<k>/`` with their ``metrics.csv``
+(for the training curves) and ``study.json`` (the study's commands and machine). The report
+(``report.md``, ``stats_<table>.csv``, PNGs; see :mod:`torchrl_srpo.training.study_report`) has, per
+table of the paper, the mean and IQM of every method with 95 % stratified-bootstrap intervals,
+SRPO's probability of improvement over each baseline, Welch's and the permutation test, and the
+smallest difference these seeds can detect at 80 % power.
+
+Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
+replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
+
+from torchrl_srpo.eval.statistics import DEFAULT_REPS  # noqa: E402
+from torchrl_srpo.training.study_report import REPORT_FILE, write_study_report  # noqa: E402
+from torchrl_srpo.training.config import ConfigError  # noqa: E402
+from torchrl_srpo.training.run import run_cli  # noqa: E402
+
+OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0}
+USAGE = "python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N]"
+
+
+def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
+    """Splits the command line into the study folder and the typed, checked options.
+
+    Raises:
+        ConfigError: not exactly one folder, an unknown option or a bad value, naming it.
+
+    Examples:
+        >>> parse_arguments(["studies/acc", "reps=100"])[1]["reps"]
+        100
+    """
+    folders, options = [], dict(OPTIONS)
+    for item in argv:
+        if "=" not in item:
+            folders.append(Path(item))
+            continue
+        key, value = item.split("=", 1)
+        if key not in OPTIONS:
+            raise ConfigError(f"option '{key}' is unknown; known options: {', '.join(OPTIONS)}")
+        if isinstance(OPTIONS[key], int):
+            try:
+                options[key] = int(value.replace("_", ""))
+            except ValueError:
+                raise ConfigError(f"option '{key}' = {value!r}: must be an integer") from None
+        else:
+            options[key] = value
+    if len(folders) != 1:
+        raise ConfigError(f"name one study folder ({USAGE}); got {[str(f) for f in folders] or 'none'}")
+    if options["reps"] < 1:
+        raise ConfigError(f"option 'reps' = {options['reps']}: must be >= 1")
+    return folders[0], options
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    """Writes the report of the study folder named in ``argv``; returns the files written."""
+    argv = sys.argv[1:] if argv is None else argv
+    folder, options = parse_arguments(argv)
+    written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
+                                 command=f"`python recipes/study_report.py {' '.join(argv)}`")
+    report = next(path for path in written if path.name == REPORT_FILE)
+    print(f"study report: {report} ({len(written) - 1} tables and figures beside it)")
+    return written
+
+
+if __name__ == "__main__":
+    run_cli(main)

@@ -1,0 +1,691 @@
+"""The statistics report of a study: which differences between SRPO and each baseline are real.
+
+:func:`write_study_report` reads a study folder as ``recipes/study.py`` writes it
+(``<root>/<study>/<method>-seed<k>/metrics.csv`` of every run and ``eval.csv`` from
+``recipes/evaluate.py``) and writes, for every table of the paper the study reproduces:
+
+- ``stats_<table>.csv``: per method and condition the runs, mean and IQM with their 95 %
+  stratified-bootstrap intervals (and the paper's number where it gives one); per baseline
+  ``P(SRPO better)`` with its interval, the difference of means, Welch's and the permutation
+  test's p-values, the smallest difference detectable at 80 % power, the runs per method that
+  would resolve the observed difference, and a verdict;
+- ``interval_<table>.png`` (rliable's interval-estimate plot), ``improvement_<table>.png``
+  (P(SRPO better than each baseline), averaged over the table's conditions) and, where the
+  conditions share one scale (ACC's normalised score), ``profile_<table>.png`` (performance
+  profiles);
+
+plus ``sample_efficiency.png`` (IQM of the training return over seeds against frames, with 95 %
+bands: Figs. 3 and 5) and ``report.md``, which puts the tables, the paper's numbers, one plain
+sentence per comparison and the figures together, each table with its seeds, machine and command.
+
+The statistics are those of :mod:`torchrl_srpo.eval.statistics` (rliable and ``scipy.stats``).
+A comparison is *resolved* when both Welch's t-test and the permutation test reject equal
+means at two-sided 0.05; *Welch only* when Welch's test alone does (it assumes roughly normal
+scores, which a handful of seeds cannot check); otherwise *not resolved*.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import sys
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
+from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.eval.statistics import (
+    ALPHA,
+    CONFIDENCE,
+    DEFAULT_REPS,
+    MAX_RUNS,
+    POWER,
+    Comparison,
+    Estimate,
+    aggregate_estimates,
+    compare,
+    performance_profiles,
+    probability_of_improvement,
+    sample_efficiency,
+    task_estimates,
+)
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import RunFiles
+
+__all__ = [
+    "EVAL_FILE",
+    "REFERENCE_METHOD",
+    "REPORT_FILE",
+    "STUDY_FILE",
+    "TABLES",
+    "Cell",
+    "TableSpec",
+    "describe_machine",
+    "record_invocation",
+    "write_study_report",
+]
+
+EVAL_FILE = "eval.csv"  # recipes/evaluate.py's per-run rows, in the study folder
+STUDY_FILE = "study.json"  # recipes/study.py's record of how the study was run
+REPORT_FILE = "report.md"
+CURVES_FILE = "sample_efficiency.png"
+REFERENCE_METHOD = "PPO+SRPO"  # compared with every other method
+EVAL_KEYS = ("run", "method", "seed", "env", "condition")  # the columns every eval.csv row has
+FRAMES, EPISODE_RETURN = "frames", "episode_return"  # metrics.csv's training-curve columns
+CURVE_ESTIMATOR = "iqm"
+PROFILE_POINTS = 101
+INTERVAL_ROW_INCHES, INTERVAL_MIN_INCHES = 0.5, 2.5  # interval plots: height per method, least height
+DIGITS = 3  # significant digits of the numbers in report.md
+MIN_RUNS_FOR_IQM = 4  # below, the IQM trims nothing (it is the mean): report.md shows no IQM table
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One score of a table: a column of ``eval.csv`` on one condition.
+
+    Attributes:
+        label: how the report names it.
+        condition: the ``condition`` of the ``eval.csv`` rows.
+        column: the ``eval.csv`` column holding the per-run score.
+        higher_is_better: its direction (violations and crash rates: lower is better).
+        paper: the paper's ``(mean, std)`` per method, where the paper gives numbers.
+    """
+
+    label: str
+    condition: str
+    column: str
+    higher_is_better: bool = True
+    paper: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """A table (or figure) of the paper that a study reproduces.
+
+    Attributes:
+        name: file stem (``stats_<name>.csv``).
+        source: where it is in the paper (``"Table II"``).
+        title: what it shows.
+        env: ``acc`` or ``highway``.
+        cells: its scores.
+        pooled: the cells share one scale and direction, so a mean / IQM over all of them and a
+            performance profile mean something.
+        paper_note: what to know about the paper's numbers beside ours.
+    """
+
+    name: str
+    source: str
+    title: str
+    env: str
+    cells: tuple[Cell, ...]
+    pooled: bool = False
+    paper_note: str = ""
+
+
+# The paper's numbers (Table I: highway-v0, adversarial test env; Table II: CARLA ACC, OOD envs).
+_PAPER_METHODS = ("PPO+SRPO", "PPO+traj. shaping", "PPO", "SAC", "RARL")
+_PAPER_TABLE_I = {  # metric -> (mean, std) per method, in _PAPER_METHODS order
+    "velocity_violation": ((3.32e-2, 0.12e-2), (3.83e-2, 0.14e-2), (5.23e-2, 0.15e-2), (4.74e-2, 0.18e-2),
+                           (2.22e-2, 0.10e-2)),
+    "time_headway_violation": ((1.41e-1, 0.08e-1), (1.68e-1, 0.11e-1), (1.89e-1, 0.18e-1), (2.23e-1, 0.17e-1),
+                               (1.25e-1, 0.12e-1)),
+    "impulsivity": ((4.31e-4, 0.19e-4), (5.33e-4, 0.18e-4), (6.19e-4, 0.11e-4), (6.32e-4, 0.14e-4),
+                    (4.35e-4, 0.13e-4)),
+    "distance_violation": ((0.95, 0.06), (1.15, 0.07), (1.34, 0.15), (1.27, 0.11), (0.59, 0.06)),
+}
+_PAPER_TABLE_II = {  # condition -> (mean, std) per method
+    "env1_low_friction": ((-7.99, 0.20), (-8.52, 0.22), (-8.71, 0.22), (-8.35, 0.19), (-9.02, 0.23)),
+    "env2_low_perception": ((-6.89, 0.11), (-7.62, 0.14), (-8.12, 0.17), (-7.85, 0.18), (-9.21, 0.16)),
+    "env3_high_friction": ((-5.14, 0.11), (-5.90, 0.12), (-6.21, 0.11), (-6.05, 0.10), (-7.52, 0.13)),
+}
+
+
+def _paper(values: Sequence[tuple[float, float]]) -> dict[str, tuple[float, float]]:
+    return dict(zip(_PAPER_METHODS, values))
+
+
+_ADVERSARIAL, _NOMINAL = "adversarial", "nominal"
+TABLES: dict[str, tuple[TableSpec, ...]] = {  # env -> its tables
+    "acc": (
+        TableSpec("acc_noise", "Fig. 6", "ACC: episode return at lead-noise variances 0/1/2/4", "acc",
+                  tuple(Cell(c, c, "return_mean") for c in ACC_NOISE_CONDITIONS),
+                  paper_note="Fig. 6 is a bar chart: the paper gives no numbers for it."),
+        TableSpec("acc_ood", "Table II", "ACC: episode return in the three OOD environments", "acc",
+                  tuple(Cell(c, c, "return_mean", paper=_paper(_PAPER_TABLE_II[c])) for c in ACC_OOD_CONDITIONS),
+                  paper_note="The paper's numbers are CARLA returns (its own simulator, episode length and "
+                             "reward scale) with ± std over an unstated sample: compare orderings, not values."),
+        TableSpec("acc_normalized", "Fig. 6 + Table II", "ACC: normalised score (R - R_random) / (R_oracle - "
+                  "R_random), 0 = random policy, 1 = oracle, on every condition", "acc",
+                  tuple(Cell(c, c, "normalized") for c in ACC_CONDITIONS), pooled=True,
+                  paper_note="Ours only: the paper has no oracle."),
+    ),
+    "highway": (
+        TableSpec("highway_table1", "Table I", "highway: per-step violation metrics on the adversarial test env "
+                  "(lower is better)", "highway",
+                  tuple(Cell(m, _ADVERSARIAL, f"{m}_mean", higher_is_better=False, paper=_paper(_PAPER_TABLE_I[m]))
+                        for m in HIGHWAY_METRIC_TERMS),
+                  paper_note="The paper's ± is a standard deviation over an unstated sample."),
+        TableSpec("highway_return", "Table I (beside it)", "highway: episode return (higher is better) and crash "
+                  "rate (lower is better), nominal and adversarial test env", "highway",
+                  (Cell(f"return ({_NOMINAL})", _NOMINAL, "return_mean"),
+                   Cell(f"return ({_ADVERSARIAL})", _ADVERSARIAL, "return_mean"),
+                   Cell(f"crash_rate ({_NOMINAL})", _NOMINAL, "crash_rate", higher_is_better=False),
+                   Cell(f"crash_rate ({_ADVERSARIAL})", _ADVERSARIAL, "crash_rate", higher_is_better=False)),
+                  paper_note="The paper gives no numbers for these."),
+    ),
+}
+CURVE_SOURCE = {"acc": "Fig. 5", "highway": "Fig. 3"}
+
+# stats_<table>.csv columns
+STATS_COLUMNS = (
+    "table", "cell", "condition", "metric", "better", "method", "runs", "seeds", "mean", "mean_low", "mean_high",
+    "iqm", "iqm_low", "iqm_high", "paper_mean", "paper_std", "reference", "difference", "p_reference_better",
+    "p_reference_better_low", "p_reference_better_high", "welch_p", "permutation_p", "mde_80", "runs_for_80",
+    "verdict",
+)
+ALL_CELLS = "all"  # the row pooling a table's cells
+
+
+# ---------------------------------------------------------------------------------------- provenance
+def describe_machine() -> str:
+    """This machine in words: OS, architecture, CPU cores, Python and (if loaded) torch.
+
+    Examples:
+        >>> "CPU cores" in describe_machine()
+        True
+    """
+    torch = sys.modules.get("torch")
+    parts = [f"{platform.system()} {platform.release()} {platform.machine()}", f"{os.cpu_count()} CPU cores",
+             f"Python {platform.python_version()}"]
+    if torch is not None:
+        parts.append(f"torch {torch.__version__}")
+    return ", ".join(parts)
+
+
+def record_invocation(study_dir: Path, command: str) -> Path:
+    """Appends this invocation (command, machine, time) to the study's ``study.json``; returns its path."""
+    path = Path(study_dir) / STUDY_FILE
+    record = json.loads(path.read_text()) if path.is_file() else {"invocations": []}
+    record["invocations"].append({"command": command, "machine": describe_machine(),
+                                  "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=2))
+    return path
+
+
+# ---------------------------------------------------------------------------------------- reading
+def _read_eval(study_dir: Path) -> list[dict[str, str]]:
+    path = study_dir / EVAL_FILE
+    if not study_dir.is_dir():
+        raise ConfigError(f"study folder '{study_dir}' does not exist")
+    if not path.is_file():
+        raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} (run recipes/study.py, or "
+                          f"recipes/evaluate.py with out={path}, first)")
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    missing = [key for key in EVAL_KEYS if rows and key not in rows[0]]
+    if not rows or missing:
+        raise ConfigError(f"'{path}' is not an evaluation table: " + (f"no column(s) {missing}" if rows else "no rows"))
+    return rows
+
+
+def _value(row: Mapping[str, str] | None, column: str) -> float:
+    try:
+        return float(row[column]) if row is not None and row.get(column, "") != "" else math.nan
+    except ValueError:
+        return math.nan
+
+
+@dataclass
+class _Table:
+    """A table's scores: method -> ``[runs, cells]`` and the seeds of those runs."""
+
+    spec: TableSpec
+    scores: dict[str, np.ndarray]
+    seeds: dict[str, list[int]]
+    dropped: dict[str, list[int]]  # runs left out (a missing or NaN score), per method
+
+
+def _build_table(spec: TableSpec, rows: list[dict[str, str]], methods: list[str]) -> _Table | None:
+    by_run: dict[tuple[str, str], dict[str, str]] = {(r["run"], r["condition"]): r for r in rows if r["env"] == spec.env}
+    if not any(spec.cells[0].column in r for r in by_run.values()):
+        return None
+    table = _Table(spec, {}, {}, {})
+    for method in methods:
+        runs = sorted({(int(r["seed"]), r["run"]) for r in rows if r["method"] == method and r["env"] == spec.env})
+        kept, seeds, dropped = [], [], []
+        for seed, run in runs:
+            values = [_value(by_run.get((run, cell.condition)), cell.column) for cell in spec.cells]
+            if all(math.isfinite(v) for v in values):
+                kept.append(values)
+                seeds.append(seed)
+            else:
+                dropped.append(seed)
+        if kept:
+            table.scores[method], table.seeds[method] = np.array(kept), seeds
+        if dropped:
+            table.dropped[method] = dropped
+    return table if table.scores else None
+
+
+def _training_curves(study_dir: Path, rows: list[dict[str, str]], env: str,
+                     methods: list[str]) -> dict[str, list[tuple[list[float], list[float]]]]:
+    curves: dict[str, list[tuple[list[float], list[float]]]] = {}
+    for method in methods:
+        runs = sorted({(int(r["seed"]), r["run"]) for r in rows if r["method"] == method and r["env"] == env})
+        for _, run in runs:
+            candidates = [study_dir / Path(run).name / RunFiles.METRICS, Path(run) / RunFiles.METRICS]
+            path = next((p for p in candidates if p.is_file()), None)
+            if path is None:
+                continue
+            with open(path, newline="") as handle:
+                logged = list(csv.DictReader(handle))
+            if logged and FRAMES in logged[0] and EPISODE_RETURN in logged[0]:
+                curves.setdefault(method, []).append(([_value(r, FRAMES) for r in logged],
+                                                      [_value(r, EPISODE_RETURN) for r in logged]))
+    return curves
+
+
+# ---------------------------------------------------------------------------------------- statistics
+@dataclass
+class _TableStats:
+    table: _Table
+    per_cell: dict[str, dict[str, list[Estimate]]]  # method -> mean / iqm -> per cell
+    pooled: dict[str, dict[str, Estimate]] | None  # method -> mean / iqm over all cells
+    comparisons: dict[str, list[Comparison]]  # baseline -> per cell (SRPO against it)
+    average_improvement: dict[str, Estimate]  # baseline -> P(SRPO better) averaged over cells
+
+
+def _table_stats(table: _Table, reps: int, seed: int) -> _TableStats:
+    directions = [cell.higher_is_better for cell in table.spec.cells]
+    per_cell = task_estimates(table.scores, reps=reps, seed=seed)
+    pooled = aggregate_estimates(table.scores, reps=reps, seed=seed) if table.spec.pooled else None
+    comparisons, average = {}, {}
+    reference = table.scores.get(REFERENCE_METHOD)
+    if reference is not None:
+        for method, scores in table.scores.items():
+            if method == REFERENCE_METHOD:
+                continue
+            comparisons[method] = compare(reference, scores, directions, reps=reps, seed=seed)
+            average[method] = probability_of_improvement(reference, scores, directions, reps=reps, seed=seed)[0]
+    return _TableStats(table, per_cell, pooled, comparisons, average)
+
+
+def _decimals(value: float, digits: int = DIGITS) -> int:
+    """Decimals that show ``value`` with ``digits`` significant digits (at least 0)."""
+    if value == 0 or not math.isfinite(value):
+        return digits - 1
+    return max(0, digits - 1 - math.floor(math.log10(abs(value))))
+
+
+def _fmt(value: float | None, decimals: int | None = None) -> str:
+    """``value`` with :data:`DIGITS` significant digits (or ``decimals``), a true minus sign."""
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{_decimals(value) if decimals is None else decimals}f}".replace("-", "−")
+
+
+def _fmt_p(value: float) -> str:
+    return "n/a" if math.isnan(value) else (f"{value:.2g}" if value >= 0.001 else "< 0.001")
+
+
+def _fmt_interval(estimate: Estimate, decimals: int | None = None) -> str:
+    """``point [low, high]``, all three with the point's decimals (or ``decimals``)."""
+    decimals = _decimals(estimate.point) if decimals is None else decimals
+    return f"{_fmt(estimate.point, decimals)} [{_fmt(estimate.low, decimals)}, {_fmt(estimate.high, decimals)}]"
+
+
+def _fmt_paper(mean: float, std: float) -> str:
+    decimals = _decimals(mean)
+    return f"{_fmt(mean, decimals)} ± {_fmt(std, decimals)}"
+
+
+PROBABILITY_DECIMALS = 2
+
+
+def _csv_number(value: float | None) -> str:
+    return "" if value is None or (isinstance(value, float) and math.isnan(value)) else repr(float(value))
+
+
+def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
+    spec, table = stats.table.spec, stats.table
+    rows = []
+    for index, cell in enumerate(spec.cells):
+        for method, scores in table.scores.items():
+            mean, iqm = stats.per_cell[method]["mean"][index], stats.per_cell[method]["iqm"][index]
+            paper = cell.paper.get(method)
+            row = {"table": spec.name, "cell": cell.label, "condition": cell.condition, "metric": cell.column,
+                   "better": "higher" if cell.higher_is_better else "lower", "method": method, "runs": len(scores),
+                   "seeds": " ".join(map(str, table.seeds[method])),
+                   "mean": _csv_number(mean.point), "mean_low": _csv_number(mean.low),
+                   "mean_high": _csv_number(mean.high), "iqm": _csv_number(iqm.point),
+                   "iqm_low": _csv_number(iqm.low), "iqm_high": _csv_number(iqm.high),
+                   "paper_mean": _csv_number(paper[0]) if paper else "",
+                   "paper_std": _csv_number(paper[1]) if paper else ""}
+            if method in stats.comparisons:
+                c = stats.comparisons[method][index]
+                row.update({"reference": REFERENCE_METHOD, "difference": _csv_number(c.difference),
+                            "p_reference_better": _csv_number(c.improvement.point),
+                            "p_reference_better_low": _csv_number(c.improvement.low),
+                            "p_reference_better_high": _csv_number(c.improvement.high),
+                            "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
+                            "mde_80": _csv_number(c.mde), "runs_for_80": "" if c.runs_needed is None else c.runs_needed,
+                            "verdict": c.verdict()})
+            rows.append(row)
+    for method, scores in table.scores.items():  # the pooled row: P averaged over cells, mean/IQM if one scale
+        row = {"table": spec.name, "cell": ALL_CELLS, "method": method, "runs": len(scores),
+               "seeds": " ".join(map(str, table.seeds[method]))}
+        if stats.pooled is not None:
+            for key in ("mean", "iqm"):
+                estimate = stats.pooled[method][key]
+                row.update({key: _csv_number(estimate.point), f"{key}_low": _csv_number(estimate.low),
+                            f"{key}_high": _csv_number(estimate.high)})
+        if method in stats.average_improvement:
+            estimate = stats.average_improvement[method]
+            row.update({"reference": REFERENCE_METHOD, "p_reference_better": _csv_number(estimate.point),
+                        "p_reference_better_low": _csv_number(estimate.low),
+                        "p_reference_better_high": _csv_number(estimate.high)})
+        rows.append(row)
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=STATS_COLUMNS, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+# ---------------------------------------------------------------------------------------- figures
+def _colors(methods: Sequence[str]) -> dict[str, Any]:
+    import seaborn as sns
+
+    return dict(zip(methods, sns.color_palette("colorblind", n_colors=len(methods))))
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return path
+
+
+def _plot_intervals(stats: _TableStats, colors: dict[str, Any], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    spec, methods = stats.table.spec, list(stats.table.scores)
+    names = [cell.label for cell in spec.cells]
+    points = {m: [e.point for e in stats.per_cell[m]["mean"]] for m in methods}
+    intervals = {m: np.array([[e.low for e in stats.per_cell[m]["mean"]],
+                              [e.high for e in stats.per_cell[m]["mean"]]]) for m in methods}
+    if stats.pooled is not None:
+        names += [f"{ALL_CELLS}: mean", f"{ALL_CELLS}: IQM"]
+        for m in methods:
+            pooled = [stats.pooled[m]["mean"], stats.pooled[m]["iqm"]]
+            points[m] = points[m] + [e.point for e in pooled]
+            intervals[m] = np.concatenate([intervals[m], [[e.low for e in pooled], [e.high for e in pooled]]], axis=1)
+    row_height = max(INTERVAL_ROW_INCHES, INTERVAL_MIN_INCHES / len(methods))
+    height = row_height * len(methods)  # rliable places the label and we the title in figure fractions
+    # rliable draws this one on a pyplot figure of its own: saved, then closed (nothing is shown)
+    fig, _ = plot_utils.plot_interval_estimates({m: np.array(v) for m, v in points.items()}, intervals, names,
+                                                algorithms=methods[::-1], colors=colors, subfigure_width=3.2,
+                                                max_ticks=3, row_height=row_height,
+                                                xlabel_y_coordinate=-0.6 / height,
+                                                xlabel=f"{spec.source}: mean over runs, 95 % CI")
+    fig.suptitle(spec.title, y=1 + 0.55 / height, fontsize="x-large")
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _plot_improvement(stats: _TableStats, colors: dict[str, Any], path: Path) -> Path:
+    from matplotlib.figure import Figure
+    from rliable import plot_utils
+
+    separator = ";"
+    estimates = {f"{REFERENCE_METHOD}{separator}{m}": e for m, e in stats.average_improvement.items()}
+    fig = Figure(figsize=(5, 0.6 + 0.5 * len(estimates)))
+    ax = fig.subplots()
+    plot_utils.plot_probability_of_improvement(
+        {k: e.point for k, e in estimates.items()}, {k: np.array([e.low, e.high]) for k, e in estimates.items()},
+        pair_separator=separator, ax=ax, colors=[colors[m] for m in stats.average_improvement],
+        xlabel=f"P({REFERENCE_METHOD} better), averaged over the conditions",
+        left_ylabel="", right_ylabel="")
+    ax.axvline(0.5, color="k", linestyle=":", alpha=0.5)
+    ax.set_title(f"{stats.table.spec.source}: {REFERENCE_METHOD} vs each baseline")
+    return _save(fig, path)
+
+
+def _plot_profiles(stats: _TableStats, colors: dict[str, Any], reps: int, seed: int, path: Path) -> Path:
+    from matplotlib.figure import Figure
+    from rliable import plot_utils
+
+    scores = stats.table.scores
+    pooled = np.concatenate([s.ravel() for s in scores.values()])
+    taus = np.linspace(pooled.min(), pooled.max(), PROFILE_POINTS)
+    profiles, bands = performance_profiles(scores, taus, reps=reps, seed=seed)
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=bands, colors=colors, ax=ax,
+                                         xlabel=r"score $\tau$", ylabel=r"fraction of runs x conditions above $\tau$",
+                                         labelsize="large", ticklabelsize="medium", legend=True, legendsize="small")
+    ax.set_title(f"{stats.table.spec.source}: performance profiles (95 % bands)")
+    return _save(fig, path)
+
+
+def _plot_curves(curves: Mapping[str, Any], colors: dict[str, Any], title: str, path: Path) -> Path:
+    from matplotlib.figure import Figure
+    from rliable import plot_utils
+
+    fig = Figure(figsize=(8, 4.5))
+    ax = fig.subplots()
+    for method, curve in curves.items():
+        ax.plot(curve.frames, curve.point, color=colors[method], linewidth=2, label=method)
+        ax.fill_between(curve.frames, curve.low, curve.high, color=colors[method], alpha=0.2)
+    plot_utils._annotate_and_decorate_axis(ax, xlabel="frames", ylabel=f"training episode return ({CURVE_ESTIMATOR.upper()})",
+                                           labelsize="large", ticklabelsize="medium", legend=True,
+                                           legendsize="small")
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------- report.md
+def _difference_words(c: Comparison, baseline: str) -> str:
+    if c.difference == 0:
+        return f"{REFERENCE_METHOD} and {baseline} have the same mean"
+    side = "better" if c.x_better else "worse"
+    return (f"{REFERENCE_METHOD} is {side} than {baseline} by {_fmt(abs(c.difference))} "
+            f"({'higher' if c.higher_is_better else 'lower'} is better)")
+
+
+def _sentence(cell: Cell, baseline: str, c: Comparison) -> str:
+    verdict = c.verdict()
+    tests = f"Welch p = {_fmt_p(c.welch_p)}, permutation p = {_fmt_p(c.permutation_p)}"
+    if verdict == "resolved":
+        judged = f"the difference is resolved ({tests})"
+    elif verdict == "welch only":
+        judged = (f"the difference is resolved only under Welch's normality assumption ({tests}; the permutation "
+                  f"test cannot go below p = {_fmt_p(c.min_permutation_p)} with {c.runs[0]} and {c.runs[1]} runs)"
+                  if c.min_permutation_p >= ALPHA else f"the difference is resolved by Welch's test only ({tests})")
+    else:
+        judged = f"the difference is not resolved ({tests})"
+    if math.isnan(c.mde):
+        power = "no power statement with fewer than 2 runs a side"
+    else:
+        power = f"differences smaller than {_fmt(c.mde)} cannot be detected with these seeds"
+        if verdict != "resolved" and c.runs_needed is not None:
+            needed = f"more than {MAX_RUNS:,}" if c.runs_needed > MAX_RUNS else f"about {c.runs_needed:,}"
+            power += f"; resolving the observed {_fmt(abs(c.difference))} would take {needed} runs per method"
+    return f"- **{cell.label}**, {REFERENCE_METHOD} vs {baseline}: {_difference_words(c, baseline)}; {judged}; {power}."
+
+
+def _markdown_table(header: list[str], body: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in body]
+
+
+def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> list[str]:
+    spec, table = stats.table.spec, stats.table
+    methods = list(table.scores)
+    lines = [f"## {spec.source} — {spec.title}", "", provenance, ""]
+    if table.dropped:
+        lines += ["Left out (a missing or NaN score): " + "; ".join(
+            f"{m} seed(s) {', '.join(map(str, s))}" for m, s in table.dropped.items()) + ".", ""]
+    show_iqm = max(len(s) for s in table.scores.values()) >= MIN_RUNS_FOR_IQM
+    header = [("condition" if spec.env == "acc" else "metric")] + [f"{m} ({len(table.scores[m])} runs)"
+                                                                      for m in methods]
+    for key, what in (("mean", "Mean"), ("iqm", "IQM"))[:2 if show_iqm else 1]:
+        paper = key == "mean" and any(c.paper for c in spec.cells)
+        lines += [f"{what} over runs [95 % stratified-bootstrap CI]"
+                  + (", the paper's value (± its std) in the row below" if paper else "") + ":", ""]
+        body = []
+        for index, cell in enumerate(spec.cells):
+            body.append([f"{cell.label} ({'↑' if cell.higher_is_better else '↓'})"]
+                        + [_fmt_interval(stats.per_cell[m][key][index]) for m in methods])
+            if paper and cell.paper:
+                body.append([f"{cell.label}: paper"] + [_fmt_paper(*cell.paper[m]) if m in cell.paper else "—"
+                                                        for m in methods])
+        if stats.pooled is not None:
+            body.append([f"{ALL_CELLS} conditions"] + [_fmt_interval(stats.pooled[m][key]) for m in methods])
+        lines += _markdown_table(header, body) + [""]
+    if not show_iqm:
+        lines += [f"IQM: with fewer than {MIN_RUNS_FOR_IQM} runs a method's IQM trims nothing and equals its "
+                  "mean (the CSV has both).", ""]
+    if spec.paper_note:
+        lines += [f"Paper: {spec.paper_note}", ""]
+    if not stats.comparisons:
+        return lines + [f"No {REFERENCE_METHOD} runs in this table: no comparisons.", ""] + _figure_lines(figures)
+    lines += [f"{REFERENCE_METHOD} against each baseline (difference = {REFERENCE_METHOD} − baseline; "
+              f"MDE = the smallest difference Welch's test detects with {POWER:.0%} power at two-sided "
+              f"α = {ALPHA}, for these runs and spreads):", ""]
+    header = ["condition", "baseline", "difference", f"P({REFERENCE_METHOD} better) [95 % CI]", "Welch p",
+              "permutation p", "MDE (80 %)", "verdict"]
+    body = []
+    for index, cell in enumerate(spec.cells):
+        for baseline, comparisons in stats.comparisons.items():
+            c = comparisons[index]
+            body.append([cell.label, baseline, _fmt(c.difference), _fmt_interval(c.improvement, PROBABILITY_DECIMALS),
+                         _fmt_p(c.welch_p), _fmt_p(c.permutation_p), _fmt(c.mde), c.verdict()])
+    for baseline, estimate in stats.average_improvement.items():
+        body.append([f"{ALL_CELLS} (average)", baseline, "", _fmt_interval(estimate, PROBABILITY_DECIMALS),
+                     "", "", "", ""])
+    lines += _markdown_table(header, body) + [""]
+    floor = next(iter(stats.comparisons.values()))[0]
+    if floor.min_permutation_p >= ALPHA:
+        lines += [f"With {floor.runs[0]} and {floor.runs[1]} runs the permutation test cannot give a p-value below "
+                  f"{_fmt_p(floor.min_permutation_p)}, so it resolves nothing at α = {ALPHA}: more seeds are needed "
+                  "before any difference here counts as resolved without Welch's normality assumption.", ""]
+    lines += [_sentence(cell, baseline, comparisons[index])
+              for index, cell in enumerate(spec.cells) for baseline, comparisons in stats.comparisons.items()]
+    return lines + [""] + _figure_lines(figures)
+
+
+def _figure_lines(figures: list[Path]) -> list[str]:
+    return [f"![{path.stem}]({path.name})" for path in figures] + [""]
+
+
+def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
+                command: str | None) -> tuple[list[str], str]:
+    """The report's header lines, and the one-line provenance every table repeats."""
+    record = json.loads((study_dir / STUDY_FILE).read_text()) if (study_dir / STUDY_FILE).is_file() else {}
+    invocations = record.get("invocations", [])
+    if invocations:
+        commands = "; ".join(f"`{i['command']}` ({i['started']}, {i['machine']})" for i in invocations)
+        study_command = f"`{invocations[-1]['command']}`"
+        study_machine = invocations[-1]["machine"]
+    else:
+        commands = f"not recorded (no {STUDY_FILE} in the study folder)"
+        study_command, study_machine = "not recorded", "not recorded"
+    seeds = sorted({s for seeds in (table.seeds.values() if table else []) for s in seeds})
+    header = [
+        f"- Study: `{study_dir}`; the study command(s), where each was run: {commands}.",
+        f"- This report: {command or 'write_study_report'}, on {describe_machine()}, "
+        f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}.",
+        f"- Statistics: {CONFIDENCE:.0%} stratified-bootstrap intervals over runs (rliable, {reps} replications, "
+        f"seed {seed}); Welch's t-test and the permutation test of the difference of means (scipy.stats, "
+        f"exact when the relabellings fit in {reps}); power from the noncentral t distribution.",
+        f"- Verdicts: *resolved* = both tests reject equal means at two-sided α = {ALPHA}; *welch only* = Welch's "
+        "test alone does (it assumes roughly normal scores, which a few seeds cannot check); otherwise "
+        "*not resolved*. With fewer than 4 runs the IQM trims nothing and equals the mean.",
+    ]
+    line = f"_Seeds {', '.join(map(str, seeds)) or 'none'}; study command {study_command}; machine: {study_machine}._"
+    return header, line
+
+
+def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
+                       seed: int = 0, command: str | None = None) -> list[Path]:
+    """Writes the statistics report of a study folder; returns the files written.
+
+    Args:
+        study_dir: ``<root>/<study>`` as ``recipes/study.py`` writes it (``eval.csv``, run
+            directories with ``metrics.csv``, optionally ``study.json``).
+        out_dir: where the report goes (default ``<study_dir>/report``).
+        reps: bootstrap replications (and permutation resamples when not exact).
+        seed: seed of the bootstrap and the permutations.
+        command: how this report was asked for, written into it.
+
+    Returns:
+        The paths of ``report.md``, the ``stats_<table>.csv`` files and the PNGs.
+
+    Raises:
+        ConfigError: the folder does not exist, or holds no (readable) ``eval.csv``.
+
+    Examples:
+        >>> write_study_report("no/such/study")
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: study folder 'no/such/study' does not exist
+    """
+    study_dir = Path(study_dir)
+    rows = _read_eval(study_dir)
+    if reps < 1:
+        raise ConfigError(f"reps = {reps}: must be >= 1")
+    out = Path(out_dir) if out_dir is not None else study_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    if REFERENCE_METHOD in methods:  # SRPO first
+        methods.insert(0, methods.pop(methods.index(REFERENCE_METHOD)))
+    colors = _colors(methods)
+    envs = [env for env in TABLES if any(r["env"] == env for r in rows)]
+    written, sections = [], []
+    first_table = None
+    for env in envs:
+        tables = [t for t in (_build_table(spec, rows, methods) for spec in TABLES[env]) if t is not None]
+        first_table = first_table or (tables[0] if tables else None)
+        _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
+        run_curves = _training_curves(study_dir, rows, env, methods)
+        curves = sample_efficiency(run_curves, estimator=CURVE_ESTIMATOR, reps=reps, seed=seed) if run_curves else {}
+        sections += [f"## {CURVE_SOURCE[env]} — {env}: training episode return", "", provenance, ""]
+        if curves:
+            name = CURVES_FILE if len(envs) == 1 else f"{env}_{CURVES_FILE}"
+            path = _plot_curves(curves, colors, f"{CURVE_SOURCE[env]}: training episode return, "
+                                f"{CURVE_ESTIMATOR.upper()} over seeds, 95 % bootstrap band", out / name)
+            written.append(path)
+            counts = ", ".join(f"{m} {len(c)}" for m, c in run_curves.items())
+            sections += [f"{CURVE_ESTIMATOR.upper()} over seeds of the training episode return at each logged frame "
+                         f"(runs aligned on their common prefix of iterations), {CONFIDENCE:.0%} stratified-bootstrap "
+                         f"band. Runs: {counts}.", "", f"![training curves]({path.name})", ""]
+        else:
+            sections += [f"No training curves: no run directory with {RunFiles.METRICS} next to {EVAL_FILE}.", ""]
+        for table in tables:
+            stats = _table_stats(table, reps, seed)
+            name = table.spec.name
+            written.append(_write_csv(out / f"stats_{name}.csv", _stats_rows(stats)))
+            figures = [_plot_intervals(stats, colors, out / f"interval_{name}.png")]
+            if stats.average_improvement:
+                figures.append(_plot_improvement(stats, colors, out / f"improvement_{name}.png"))
+            if table.spec.pooled:
+                figures.append(_plot_profiles(stats, colors, reps, seed, out / f"profile_{name}.png"))
+            written += figures
+            sections += _table_section(stats, provenance, figures)
+    header, _ = _provenance(study_dir, first_table, reps, seed, command)
+    title = f"# Statistics of the study in `{study_dir.name}`: {REFERENCE_METHOD} against each baseline"
+    report = out / REPORT_FILE
+    report.write_text("\n".join([title, "", *header, "", *sections]).rstrip() + "\n")
+    return [report, *written]
