@@ -13,10 +13,15 @@ its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a 
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study. Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
 ``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
-to ``training_curves.png`` (mean ± std over seeds). Last, the first seed of every method is
+to ``training_curves.png`` (mean ± std over seeds). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
-method (the adversarial test env).
+method (the adversarial test env). Last, the statistics report goes to ``report/``
+(``report.md``, ``stats_<table>.csv``, PNGs: every method's mean and IQM with 95 %
+stratified-bootstrap intervals, SRPO's probability of improvement over each baseline, Welch and
+permutation tests, the smallest difference the seeds can detect; ``recipes/study_report.py``
+rewrites it from the results). Each invocation's command and machine are appended to
+``study.json``, which the report cites.
 
 The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare PPO with PPO+SRPO at
 ``lambda`` = 0.1, 1, 10 in reward units and in ``sigma_J`` units and with each rank proxy
@@ -25,10 +30,14 @@ The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare P
 Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
-(``mp4`` or ``gif``); any dotted ``key=value`` is passed to every recipe (it must exist in
-every method's config).
+(``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
+dotted ``key=value`` is passed to every recipe (it must exist in every method's config).
 """
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
 
 import signal
 import subprocess
@@ -39,6 +48,8 @@ from typing import Sequence
 from tqdm import tqdm
 
 import evaluate
+from torchrl_srpo.eval.statistics import DEFAULT_REPS
+from torchrl_srpo.training.study_report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, load_config
 from torchrl_srpo.training.recipes import RECIPES
@@ -46,7 +57,7 @@ from torchrl_srpo.training.run import run_cli
 from torchrl_srpo.training.studies import STUDIES, plan_runs, plot_training_curves
 
 OPTIONS = {"seeds": "0,1,2", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
-           "render_episodes": "1", "video_format": "mp4"}
+           "render_episodes": "1", "video_format": "mp4", "report_reps": str(DEFAULT_REPS)}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
@@ -69,8 +80,12 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
     try:
         options["seeds"] = [int(s) for s in options["seeds"].split(",")]
         int(options["episodes"]), int(options["oracle_episodes"]), int(options["render_episodes"])
+        options["report_reps"] = int(options["report_reps"])
     except ValueError as err:
-        raise ConfigError(f"seeds, episodes, oracle_episodes and render_episodes take integers: {err}") from None
+        raise ConfigError(f"seeds, episodes, oracle_episodes, render_episodes and report_reps take integers: "
+                          f"{err}") from None
+    if options["report_reps"] < 1:
+        raise ConfigError(f"option 'report_reps' = {options['report_reps']}: must be >= 1")
     known = list(STUDIES[names[0]].methods)
     options["methods"] = options["methods"].split(",") if options["methods"] else known
     unknown = [m for m in options["methods"] if m not in known]
@@ -101,7 +116,8 @@ def run_command(command: list[str], what: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    name, options, extra = parse_arguments(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    name, options, extra = parse_arguments(argv)
     study = STUDIES[name]
     root = Path(options["root"]) / name
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
@@ -116,6 +132,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         evaluate.check_encoder(drawing_options["video_format"])
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
+    command = f"python recipes/study.py {' '.join(argv)}"
+    record_invocation(root, command)
 
     for plan in tqdm(plans, desc=f"study {name}", unit="run"):
         if plan.action == "skip":
@@ -135,6 +153,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                  conditions=[RENDERED_CONDITION[study.env]])
     if drawn:
         print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
+    written = write_study_report(root, root / "report", reps=options["report_reps"],
+                                 command=f"written by `{command}` after its evaluation")
+    print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
+          f"rewrite it with python recipes/study_report.py {root})")
     return rows
 
 

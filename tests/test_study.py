@@ -18,6 +18,7 @@ TINY = [
     "collector.total_frames=400",
     "eval.episodes=4",
     "eval.oracle_episodes=0",
+    "report_reps=20",
 ]
 
 
@@ -27,8 +28,11 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     root = tmp_path / "acc"
     assert {row["method"] for row in rows} == {"PPO+SRPO", "PPO"}
     assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
-    for name in ("eval.csv", "eval_summary.csv", "training_curves.png"):
+    for name in ("eval.csv", "eval_summary.csv", "training_curves.png", "study.json", "report/report.md",
+                 "report/stats_acc_noise.csv", "report/sample_efficiency.png"):
         assert (root / name).is_file(), name
+    report = (root / "report" / "report.md").read_text()
+    assert "PPO+SRPO vs PPO" in report and f"python recipes/study.py acc root={tmp_path}" in report
     # one figure per method, the same evaluation episode (nominal task), side by side in episodes/
     assert sorted(p.name for p in (root / "episodes").iterdir()) == [
         "ppo-seed0-acc-noise_var_0-episode0.png", "srpo-seed0-acc-noise_var_0-episode0.png"]
@@ -42,6 +46,7 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     assert "srpo-seed0 (skip)" in out and "ppo-seed0 (resume)" in out
     assert json.loads((root / "srpo-seed0" / "summary.json").read_text()) == summary
     assert (root / "ppo-seed0" / "summary.json").is_file()
+    assert len(json.loads((root / "study.json").read_text())["invocations"]) == 2  # each command recorded
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -52,6 +57,8 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     (["acc", "srpo.lamda=2"], "srpo.lamda"),
     (["acc", "render_episodes=-1"], "option 'render_episodes' = -1"),
     (["highway", "video_format=avi"], "option 'video_format' = 'avi'"),
+    (["acc", "report_reps=0"], "option 'report_reps' = 0"),
+    (["acc", "report_reps=x"], "report_reps take integers"),
 ])
 def test_study_errors_before_training(tmp_path, argv, match):
     with pytest.raises(ConfigError, match=match):
