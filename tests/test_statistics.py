@@ -1,0 +1,308 @@
+"""Study statistics (rliable + scipy.stats) and the study report written from a study folder."""
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import scipy.stats
+import study_report
+from rliable import metrics
+from statsmodels.stats.power import TTestIndPower
+
+from torchrl_srpo.eval import statistics as st
+from torchrl_srpo.eval.acc import ACC_CONDITIONS
+from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.training.study_report import STATS_COLUMNS, write_study_report
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import run_cli
+
+REPS = 200  # few bootstrap replications: fast, still enough for the asserts below
+
+
+def normal(seed: int, runs: int, tasks: int = 1, loc: float = 0.0, scale: float = 1.0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(loc, scale, size=(runs, tasks))
+
+
+# ---------------------------------------------------------------------------------------- intervals
+def test_intervals_contain_the_estimate_and_shrink_with_more_runs():
+    few = st.task_estimates({"a": normal(0, 5, 2)}, reps=REPS)["a"]
+    many = st.task_estimates({"a": normal(0, 80, 2)}, reps=REPS)["a"]
+    for estimates in (few, many):
+        for estimate in estimates["mean"] + estimates["iqm"]:
+            assert estimate.low <= estimate.point <= estimate.high
+    for key in ("mean", "iqm"):
+        for small, large in zip(few[key], many[key]):
+            assert large.width < 0.6 * small.width  # ~ 1/sqrt(16) = 0.25 expected
+    scores = normal(1, 80, 3, loc=2.0)
+    pooled = st.aggregate_estimates({"a": scores}, reps=REPS)["a"]
+    assert pooled["mean"].point == pytest.approx(scores.mean()) and pooled["mean"].contains(scores.mean())
+    assert pooled["iqm"].contains(pooled["iqm"].point) and 0 < pooled["mean"].width < 0.5
+    assert abs(pooled["mean"].point - 2.0) < pooled["mean"].width  # the truth is near (+- 2 standard errors)
+
+
+def test_estimates_are_rliables_mean_and_iqm_per_task():
+    scores = normal(2, 9, 3) ** 3  # skewed: the IQM differs from the mean
+    estimates = st.task_estimates({"a": scores}, reps=20)["a"]
+    for task in range(3):
+        column = scores[:, [task]]
+        assert estimates["mean"][task].point == pytest.approx(metrics.aggregate_mean(column))
+        assert estimates["iqm"][task].point == pytest.approx(metrics.aggregate_iqm(column))
+    assert not np.isclose(metrics.aggregate_mean(scores[:, [0]]), metrics.aggregate_iqm(scores[:, [0]]))
+    for runs in range(1, 13):  # the vectorised IQM cuts as scipy's trim_mean does, at every run count
+        data = normal(runs, runs, 4)
+        np.testing.assert_allclose(st.iqm_per_column(data), scipy.stats.trim_mean(data, st.IQM_TRIM, axis=0))
+
+
+def test_bootstrap_is_seeded_and_leaves_the_global_generator_alone():
+    np.random.seed(123)
+    expected_next = np.random.rand()
+    np.random.seed(123)
+    first = st.task_estimates({"a": normal(3, 6)}, reps=REPS, seed=7)["a"]["mean"][0]
+    assert np.random.rand() == expected_next  # the caller's stream is untouched
+    again = st.task_estimates({"a": normal(3, 6)}, reps=REPS, seed=7)["a"]["mean"][0]
+    other = st.task_estimates({"a": normal(3, 6)}, reps=REPS, seed=8)["a"]["mean"][0]
+    assert first == again and first != other
+
+
+# ---------------------------------------------------------------------------------------- improvement
+def test_probability_of_improvement_separated_identical_and_direction():
+    x, y = normal(4, 10, 2, loc=10.0), normal(5, 10, 2)
+    overall, per_task = st.probability_of_improvement(x, y, reps=REPS)
+    assert overall.point == 1.0 and overall.low > 0.95 and all(e.point == 1.0 for e in per_task)
+    lower_better, _ = st.probability_of_improvement(x, y, higher_is_better=False, reps=REPS)
+    assert lower_better.point == 0.0 and lower_better.high < 0.05
+    mixed, per_task = st.probability_of_improvement(x, y, higher_is_better=[True, False], reps=REPS)
+    assert [e.point for e in per_task] == [1.0, 0.0] and mixed.point == 0.5
+    same, _ = st.probability_of_improvement(normal(6, 200), normal(7, 200), reps=REPS)
+    assert abs(same.point - 0.5) < 0.1 and same.width < 0.2  # one distribution: about one half
+    identical, _ = st.probability_of_improvement(x, x[::-1], reps=REPS)
+    assert identical.point == 0.5 and identical.contains(0.5)
+
+
+def test_vectorised_improvement_equals_rliables_metric_with_ties():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        x = rng.integers(0, 4, size=(rng.integers(1, 7), 3)).astype(float)  # small integers: many ties
+        y = rng.integers(0, 4, size=(rng.integers(1, 7), 3)).astype(float)
+        expected = [metrics.probability_of_improvement(x[:, [t]], y[:, [t]]) for t in range(3)]
+        np.testing.assert_allclose(st.improvement_per_task(x, y), expected)
+
+
+def test_score_distribution_equals_rliables():
+    from rliable import library
+
+    scores, taus = normal(9, 7, 3), np.linspace(-2, 2, 11)
+    np.testing.assert_allclose(st.score_distribution(scores, taus), library.score_distributions(scores, taus))
+
+
+# ---------------------------------------------------------------------------------------- tests
+def test_welch_and_permutation_tests_small_when_separated_large_when_not():
+    x, y = normal(10, 8, loc=3.0), normal(11, 8)
+    assert st.welch_pvalues(x, y)[0] < 0.001 and st.permutation_pvalues(x, y, reps=REPS)[0] < 0.02
+    assert st.welch_pvalues(x, y)[0] == pytest.approx(scipy.stats.ttest_ind(x[:, 0], y[:, 0], equal_var=False).pvalue)
+    same_x, same_y = normal(12, 8), normal(13, 8)
+    assert st.welch_pvalues(same_x, same_y)[0] > 0.2 and st.permutation_pvalues(same_x, same_y, reps=REPS)[0] > 0.2
+    assert math.isnan(st.welch_pvalues(x[:1], y)[0])  # one run: no test
+
+
+def test_three_seeds_cannot_pass_the_permutation_test():
+    x, y = np.array([[10.0], [10.2], [10.1]]), np.array([[0.0], [0.3], [0.1]])
+    (three,) = st.compare(x, y, reps=REPS)
+    assert three.permutation_p == pytest.approx(0.1) and three.min_permutation_p == pytest.approx(0.1)
+    assert three.welch_p < 0.001 and three.verdict() == "welch only"
+    (six,) = st.compare(np.vstack([x, x + 0.05]), np.vstack([y, y + 0.05]), reps=REPS)
+    assert six.verdict() == "resolved" and six.x_better and six.improvement.point == 1.0
+    (none,) = st.compare(normal(14, 6), normal(15, 6), reps=REPS)
+    assert none.verdict() == "not resolved"
+
+
+def test_lower_is_better_comparison():
+    srpo, baseline = np.array([[0.10], [0.12], [0.11], [0.09]]), np.array([[0.20], [0.22], [0.21], [0.23]])
+    (c,) = st.compare(srpo, baseline, higher_is_better=False, reps=REPS)
+    assert c.difference == pytest.approx(-0.11) and c.x_better and c.improvement.point == 1.0
+    (flipped,) = st.compare(srpo, baseline, higher_is_better=True, reps=REPS)
+    assert not flipped.x_better and flipped.improvement.point == 0.0
+    assert flipped.welch_p == c.welch_p and flipped.mde == c.mde  # the tests and the power have no direction
+
+
+# ---------------------------------------------------------------------------------------- power
+@pytest.mark.parametrize("runs", [3, 5, 17, 50])
+def test_minimum_detectable_difference_matches_statsmodels_power(runs):
+    expected = TTestIndPower().solve_power(effect_size=None, nobs1=runs, ratio=1.0, alpha=0.05, power=0.8)
+    assert st.minimum_detectable_difference(runs, runs, 1.0, 1.0) == pytest.approx(expected, rel=1e-5)
+    assert st.minimum_detectable_difference(runs, runs, 2.5, 2.5) == pytest.approx(2.5 * expected, rel=1e-5)
+    mde = st.minimum_detectable_difference(runs, runs, 1.0, 1.0)
+    assert st.welch_power(mde, runs, runs, 1.0, 1.0) == pytest.approx(0.8, abs=1e-9)
+
+
+def test_power_textbook_values_and_monotone_in_runs():
+    assert st.runs_for_power(1.0, 1.0, 1.0) == 17  # Cohen: d = 1, 80 % power, alpha 0.05 -> 17 per group
+    assert st.runs_for_power(0.5, 1.0, 1.0) == 64  # d = 0.5 -> 64
+    assert st.runs_for_power(0.0, 1.0, 1.0) is None
+    assert st.runs_for_power(1e-4, 1.0, 1.0) == st.MAX_RUNS + 1
+    mdes = [st.minimum_detectable_difference(n, n, 1.0, 2.0) for n in (2, 3, 5, 10, 40)]
+    assert all(a > b for a, b in zip(mdes, mdes[1:]))
+    assert math.isnan(st.minimum_detectable_difference(1, 5, 1.0, 1.0))
+    assert st.minimum_detectable_difference(4, 4, 0.0, 0.0) == 0.0
+
+
+def test_welch_power_at_the_mde_matches_simulation_with_unequal_spreads():
+    n_x, n_y, sd_x, sd_y = 5, 8, 1.0, 3.0
+    mde = st.minimum_detectable_difference(n_x, n_y, sd_x, sd_y)
+    rng = np.random.default_rng(16)
+    trials = 4000
+    x = rng.normal(mde, sd_x, size=(n_x, trials))
+    y = rng.normal(0.0, sd_y, size=(n_y, trials))
+    rejected = scipy.stats.ttest_ind(x, y, axis=0, equal_var=False).pvalue < 0.05
+    assert rejected.mean() == pytest.approx(0.8, abs=0.04)
+
+
+# ---------------------------------------------------------------------------------------- curves
+def test_curves_align_on_the_common_prefix_and_get_bands():
+    runs = [([0, 100, 200, 300], [math.nan, 1.0, 2.0, 3.0]), ([0, 101, 199], [0.0, 2.0, 4.0]),
+            ([0, 99, 201, 305], [0.0, 3.0, 6.0, 9.0])]
+    frames, values = st.align_curves(runs)
+    assert frames.tolist() == [100.0, 200.0] and values.tolist() == [[1.0, 2.0], [2.0, 4.0], [3.0, 6.0]]
+    curve = st.sample_efficiency({"a": runs}, estimator="mean", reps=REPS)["a"]
+    assert curve.point.tolist() == [2.0, 4.0]
+    assert (curve.low <= curve.point).all() and (curve.point <= curve.high).all()
+    many = [(list(range(0, 1000, 10)), list(np.random.default_rng(k).normal(size=100))) for k in range(8)]
+    thinned = st.sample_efficiency({"b": many}, points=20, reps=REPS)["b"]
+    assert len(thinned.frames) == 20 and thinned.frames[0] == 0 and thinned.frames[-1] == 990
+
+
+# ---------------------------------------------------------------------------------------- the report
+ACC_METHODS = {"srpo": "PPO+SRPO", "ppo": "PPO", "sac": "SAC"}
+HIGHWAY_METHODS = {"srpo": "PPO+SRPO", "ppo": "PPO"}
+
+
+def write_rows(path, rows):
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def fake_study(folder, env="acc", seeds=(0, 1, 2, 3), methods=ACC_METHODS, curves=True):
+    """A study folder as recipes/study.py leaves it: eval.csv and <method>-seed<k>/metrics.csv.
+
+    SRPO is far better than PPO everywhere (higher returns, lower violations) and like SAC.
+    """
+    rng = np.random.default_rng(0)
+    offsets = {"srpo": 0.0, "ppo": -30.0, "sac": 0.0}
+    rows = []
+    for seed in seeds:
+        for key, method in methods.items():
+            run = folder / f"{key}-seed{seed}"
+            run.mkdir(parents=True)
+            if curves:
+                write_rows(run / "metrics.csv", [
+                    {"iteration": i, "frames": 1000 * i + seed, "episode_return": -100 + 10 * i + offsets[key]}
+                    for i in range(1, 9 + seed % 2)])
+            base = {"run": f"/elsewhere/{run.name}", "method": method, "seed": seed, "env": env, "frames": 8000}
+            if env == "acc":
+                for condition in ACC_CONDITIONS:
+                    value = -20.0 + offsets[key] + rng.normal()
+                    rows.append({**base, "condition": condition, "return_mean": value,
+                                 "normalized": 0.9 + value / 1000})
+            else:
+                for condition in ("nominal", "adversarial"):
+                    row = {**base, "condition": condition, "return_mean": 10.0 + offsets[key] + rng.normal(),
+                           "crash_rate": 0.1 - offsets[key] / 100}
+                    for metric in HIGHWAY_METRIC_TERMS:
+                        row[f"{metric}_mean"] = 0.05 - offsets[key] / 1000 + 0.001 * rng.normal()
+                    rows.append(row)
+    write_rows(folder / "eval.csv", rows)
+    return folder
+
+
+def read_stats(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_acc_report_writes_tables_figures_and_sentences(tmp_path):
+    folder = fake_study(tmp_path / "acc")
+    written = write_study_report(folder, reps=50, command="the test")
+    out = folder / "report"
+    names = {p.name for p in written}
+    for table in ("acc_noise", "acc_ood", "acc_normalized"):
+        assert {f"stats_{table}.csv", f"interval_{table}.png", f"improvement_{table}.png"} <= names
+    assert {"report.md", "sample_efficiency.png", "profile_acc_normalized.png"} <= names
+    assert all((out / name).stat().st_size > 0 for name in names)
+
+    rows = read_stats(out / "stats_acc_noise.csv")
+    assert list(rows[0]) == list(STATS_COLUMNS)
+    assert len(rows) == 4 * 3 + 3  # 4 conditions x 3 methods, and the pooled row per method
+    vs_ppo = [r for r in rows if r["method"] == "PPO" and r["cell"] == "noise_var_0"][0]
+    assert vs_ppo["reference"] == "PPO+SRPO" and float(vs_ppo["p_reference_better"]) == 1.0
+    assert vs_ppo["verdict"] == "resolved" and float(vs_ppo["difference"]) == pytest.approx(30, abs=3)
+    vs_sac = [r for r in rows if r["method"] == "SAC" and r["cell"] == "noise_var_0"][0]
+    assert vs_sac["verdict"] == "not resolved" and float(vs_sac["mde_80"]) > 0
+    srpo = [r for r in rows if r["method"] == "PPO+SRPO" and r["cell"] == "noise_var_0"][0]
+    assert srpo["runs"] == "4" and srpo["seeds"] == "0 1 2 3" and srpo["verdict"] == ""
+    assert float(srpo["mean_low"]) <= float(srpo["mean"]) <= float(srpo["mean_high"])
+    ood = read_stats(out / "stats_acc_ood.csv")
+    assert [r["paper_mean"] for r in ood if r["cell"] == "env1_low_friction"] == ["-7.99", "-8.71", "-8.35"]
+
+    report = (out / "report.md").read_text()
+    for text in ("Table II", "Fig. 6", "Fig. 5", "the test", "PPO+SRPO vs PPO", "PPO+SRPO vs SAC",
+                 "the difference is resolved", "the difference is not resolved",
+                 "cannot be detected with these seeds", "−7.99 ± 0.20", "_Seeds 0, 1, 2, 3;",
+                 "![training curves](sample_efficiency.png)"):
+        assert text in report, text
+    noise_section = report.split("## Fig. 6 — ")[1].split("\n## ")[0]
+    assert noise_section.count("- **noise_var_0**, PPO+SRPO vs") == 2  # one sentence per baseline
+
+
+def test_highway_report_ranks_violations_lower_is_better(tmp_path):
+    folder = fake_study(tmp_path / "highway", env="highway", seeds=(0, 1, 2), methods=HIGHWAY_METHODS,
+                        curves=False)
+    write_study_report(folder, tmp_path / "out", reps=50)
+    rows = read_stats(tmp_path / "out" / "stats_highway_table1.csv")
+    vs_ppo = [r for r in rows if r["method"] == "PPO" and r["cell"] == "velocity_violation"][0]
+    assert vs_ppo["better"] == "lower" and float(vs_ppo["difference"]) < 0  # SRPO's violations are lower ...
+    assert float(vs_ppo["p_reference_better"]) == 1.0  # ... so it is better
+    assert vs_ppo["paper_mean"] == "0.0523" and vs_ppo["condition"] == "adversarial"
+    crash = read_stats(tmp_path / "out" / "stats_highway_return.csv")
+    assert {r["cell"] for r in crash} >= {"return (nominal)", "crash_rate (adversarial)"}
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "Table I" in report and "0.0332 ± 0.0012" in report and "No training curves" in report
+    assert "the permutation test cannot give a p-value below 0.1" in report  # 3 seeds a side
+
+
+def test_report_with_one_seed_states_no_power(tmp_path):
+    folder = fake_study(tmp_path / "acc", seeds=(0,))
+    write_study_report(folder, reps=20)
+    assert "no power statement with fewer than 2 runs a side" in (folder / "report" / "report.md").read_text()
+
+
+def test_bad_input_is_one_line_naming_it(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="holds no eval.csv"):
+        write_study_report(tmp_path / "empty")
+    with pytest.raises(ConfigError, match="does not exist"):
+        study_report.main([str(tmp_path / "missing")])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "eval.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ConfigError, match=r"no column\(s\) \['run'"):
+        study_report.main([str(tmp_path / "bad")])
+    for argv, match in ([[str(tmp_path), "bins=3"], "option 'bins' is unknown"],
+                        [[str(tmp_path), "reps=0"], "option 'reps' = 0"],
+                        [[str(tmp_path), "reps=many"], "option 'reps' = 'many'"],
+                        [[], "name one study folder"]):
+        with pytest.raises(ConfigError, match=match):
+            study_report.main(argv)
+    with pytest.raises(SystemExit) as stopped:
+        run_cli(study_report.main, argv=[str(tmp_path / "empty")])
+    assert str(stopped.value.code).startswith("error: study folder") and "\n" not in str(stopped.value.code)
+
+
+def test_cli_regenerates_the_report(tmp_path, capsys):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    written = study_report.main([str(folder), f"out={tmp_path / 'out'}", "reps=20"])
+    assert written[0] == tmp_path / "out" / "report.md"
+    assert "study report:" in capsys.readouterr().out
+    assert "python recipes/study_report.py" in written[0].read_text()
