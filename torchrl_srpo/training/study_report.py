@@ -76,7 +76,7 @@ STUDY_FILE = "study.json"  # recipes/study.py's record of how the study was run
 REPORT_FILE = "report.md"
 CURVES_FILE = "sample_efficiency.png"
 REFERENCE_METHOD = "PPO+SRPO"  # compared with every other method
-EVAL_KEYS = ("run", "method", "seed", "env", "condition")  # the columns every eval.csv row has
+EVAL_KEYS = RUN, METHOD, SEED, ENV, CONDITION = ("run", "method", "seed", "env", "condition")  # every eval.csv row's
 FRAMES, EPISODE_RETURN = "frames", "episode_return"  # metrics.csv's training-curve columns
 CURVE_ESTIMATOR = "iqm"
 PROFILE_POINTS = 101
@@ -209,7 +209,14 @@ def describe_machine() -> str:
 
 
 def record_invocation(study_dir: Path, command: str) -> Path:
-    """Appends this invocation (command, machine, time) to the study's ``study.json``; returns its path."""
+    """Appends this invocation (command, machine, time) to the study's ``study.json``; returns its path.
+
+    Examples:
+        >>> import tempfile
+        >>> path = record_invocation(Path(tempfile.mkdtemp()), "python recipes/study.py acc")
+        >>> json.loads(path.read_text())["invocations"][0]["command"]
+        'python recipes/study.py acc'
+    """
     path = Path(study_dir) / STUDY_FILE
     record = json.loads(path.read_text()) if path.is_file() else {"invocations": []}
     record["invocations"].append({"command": command, "machine": describe_machine(),
@@ -253,12 +260,12 @@ class _Table:
 
 
 def _build_table(spec: TableSpec, rows: list[dict[str, str]], methods: list[str]) -> _Table | None:
-    by_run: dict[tuple[str, str], dict[str, str]] = {(r["run"], r["condition"]): r for r in rows if r["env"] == spec.env}
+    by_run: dict[tuple[str, str], dict[str, str]] = {(r[RUN], r[CONDITION]): r for r in rows if r[ENV] == spec.env}
     if not any(spec.cells[0].column in r for r in by_run.values()):
         return None
     table = _Table(spec, {}, {}, {})
     for method in methods:
-        runs = sorted({(int(r["seed"]), r["run"]) for r in rows if r["method"] == method and r["env"] == spec.env})
+        runs = sorted({(int(r[SEED]), r[RUN]) for r in rows if r[METHOD] == method and r[ENV] == spec.env})
         kept, seeds, dropped = [], [], []
         for seed, run in runs:
             values = [_value(by_run.get((run, cell.condition)), cell.column) for cell in spec.cells]
@@ -278,7 +285,7 @@ def _training_curves(study_dir: Path, rows: list[dict[str, str]], env: str,
                      methods: list[str]) -> dict[str, list[tuple[list[float], list[float]]]]:
     curves: dict[str, list[tuple[list[float], list[float]]]] = {}
     for method in methods:
-        runs = sorted({(int(r["seed"]), r["run"]) for r in rows if r["method"] == method and r["env"] == env})
+        runs = sorted({(int(r[SEED]), r[RUN]) for r in rows if r[METHOD] == method and r[ENV] == env})
         for _, run in runs:
             candidates = [study_dir / Path(run).name / RunFiles.METRICS, Path(run) / RunFiles.METRICS]
             path = next((p for p in candidates if p.is_file()), None)
@@ -333,6 +340,12 @@ def _fmt(value: float | None, decimals: int | None = None) -> str:
 
 def _fmt_p(value: float) -> str:
     return "n/a" if math.isnan(value) else (f"{value:.2g}" if value >= 0.001 else "< 0.001")
+
+
+def _p_clause(value: float) -> str:
+    """``"= 0.12"``, ``"< 0.001"`` or ``"n/a"`` (after "p")."""
+    text = _fmt_p(value)
+    return text if text.startswith("<") else ("n/a" if text == "n/a" else f"= {text}")
 
 
 def _fmt_interval(estimate: Estimate, decimals: int | None = None) -> str:
@@ -420,7 +433,7 @@ def _plot_intervals(stats: _TableStats, colors: dict[str, Any], path: Path) -> P
     from rliable import plot_utils
 
     spec, methods = stats.table.spec, list(stats.table.scores)
-    names = [cell.label for cell in spec.cells]
+    names = [f"{cell.label} {_arrow(cell)}" for cell in spec.cells]
     points = {m: [e.point for e in stats.per_cell[m]["mean"]] for m in methods}
     intervals = {m: np.array([[e.low for e in stats.per_cell[m]["mean"]],
                               [e.high for e in stats.per_cell[m]["mean"]]]) for m in methods}
@@ -459,6 +472,7 @@ def _plot_improvement(stats: _TableStats, colors: dict[str, Any], path: Path) ->
         xlabel=f"P({REFERENCE_METHOD} better), averaged over the conditions",
         left_ylabel="", right_ylabel="")
     ax.axvline(0.5, color="k", linestyle=":", alpha=0.5)
+    ax.set_xlim(0.0, 1.0)
     ax.set_title(f"{stats.table.spec.source}: {REFERENCE_METHOD} vs each baseline")
     return _save(fig, path)
 
@@ -507,7 +521,7 @@ def _difference_words(c: Comparison, baseline: str) -> str:
 
 def _sentence(cell: Cell, baseline: str, c: Comparison) -> str:
     verdict = c.verdict()
-    tests = f"Welch p = {_fmt_p(c.welch_p)}, permutation p = {_fmt_p(c.permutation_p)}"
+    tests = f"Welch p {_p_clause(c.welch_p)}, permutation p {_p_clause(c.permutation_p)}"
     if verdict == "resolved":
         judged = f"the difference is resolved ({tests})"
     elif verdict == "welch only":
@@ -526,6 +540,10 @@ def _sentence(cell: Cell, baseline: str, c: Comparison) -> str:
     return f"- **{cell.label}**, {REFERENCE_METHOD} vs {baseline}: {_difference_words(c, baseline)}; {judged}; {power}."
 
 
+def _arrow(cell: Cell) -> str:
+    return "↑" if cell.higher_is_better else "↓"
+
+
 def _markdown_table(header: list[str], body: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in body]
 
@@ -538,15 +556,15 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
         lines += ["Left out (a missing or NaN score): " + "; ".join(
             f"{m} seed(s) {', '.join(map(str, s))}" for m, s in table.dropped.items()) + ".", ""]
     show_iqm = max(len(s) for s in table.scores.values()) >= MIN_RUNS_FOR_IQM
-    header = [("condition" if spec.env == "acc" else "metric")] + [f"{m} ({len(table.scores[m])} runs)"
-                                                                      for m in methods]
+    row_name = "condition" if spec.env == "acc" else "metric"
+    header = [row_name] + [f"{m} ({len(table.scores[m])} runs)" for m in methods]
     for key, what in (("mean", "Mean"), ("iqm", "IQM"))[:2 if show_iqm else 1]:
         paper = key == "mean" and any(c.paper for c in spec.cells)
         lines += [f"{what} over runs [95 % stratified-bootstrap CI]"
                   + (", the paper's value (± its std) in the row below" if paper else "") + ":", ""]
         body = []
         for index, cell in enumerate(spec.cells):
-            body.append([f"{cell.label} ({'↑' if cell.higher_is_better else '↓'})"]
+            body.append([f"{cell.label} ({_arrow(cell)})"]
                         + [_fmt_interval(stats.per_cell[m][key][index]) for m in methods])
             if paper and cell.paper:
                 body.append([f"{cell.label}: paper"] + [_fmt_paper(*cell.paper[m]) if m in cell.paper else "—"
@@ -564,7 +582,7 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
     lines += [f"{REFERENCE_METHOD} against each baseline (difference = {REFERENCE_METHOD} − baseline; "
               f"MDE = the smallest difference Welch's test detects with {POWER:.0%} power at two-sided "
               f"α = {ALPHA}, for these runs and spreads):", ""]
-    header = ["condition", "baseline", "difference", f"P({REFERENCE_METHOD} better) [95 % CI]", "Welch p",
+    header = [row_name, "baseline", "difference", f"P({REFERENCE_METHOD} better) [95 % CI]", "Welch p",
               "permutation p", "MDE (80 %)", "verdict"]
     body = []
     for index, cell in enumerate(spec.cells):
@@ -648,11 +666,11 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         raise ConfigError(f"reps = {reps}: must be >= 1")
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    methods = list(dict.fromkeys(r[METHOD] for r in rows))
     if REFERENCE_METHOD in methods:  # SRPO first
         methods.insert(0, methods.pop(methods.index(REFERENCE_METHOD)))
     colors = _colors(methods)
-    envs = [env for env in TABLES if any(r["env"] == env for r in rows)]
+    envs = [env for env in TABLES if any(r[ENV] == env for r in rows)]
     written, sections = [], []
     first_table = None
     for env in envs:
