@@ -81,6 +81,7 @@ FRAMES, EPISODE_RETURN = "frames", "episode_return"  # metrics.csv's training-cu
 CURVE_ESTIMATOR = "iqm"
 PROFILE_POINTS = 101
 INTERVAL_ROW_INCHES, INTERVAL_MIN_INCHES = 0.5, 2.5  # interval plots: height per method, least height
+INTERVAL_TITLE_INCHES = 0.15  # interval plots: width per character of a panel's title
 DIGITS = 3  # significant digits of the numbers in report.md
 MIN_RUNS_FOR_IQM = 4  # below, the IQM trims nothing (it is the mean): report.md shows no IQM table
 
@@ -447,7 +448,8 @@ def _plot_intervals(stats: _TableStats, colors: dict[str, Any], path: Path) -> P
     height = row_height * len(methods)  # rliable places the label and we the title in figure fractions
     # rliable draws this one on a pyplot figure of its own: saved, then closed (nothing is shown)
     fig, _ = plot_utils.plot_interval_estimates({m: np.array(v) for m, v in points.items()}, intervals, names,
-                                                algorithms=methods[::-1], colors=colors, subfigure_width=3.2,
+                                                algorithms=methods[::-1], colors=colors,
+                                                subfigure_width=max(3.2, INTERVAL_TITLE_INCHES * max(map(len, names))),
                                                 max_ticks=3, row_height=row_height,
                                                 xlabel_y_coordinate=-0.6 / height,
                                                 xlabel=f"{spec.source}: mean over runs, 95 % CI")
