@@ -12,7 +12,9 @@ SRPO's probability of improvement over each baseline, Welch's and the permutatio
 smallest difference these seeds can detect at 80 % power.
 
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
-replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0).
+replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
+``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default
+``PPO+SRPO``, e.g. ``reference=PPO`` for a sensitivity study).
 """
 from __future__ import annotations
 
@@ -24,12 +26,12 @@ from typing import Any, Sequence
 os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
 
 from torchrl_srpo.eval.statistics import DEFAULT_REPS  # noqa: E402
-from torchrl_srpo.training.study_report import REPORT_FILE, write_study_report  # noqa: E402
+from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, write_study_report  # noqa: E402
 from torchrl_srpo.training.config import ConfigError  # noqa: E402
 from torchrl_srpo.training.run import run_cli  # noqa: E402
 
-OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0}
-USAGE = "python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N]"
+OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD}
+USAGE = "python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>]"
 
 
 def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
@@ -69,7 +71,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     argv = sys.argv[1:] if argv is None else argv
     folder, options = parse_arguments(argv)
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
-                                 command=f"`python recipes/study_report.py {' '.join(argv)}`")
+                                 command=f"`python recipes/study_report.py {' '.join(argv)}`",
+                                 reference=None if options["reference"] == REFERENCE_METHOD else options["reference"])
     report = next(path for path in written if path.name == REPORT_FILE)
     print(f"study report: {report} ({len(written) - 1} tables and figures beside it)")
     return written

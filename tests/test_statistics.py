@@ -306,3 +306,7 @@ def test_cli_regenerates_the_report(tmp_path, capsys):
     assert written[0] == tmp_path / "out" / "report.md"
     assert "study report:" in capsys.readouterr().out
     assert "python recipes/study_report.py" in written[0].read_text()
+    written = study_report.main([str(folder), f"out={tmp_path / 'vs_ppo'}", "reps=20", "reference=PPO"])
+    assert "PPO vs PPO+SRPO" in written[0].read_text()  # e.g. a sensitivity study: every setting against PPO
+    with pytest.raises(ConfigError, match="reference = 'DQN': no such method"):
+        study_report.main([str(folder), "reference=DQN"])

@@ -303,6 +303,7 @@ def _training_curves(study_dir: Path, rows: list[dict[str, str]], env: str,
 # ---------------------------------------------------------------------------------------- statistics
 @dataclass
 class _TableStats:
+    reference: str  # the method compared with every other one
     table: _Table
     per_cell: dict[str, dict[str, list[Estimate]]]  # method -> mean / iqm -> per cell
     pooled: dict[str, dict[str, Estimate]] | None  # method -> mean / iqm over all cells
@@ -310,19 +311,19 @@ class _TableStats:
     average_improvement: dict[str, Estimate]  # baseline -> P(SRPO better) averaged over cells
 
 
-def _table_stats(table: _Table, reps: int, seed: int) -> _TableStats:
+def _table_stats(table: _Table, reference_method: str, reps: int, seed: int) -> _TableStats:
     directions = [cell.higher_is_better for cell in table.spec.cells]
     per_cell = task_estimates(table.scores, reps=reps, seed=seed)
     pooled = aggregate_estimates(table.scores, reps=reps, seed=seed) if table.spec.pooled else None
     comparisons, average = {}, {}
-    reference = table.scores.get(REFERENCE_METHOD)
+    reference = table.scores.get(reference_method)
     if reference is not None:
         for method, scores in table.scores.items():
-            if method == REFERENCE_METHOD:
+            if method == reference_method:
                 continue
             comparisons[method] = compare(reference, scores, directions, reps=reps, seed=seed)
             average[method] = probability_of_improvement(reference, scores, directions, reps=reps, seed=seed)[0]
-    return _TableStats(table, per_cell, pooled, comparisons, average)
+    return _TableStats(reference_method, table, per_cell, pooled, comparisons, average)
 
 
 def _decimals(value: float, digits: int = DIGITS) -> int:
@@ -384,7 +385,7 @@ def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
                    "paper_std": _csv_number(paper[1]) if paper else ""}
             if method in stats.comparisons:
                 c = stats.comparisons[method][index]
-                row.update({"reference": REFERENCE_METHOD, "difference": _csv_number(c.difference),
+                row.update({"reference": stats.reference, "difference": _csv_number(c.difference),
                             "p_reference_better": _csv_number(c.improvement.point),
                             "p_reference_better_low": _csv_number(c.improvement.low),
                             "p_reference_better_high": _csv_number(c.improvement.high),
@@ -402,7 +403,7 @@ def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
                             f"{key}_high": _csv_number(estimate.high)})
         if method in stats.average_improvement:
             estimate = stats.average_improvement[method]
-            row.update({"reference": REFERENCE_METHOD, "p_reference_better": _csv_number(estimate.point),
+            row.update({"reference": stats.reference, "p_reference_better": _csv_number(estimate.point),
                         "p_reference_better_low": _csv_number(estimate.low),
                         "p_reference_better_high": _csv_number(estimate.high)})
         rows.append(row)
@@ -465,17 +466,17 @@ def _plot_improvement(stats: _TableStats, colors: dict[str, Any], path: Path) ->
     from rliable import plot_utils
 
     separator = ";"
-    estimates = {f"{REFERENCE_METHOD}{separator}{m}": e for m, e in stats.average_improvement.items()}
+    estimates = {f"{stats.reference}{separator}{m}": e for m, e in stats.average_improvement.items()}
     fig = Figure(figsize=(5, 0.6 + 0.5 * len(estimates)))
     ax = fig.subplots()
     plot_utils.plot_probability_of_improvement(
         {k: e.point for k, e in estimates.items()}, {k: np.array([e.low, e.high]) for k, e in estimates.items()},
         pair_separator=separator, ax=ax, colors=[colors[m] for m in stats.average_improvement],
-        xlabel=f"P({REFERENCE_METHOD} better), averaged over the conditions",
+        xlabel=f"P({stats.reference} better), averaged over the conditions",
         left_ylabel="", right_ylabel="")
     ax.axvline(0.5, color="k", linestyle=":", alpha=0.5)
     ax.set_xlim(0.0, 1.0)
-    ax.set_title(f"{stats.table.spec.source}: {REFERENCE_METHOD} vs each baseline")
+    ax.set_title(f"{stats.table.spec.source}: {stats.reference} vs each baseline")
     return _save(fig, path)
 
 
@@ -513,15 +514,15 @@ def _plot_curves(curves: Mapping[str, Any], colors: dict[str, Any], title: str, 
 
 
 # ---------------------------------------------------------------------------------------- report.md
-def _difference_words(c: Comparison, baseline: str) -> str:
+def _difference_words(c: Comparison, reference: str, baseline: str) -> str:
     if c.difference == 0:
-        return f"{REFERENCE_METHOD} and {baseline} have the same mean"
+        return f"{reference} and {baseline} have the same mean"
     side = "better" if c.x_better else "worse"
-    return (f"{REFERENCE_METHOD} is {side} than {baseline} by {_fmt(abs(c.difference))} "
+    return (f"{reference} is {side} than {baseline} by {_fmt(abs(c.difference))} "
             f"({'higher' if c.higher_is_better else 'lower'} is better)")
 
 
-def _sentence(cell: Cell, baseline: str, c: Comparison) -> str:
+def _sentence(cell: Cell, reference: str, baseline: str, c: Comparison) -> str:
     verdict = c.verdict()
     tests = f"Welch p {_p_clause(c.welch_p)}, permutation p {_p_clause(c.permutation_p)}"
     if verdict == "resolved":
@@ -539,7 +540,7 @@ def _sentence(cell: Cell, baseline: str, c: Comparison) -> str:
         if verdict != "resolved" and c.runs_needed is not None:
             needed = f"more than {MAX_RUNS:,}" if c.runs_needed > MAX_RUNS else f"about {c.runs_needed:,}"
             power += f"; resolving the observed {_fmt(abs(c.difference))} would take {needed} runs per method"
-    return f"- **{cell.label}**, {REFERENCE_METHOD} vs {baseline}: {_difference_words(c, baseline)}; {judged}; {power}."
+    return f"- **{cell.label}**, {reference} vs {baseline}: {_difference_words(c, reference, baseline)}; {judged}; {power}."
 
 
 def _arrow(cell: Cell) -> str:
@@ -551,7 +552,7 @@ def _markdown_table(header: list[str], body: list[list[str]]) -> list[str]:
 
 
 def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> list[str]:
-    spec, table = stats.table.spec, stats.table
+    spec, table, reference = stats.table.spec, stats.table, stats.reference
     methods = list(table.scores)
     lines = [f"## {spec.source} — {spec.title}", "", provenance, ""]
     if table.dropped:
@@ -580,11 +581,11 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
     if spec.paper_note:
         lines += [f"Paper: {spec.paper_note}", ""]
     if not stats.comparisons:
-        return lines + [f"No {REFERENCE_METHOD} runs in this table: no comparisons.", ""] + _figure_lines(figures)
-    lines += [f"{REFERENCE_METHOD} against each baseline (difference = {REFERENCE_METHOD} − baseline; "
+        return lines + [f"No {reference} runs in this table: no comparisons.", ""] + _figure_lines(figures)
+    lines += [f"{reference} against each baseline (difference = {reference} − baseline; "
               f"MDE = the smallest difference Welch's test detects with {POWER:.0%} power at two-sided "
               f"α = {ALPHA}, for these runs and spreads):", ""]
-    header = [row_name, "baseline", "difference", f"P({REFERENCE_METHOD} better) [95 % CI]", "Welch p",
+    header = [row_name, "baseline", "difference", f"P({reference} better) [95 % CI]", "Welch p",
               "permutation p", "MDE (80 %)", "verdict"]
     body = []
     for index, cell in enumerate(spec.cells):
@@ -601,7 +602,7 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
         lines += [f"With {floor.runs[0]} and {floor.runs[1]} runs the permutation test cannot give a p-value below "
                   f"{_fmt_p(floor.min_permutation_p)}, so it resolves nothing at α = {ALPHA}: more seeds are needed "
                   "before any difference here counts as resolved without Welch's normality assumption.", ""]
-    lines += [_sentence(cell, baseline, comparisons[index])
+    lines += [_sentence(cell, reference, baseline, comparisons[index])
               for index, cell in enumerate(spec.cells) for baseline, comparisons in stats.comparisons.items()]
     return lines + [""] + _figure_lines(figures)
 
@@ -639,7 +640,7 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
 
 
 def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
-                       seed: int = 0, command: str | None = None) -> list[Path]:
+                       seed: int = 0, command: str | None = None, reference: str | None = None) -> list[Path]:
     """Writes the statistics report of a study folder; returns the files written.
 
     Args:
@@ -649,12 +650,16 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         reps: bootstrap replications (and permutation resamples when not exact).
         seed: seed of the bootstrap and the permutations.
         command: how this report was asked for, written into it.
+        reference: the method compared with every other one (its ``eval.csv`` label, e.g.
+            ``"PPO"`` in a sensitivity study); default :data:`REFERENCE_METHOD` where the study
+            has it (else no comparisons).
 
     Returns:
         The paths of ``report.md``, the ``stats_<table>.csv`` files and the PNGs.
 
     Raises:
-        ConfigError: the folder does not exist, or holds no (readable) ``eval.csv``.
+        ConfigError: the folder does not exist, holds no (readable) ``eval.csv``, or has no
+            method ``reference``.
 
     Examples:
         >>> write_study_report("no/such/study")
@@ -669,8 +674,11 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     methods = list(dict.fromkeys(r[METHOD] for r in rows))
-    if REFERENCE_METHOD in methods:  # SRPO first
-        methods.insert(0, methods.pop(methods.index(REFERENCE_METHOD)))
+    if reference is not None and reference not in methods:
+        raise ConfigError(f"reference = {reference!r}: no such method in {study_dir / EVAL_FILE}; it has {methods}")
+    reference = REFERENCE_METHOD if reference is None else reference
+    if reference in methods:  # the reference first
+        methods.insert(0, methods.pop(methods.index(reference)))
     colors = _colors(methods)
     envs = [env for env in TABLES if any(r[ENV] == env for r in rows)]
     written, sections = [], []
@@ -694,7 +702,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         else:
             sections += [f"No training curves: no run directory with {RunFiles.METRICS} next to {EVAL_FILE}.", ""]
         for table in tables:
-            stats = _table_stats(table, reps, seed)
+            stats = _table_stats(table, reference, reps, seed)
             name = table.spec.name
             written.append(_write_csv(out / f"stats_{name}.csv", _stats_rows(stats)))
             figures = [_plot_intervals(stats, colors, out / f"interval_{name}.png")]
@@ -705,7 +713,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             written += figures
             sections += _table_section(stats, provenance, figures)
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
-    title = f"# Statistics of the study in `{study_dir.name}`: {REFERENCE_METHOD} against each baseline"
+    title = f"# Statistics of the study in `{study_dir.name}`: {reference} against each other method"
     report = out / REPORT_FILE
     report.write_text("\n".join([title, "", *header, "", *sections]).rstrip() + "\n")
     return [report, *written]
