@@ -106,7 +106,8 @@ class Comparison:
         permutation_p: two-sided p-value of the permutation test of the difference of means
             (exact when all relabellings fit in the resamples).
         min_permutation_p: the smallest p-value the permutation test can give with these run
-            counts (``2 / C(n_x + n_y, n_x)`` when exact): above ``alpha``, it can reject nothing.
+            counts (``2 / C(n_x + n_y, n_x)`` when exact, else ``2 / (reps + 1)``): above ``alpha``,
+            it can reject nothing.
         mde: the smallest difference of means Welch's test detects with 80 % power at two-sided
             ``alpha``, for these run counts and the observed standard deviations.
         runs_needed: runs per method at which the observed difference would be detected with
@@ -186,11 +187,6 @@ def _as_scores(scores: np.ndarray | Sequence) -> np.ndarray:
     if not np.isfinite(array).all():
         raise ValueError("scores must be finite (leave out runs with a missing value)")
     return array
-
-
-def _oriented(scores: np.ndarray, higher_is_better: bool) -> np.ndarray:
-    """Scores in which higher is better (a lower-is-better metric negated)."""
-    return scores if higher_is_better else -scores
 
 
 def iqm_per_column(scores: np.ndarray) -> np.ndarray:
@@ -543,7 +539,7 @@ def compare(
     permutation = permutation_pvalues(x, y, reps=reps, seed=seed)
     n_x, n_y = len(x), len(y)
     relabellings = math.comb(n_x + n_y, n_x)
-    min_permutation = 2 / relabellings if relabellings <= reps else 1 / (reps + 1)
+    min_permutation = 2 / relabellings if relabellings <= reps else 2 / (reps + 1)  # scipy's two-sided p
     ddof = 1 if min(n_x, n_y) > 1 else 0
     sd_x, sd_y = (np.where(np.ptp(a, axis=0) > 0, a.std(axis=0, ddof=ddof), 0.0) for a in (x, y))
     out = []
