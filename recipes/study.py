@@ -39,25 +39,27 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
 
-import signal
-import subprocess
 import sys
 from pathlib import Path
 from typing import Sequence
-
-from tqdm import tqdm
 
 import evaluate
 from torchrl_srpo.eval.statistics import DEFAULT_REPS
 from torchrl_srpo.training.study_report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
-from torchrl_srpo.training.config import ConfigError, load_config
-from torchrl_srpo.training.recipes import RECIPES
+from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import run_cli
 from torchrl_srpo.training.studies import STUDIES, plan_runs, plot_training_curves
+from torchrl_srpo.training.study_backends import (
+    BACKEND_OPTIONS,
+    grid_cells,
+    make_backend,
+    parse_backend_options,
+    run_grid,
+)
 
 OPTIONS = {"seeds": "0,1,2", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
-           "render_episodes": "1", "video_format": "mp4", "report_reps": str(DEFAULT_REPS)}
+           "render_episodes": "1", "video_format": "mp4", "report_reps": str(DEFAULT_REPS), **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
@@ -71,10 +73,12 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
         if "=" not in item:
             continue
         key, value = item.split("=", 1)
-        if "." in key:
-            extra.append(item)
-        elif key in options:
+        if key in options:
             options[key] = value
+        elif key.startswith("ray."):  # the study's own dotted keys
+            raise ConfigError(f"unknown option '{key}'; Ray options: {[k for k in OPTIONS if k.startswith('ray.')]}")
+        elif "." in key:
+            extra.append(item)
         else:
             raise ConfigError(f"unknown option '{key}'; options: {sorted(OPTIONS)} or dotted recipe keys")
     try:
@@ -91,28 +95,8 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
     unknown = [m for m in options["methods"] if m not in known]
     if unknown:
         raise ConfigError(f"option 'methods': unknown method(s) {unknown}; study '{names[0]}' has {known}")
+    options["grid"] = parse_backend_options({key: options.pop(key) for key in BACKEND_OPTIONS})
     return names[0], options, extra
-
-
-def run_command(command: list[str], what: str) -> None:
-    """Runs one training run of the study as its own process (its env workers end with it).
-
-    Ctrl-C reaches the child from the terminal (it stops at its next safe point with a
-    checkpoint); SIGTERM is passed on to it. A failed or interrupted run stops the study.
-    """
-    process = subprocess.Popen(command)
-    handlers = {signal.SIGINT: signal.SIG_IGN, signal.SIGTERM: lambda signum, frame: process.send_signal(signum)}
-    previous = {signum: signal.signal(signum, handler) for signum, handler in handlers.items()}
-    try:
-        code = process.wait()
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        if process.poll() is None:
-            process.terminate()
-            process.wait(timeout=30)
-    if code != 0:
-        raise ConfigError(f"{what} exited with status {code}; run the same study command again to continue")
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -121,26 +105,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
     study = STUDIES[name]
     root = Path(options["root"]) / name
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
-    for plan in plans:  # every config is checked before any training starts
-        if plan.action == "train":
-            recipe = RECIPES[study.methods[plan.method].recipe]
-            load_config(recipe.schema, recipe.defaults, plan.argv)
+    cells = grid_cells(study, plans, options["grid"])  # every config is checked before any training starts
     evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}", *study.evaluation]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
     if drawing_options["render_episodes"] > 0 and study.env == "highway":
         evaluate.check_encoder(drawing_options["video_format"])
+    backend = make_backend(options["grid"], cells)  # Ray importable, its address answering
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
     command = f"python recipes/study.py {' '.join(argv)}"
     record_invocation(root, command)
-
-    for plan in tqdm(plans, desc=f"study {name}", unit="run"):
-        if plan.action == "skip":
-            continue
-        recipe = RECIPES[study.methods[plan.method].recipe]  # a fresh run clears an earlier attempt's leftovers
-        run_command([sys.executable, str(recipe.script_path), f"recipe={recipe.name}", *plan.argv],
-                    f"run '{plan.run_dir}'")
+    run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells))
 
     by_method: dict[str, list[Path]] = {}
     for plan in plans:

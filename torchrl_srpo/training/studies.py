@@ -16,7 +16,7 @@ from torchrl_srpo.training.recipes import get_recipe
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves",
-           "sensitivity_methods"]
+           "resume_argv", "sensitivity_methods"]
 
 
 @dataclass(frozen=True)
@@ -153,7 +153,7 @@ def plan_runs(
             if (run_dir / RunFiles.SUMMARY).is_file():
                 plans.append(RunPlan(method, seed, run_dir, "skip"))
             elif (run_dir / RunFiles.CHECKPOINT).is_file() or (run_dir / RunFiles.PREVIOUS_CHECKPOINT).is_file():
-                plans.append(RunPlan(method, seed, run_dir, "resume", [f"resume={run_dir}", "run.progress=false"]))
+                plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir)))
             else:
                 argv = [
                     f"env.name={study.env}",
@@ -167,6 +167,16 @@ def plan_runs(
                 ]
                 plans.append(RunPlan(method, seed, run_dir, "train", argv))
     return plans
+
+
+def resume_argv(run_dir: Path) -> list[str]:
+    """The recipe's command line that continues the run in ``run_dir`` from its checkpoint.
+
+    Examples:
+        >>> resume_argv(Path("studies/acc/ppo-seed0"))
+        ['resume=studies/acc/ppo-seed0', 'run.progress=false']
+    """
+    return [f"resume={run_dir}", "run.progress=false"]
 
 
 def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, title: str) -> Path:

@@ -1,0 +1,158 @@
+"""recipes/study.py on the pool and Ray backends: the same runs as in-process, errors before training, resume."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import pytest
+import study
+
+from torchrl_srpo.training import cell_process
+from torchrl_srpo.training.cell_process import GridCell
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import RunFiles, RunInterrupted
+from torchrl_srpo.training.study_backends import BackendOptions, make_backend, run_grid
+
+# 2 methods x 1 seed, 10 iterations of 200 frames each; evaluated without the oracle
+GRID = [
+    "seeds=0",
+    "methods=srpo,ppo",
+    "episodes=4",
+    "oracle_episodes=0",
+    "render_episodes=0",
+    "env.num_envs=4",
+    "env.acc.horizon=50",
+    "collector.total_frames=2000",
+    "eval.episodes=4",
+    "eval.oracle_episodes=0",
+]
+
+
+def results(root):
+    """What a backend must not change: every run's metrics and evaluations, and the study's eval.csv."""
+    found = {}
+    for run_dir in sorted(path for path in root.iterdir() if path.is_dir() and path.name != "episodes"):
+        with open(run_dir / RunFiles.METRICS, newline="") as handle:  # timings (*_s) left out
+            rows = [{k: v for k, v in row.items() if not k.endswith("_s")} for row in csv.DictReader(handle)]
+        summary = json.loads((run_dir / RunFiles.SUMMARY).read_text())
+        found[run_dir.name] = rows, {key: summary[key] for key in ("frames", "iterations", "initial_eval",
+                                                                   "final_eval")}
+    with open(root / "eval.csv", newline="") as handle:
+        found["eval.csv"] = [{k: v for k, v in row.items() if k != "run"} for row in csv.DictReader(handle)]
+    return found
+
+
+@pytest.fixture(scope="module")
+def inprocess_results(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inprocess")
+    study.main(["acc", f"root={root}", *GRID])
+    return results(root / "acc")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local 2-CPU Ray for the module (``ray.init`` costs seconds); the study reuses it."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_pool_trains_the_same_runs_as_inprocess(tmp_path, inprocess_results):
+    study.main(["acc", f"root={tmp_path}", *GRID, "backend=pool", "workers=2"])
+    assert results(tmp_path / "acc") == inprocess_results
+
+
+def test_ray_grid_interrupted_then_continued_trains_the_same_runs(tmp_path, local_ray, inprocess_results, capsys):
+    argv = ["acc", f"root={tmp_path}", *GRID, "backend=ray", "workers=2"]
+    root = tmp_path / "acc"
+
+    def interrupt_once_training():  # Ctrl-C once a cell has logged its first iteration
+        deadline = time.monotonic() + 300
+        while not any(root.glob(f"*/{RunFiles.METRICS}")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: None)  # a late signal must not end pytest
+    try:
+        watcher = threading.Thread(target=interrupt_once_training, daemon=True)
+        watcher.start()
+        with pytest.raises(RunInterrupted, match="run the same study command again") as stopped:
+            study.main(argv)
+        watcher.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert stopped.value.exit_code == 130
+    unfinished = [run for run in root.iterdir() if not (run / RunFiles.SUMMARY).is_file()]
+    assert unfinished and any((run / RunFiles.CHECKPOINT).is_file() for run in unfinished)  # stopped at a checkpoint
+
+    capsys.readouterr()
+    study.main(argv)  # the same command continues the grid
+    assert "(resume)" in capsys.readouterr().out
+    assert results(root) == inprocess_results
+
+
+CHILD = """
+import signal, sys, time
+got = []
+for signum in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(signum, lambda s, f: got.append(s))
+for _ in range(1200):
+    if got:
+        sys.exit(128 + got[0])  # a recipe stops at its safe point
+    time.sleep(0.05)
+"""
+
+
+@pytest.mark.parametrize("backend", ["pool", "ray"])
+def test_a_failed_cell_stops_the_grid(tmp_path, backend, request):
+    if backend == "ray":
+        request.getfixturevalue("local_ray")
+    cells = [GridCell("fails", "fails", [sys.executable, "-c", "import sys; sys.exit(3)"], [], str(tmp_path)),
+             GridCell("trains", "trains", [sys.executable, "-c", CHILD], [], str(tmp_path)),
+             GridCell("waits", "waits", [sys.executable, "-c", "open('started', 'w')"], [], str(tmp_path))]
+    start = time.monotonic()
+    with pytest.raises(ConfigError, match=r"^run 'fails' exited with status 3; run the same study command"):
+        run_grid(cells, make_backend(BackendOptions(backend, workers=2), cells), "grid")
+    assert time.monotonic() - start < 60  # 'trains' was stopped, not waited for (60 s)
+    assert not (tmp_path / "started").exists()  # no cell starts after a failure
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["backend=dask"], "option 'backend' = 'dask'"),
+    (["backend=pool", "workers=two"], "option 'workers' = 'two'"),
+    (["workers=2"], "backend=inprocess"),
+    (["backend=ray", "ray.num_cpus=0"], "option 'ray.num_cpus' = '0'"),
+    (["backend=pool", "ray.address=auto"], "is for backend=ray"),
+    (["backend=ray", "ray.adress=auto"], "unknown option 'ray.adress'"),
+    (["backend=ray", "ray.address=head-node"], "expected local, auto or host:port"),
+    (["backend=ray", "ray.address=127.0.0.1:1"], "option 'ray.address' = '127.0.0.1:1': no Ray cluster answers"),
+])
+def test_backend_errors_before_training(tmp_path, argv, match):
+    start = time.monotonic()
+    with pytest.raises(ConfigError, match=match):
+        study.main(["acc", f"root={tmp_path}", "seeds=0", *argv])
+    assert time.monotonic() - start < 30  # an address that does not answer fails fast, not after ray.init's minutes
+    assert not any(tmp_path.rglob(RunFiles.CONFIG))
+
+
+def test_ray_not_installed_names_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ConfigError, match=r"Ray is not installed.*torchrl-srpo\[ray\]"):
+        study.main(["acc", f"root={tmp_path}", "seeds=0", "backend=ray"])
+
+
+def test_a_cell_larger_than_every_ray_node_is_refused(tmp_path, local_ray):
+    with pytest.raises(ConfigError, match=r"a cell needs 3 CPUs .*\(largest: 2 CPUs\)"):
+        study.main(["acc", f"root={tmp_path}", "seeds=0", "methods=ppo", "backend=ray", "ray.num_cpus=3"])
+    assert not any(tmp_path.rglob(RunFiles.CONFIG))
+
+
+def test_cell_process_knows_the_run_file_names():
+    assert cell_process.SUMMARY_FILE == RunFiles.SUMMARY
+    assert cell_process.CHECKPOINT_FILES == (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT)

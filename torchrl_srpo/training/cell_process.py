@@ -1,0 +1,180 @@
+"""One cell of a study's grid as its own process: started, its output relayed, stopped at its safe point.
+
+A study trains one run per (method, seed), a *cell* of its grid, always as the recipe's script
+in its own process, whichever backend starts it (:mod:`~torchrl_srpo.training.study_backends`).
+The command is chosen when the cell starts: a run that finished meanwhile is not run again,
+and one that saved a checkpoint since it was planned is resumed (a Ray task retried after a
+lost worker continues the run instead of refusing its folder).
+
+This module uses the standard library only: a Ray worker runs :func:`run_cell_task` from a
+pickled copy of it, so the worker never imports torch (the recipe's process does).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Callable, Optional
+
+__all__ = ["CellProcess", "GridCell", "run_cell_task"]
+
+# The names of RunFiles.SUMMARY and its checkpoints (tests/test_study_backends.py checks they match).
+SUMMARY_FILE = "summary.json"
+CHECKPOINT_FILES = ("checkpoint.pt", "checkpoint.prev.pt")
+
+LineWriter = Callable[[str, bool], None]
+"""``(line, is_stderr) -> None``: where a cell's output lines go."""
+
+
+@dataclass(frozen=True)
+class GridCell:
+    """One run of a study's grid: the command that trains it and the one that continues it.
+
+    Attributes:
+        name: the run directory's name; it prefixes the cell's output lines.
+        run_dir: the run directory (relative to ``cwd`` or absolute).
+        command: the recipe's command as planned (a fresh run or a resume).
+        resume_command: the command that continues the run from its checkpoint.
+        cwd: the folder the command runs in.
+        num_cpus: the CPUs the run uses (what a Ray task reserves).
+        num_gpus: the GPUs the run uses.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> cell = GridCell("ppo-seed0", "ppo-seed0", ["train"], ["resume"], cwd=folder)
+        >>> cell.current_command()
+        ['train']
+        >>> os.makedirs(f"{folder}/ppo-seed0"); open(f"{folder}/ppo-seed0/checkpoint.pt", "w").close()
+        >>> cell.current_command()
+        ['resume']
+        >>> open(f"{folder}/ppo-seed0/summary.json", "w").close()
+        >>> cell.current_command() is None
+        True
+    """
+
+    name: str
+    run_dir: str
+    command: list[str]
+    resume_command: list[str]
+    cwd: str
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+
+    def current_command(self) -> Optional[list[str]]:
+        """What to run now: ``None`` if the run has finished, the resume command once it has a checkpoint."""
+        run_dir = Path(self.cwd, self.run_dir)
+        if (run_dir / SUMMARY_FILE).is_file():
+            return None
+        if any((run_dir / name).is_file() for name in CHECKPOINT_FILES):
+            return self.resume_command
+        return self.command
+
+
+class CellProcess:
+    """A cell's recipe process, in its own session (a terminal's Ctrl-C reaches only the study).
+
+    The study forwards SIGINT / SIGTERM to it once per signal it receives, so the recipe stops
+    at the end of its current iteration with a checkpoint (a second signal stops it at once, as
+    for a recipe run by hand).
+
+    Args:
+        cell: the cell.
+        write_line: where its output lines go, prefixed ``[<name>]``; ``None``: the process
+            writes to this process's stdout / stderr directly.
+
+    Examples:
+        >>> import tempfile
+        >>> cell = GridCell("hello", "hello", [sys.executable, "-c", "print('hi')"], [], cwd=tempfile.mkdtemp())
+        >>> process = CellProcess(cell, write_line=lambda line, is_stderr: print(line))
+        >>> process.wait()
+        [hello] hi
+        0
+    """
+
+    def __init__(self, cell: GridCell, write_line: Optional[LineWriter] = None) -> None:
+        self.cell = cell
+        self.process: Optional[subprocess.Popen] = None
+        self._relays: list[threading.Thread] = []
+        command = cell.current_command()
+        if command is None:  # finished since it was planned
+            return
+        pipe = subprocess.PIPE if write_line is not None else None
+        env = dict(os.environ, PYTHONUNBUFFERED="1") if write_line is not None else None
+        self.process = subprocess.Popen(command, cwd=cell.cwd, stdout=pipe, stderr=pipe, env=env, text=True,
+                                        errors="replace", start_new_session=True)
+        if write_line is not None:
+            for stream, is_stderr in ((self.process.stdout, False), (self.process.stderr, True)):
+                relay = threading.Thread(target=_relay_lines, args=(stream, f"[{cell.name}] ", is_stderr, write_line),
+                                         daemon=True)
+                relay.start()
+                self._relays.append(relay)
+
+    def poll(self) -> Optional[int]:
+        """Its exit status, or ``None`` while it runs (0 for a cell that had finished already)."""
+        if self.process is None:
+            return 0
+        code = self.process.poll()
+        if code is not None:
+            self._join_relays()
+        return code
+
+    def wait(self, timeout: Optional[float] = None) -> Optional[int]:
+        """Waits for it to end: its exit status, or ``None`` when ``timeout`` seconds passed first."""
+        if self.process is None:
+            return 0
+        try:
+            code = self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        self._join_relays()
+        return code
+
+    def stop(self, signum: int = signal.SIGTERM) -> None:
+        """Sends ``signum`` to the running recipe (it stops at its next safe point)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signum)
+
+    def _join_relays(self) -> None:
+        for relay in self._relays:
+            relay.join(timeout=5)
+        self._relays.clear()
+
+
+def _relay_lines(stream: IO[str], prefix: str, is_stderr: bool, write_line: LineWriter) -> None:
+    with stream:
+        for line in stream:
+            write_line(prefix + line.rstrip("\n"), is_stderr)
+
+
+def _print_line(line: str, is_stderr: bool) -> None:
+    print(line, file=sys.stderr if is_stderr else sys.stdout, flush=True)
+
+
+STOPPED_BEFORE_START = 128 + signal.SIGTERM
+"""The status of a Ray task cancelled before its recipe started (as a recipe stopped by SIGTERM)."""
+
+
+def run_cell_task(cell: GridCell) -> int:
+    """The body of a cell's Ray task: runs the recipe's process and returns its exit status.
+
+    Ray's ``ray.cancel`` raises ``KeyboardInterrupt`` here (only between Python bytecodes, hence
+    the short waits): the recipe then gets SIGTERM, saves a checkpoint at the end of its
+    iteration and exits, and the task returns its status once it has.
+    """
+    process = None
+    try:
+        process = CellProcess(cell, write_line=_print_line)
+        while True:
+            code = process.wait(timeout=0.5)
+            if code is not None:
+                return code
+    except KeyboardInterrupt:
+        if process is None:
+            return STOPPED_BEFORE_START
+        process.stop(signal.SIGTERM)
+        return process.wait()
