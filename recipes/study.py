@@ -5,6 +5,8 @@
     python recipes/study.py acc_sensitivity seeds=0,1,2,3,4   # lambda (reward / sigma_J units) and proxy vs PPO
     python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
+    python recipes/study.py acc backend=pool workers=2                # 2 runs at once on this machine
+    python recipes/study.py highway backend=ray ray.address=10.0.0.1:6379   # one Ray task per run
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
 ``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
@@ -31,7 +33,20 @@ Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, def
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
-dotted ``key=value`` is passed to every recipe (it must exist in every method's config).
+dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
+method's config).
+
+Where the runs train (:mod:`torchrl_srpo.training.study_backends`): ``backend=inprocess`` (the
+default: one after another), ``pool`` (``workers`` at once on this machine, default its CPU
+count) or ``ray`` (one Ray task per run, ``pip install 'torchrl-srpo[ray]'``). Ray options:
+``ray.address`` (``local``, the default: a Ray started for the study, with room for ``workers``
+runs when given; ``auto`` or ``host:port``: a running cluster, whose nodes see the project and
+``root`` at the same paths), ``ray.num_cpus`` / ``ray.num_gpus`` (what each run's task reserves;
+default: what its config uses, its torch threads or highway-env workers, a GPU on CUDA). Every
+backend runs each run as its own recipe process, so the run directories, the evaluation, the
+tables and the report are the same. Everything is checked before any training starts (an
+address that does not answer within 5 s is refused, naming it). Ctrl-C or SIGTERM stops the
+runs in training at their next safe point, each with a checkpoint; the same command continues.
 """
 from __future__ import annotations
 

@@ -15,10 +15,10 @@ import study
 from torchrl_srpo.training import cell_process
 from torchrl_srpo.training.cell_process import GridCell
 from torchrl_srpo.training.config import ConfigError
-from torchrl_srpo.training.run import RunFiles, RunInterrupted
+from torchrl_srpo.training.run import RunFiles, RunInterrupted, read_checkpoint
 from torchrl_srpo.training.study_backends import BackendOptions, make_backend, run_grid
 
-# 2 methods x 1 seed, 10 iterations of 200 frames each; evaluated without the oracle
+# 2 methods x 1 seed, 20 iterations of 200 frames (long enough for a Ctrl-C to land mid-run); no oracle
 GRID = [
     "seeds=0",
     "methods=srpo,ppo",
@@ -27,7 +27,7 @@ GRID = [
     "render_episodes=0",
     "env.num_envs=4",
     "env.acc.horizon=50",
-    "collector.total_frames=2000",
+    "collector.total_frames=4000",
     "eval.episodes=4",
     "eval.oracle_episodes=0",
 ]
@@ -88,8 +88,13 @@ def test_ray_grid_interrupted_then_continued_trains_the_same_runs(tmp_path, loca
     finally:
         signal.signal(signal.SIGINT, previous)
     assert stopped.value.exit_code == 130
-    unfinished = [run for run in root.iterdir() if not (run / RunFiles.SUMMARY).is_file()]
-    assert unfinished and any((run / RunFiles.CHECKPOINT).is_file() for run in unfinished)  # stopped at a checkpoint
+    stopped_runs = [run for run in root.iterdir() if (run / RunFiles.CHECKPOINT).is_file()
+                    and not (run / RunFiles.SUMMARY).is_file()]
+    assert stopped_runs  # a run in training stopped at its next iteration's end, with a checkpoint there:
+    for run in stopped_runs:  # nothing it logged is lost
+        with open(run / RunFiles.METRICS, newline="") as handle:
+            logged = len(list(csv.DictReader(handle)))
+        assert read_checkpoint(run / RunFiles.CHECKPOINT)["run_state"]["iteration"] == logged < 20
 
     capsys.readouterr()
     study.main(argv)  # the same command continues the grid
@@ -148,7 +153,7 @@ def test_ray_not_installed_names_the_extra(tmp_path, monkeypatch):
 
 
 def test_a_cell_larger_than_every_ray_node_is_refused(tmp_path, local_ray):
-    with pytest.raises(ConfigError, match=r"a cell needs 3 CPUs .*\(largest: 2 CPUs\)"):
+    with pytest.raises(ConfigError, match=r"a run's task needs 3 CPUs .*\(largest: 2 CPUs\)"):
         study.main(["acc", f"root={tmp_path}", "seeds=0", "methods=ppo", "backend=ray", "ray.num_cpus=3"])
     assert not any(tmp_path.rglob(RunFiles.CONFIG))
 

@@ -170,7 +170,7 @@ def run_cell_task(cell: GridCell) -> int:
     try:
         process = CellProcess(cell, write_line=_print_line)
         while True:
-            code = process.wait(timeout=0.5)
+            code = process.wait(timeout=0.25)
             if code is not None:
                 return code
     except KeyboardInterrupt:

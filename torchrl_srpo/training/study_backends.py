@@ -321,9 +321,9 @@ class RayBackend(GridBackend):
         if not any(node.get("CPU", 0) >= self._largest_cpus and node.get("GPU", 0) >= self._largest_gpus
                    for node in nodes):
             largest = max((node.get("CPU", 0) for node in nodes), default=0)
-            raise ConfigError(f"a cell needs {self._largest_cpus:g} CPUs and {self._largest_gpus:g} GPUs "
+            raise ConfigError(f"a run's task needs {self._largest_cpus:g} CPUs and {self._largest_gpus:g} GPUs "
                               f"(ray.num_cpus / ray.num_gpus, else its config), more than any node of the Ray "
-                              f"has (largest: {largest:g} CPUs): its task would wait forever")
+                              f"has (largest: {largest:g} CPUs): it would wait forever")
 
     def __exit__(self, *exc_info: Any) -> None:
         if self._started_ray:
@@ -452,39 +452,14 @@ def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, 
         ConfigError: a cell failed (naming its run directory and its status).
         RunInterrupted: a signal stopped the grid (exit status 128 + signal number).
     """
+    if not cells:  # every run of the grid has finished: no backend to start
+        return
     received: list[int] = []
     previous = _catch_signals(received)
-    pending, running = list(cells), {}
-    failures: list[str] = []
-    forwarded, stopping = 0, False
     try:
         with backend, tqdm(total=finished + len(cells), initial=finished, desc=description, unit="run",
                            dynamic_ncols=True) as bar:
-            while pending or running:
-                if (received or failures) and not stopping:
-                    stopping = True
-                    pending.clear()
-                    if failures and not received:
-                        for handle in running:
-                            backend.stop(handle, signal.SIGTERM)
-                while forwarded < len(received):
-                    for handle in running:
-                        backend.stop(handle, received[forwarded])
-                    forwarded += 1
-                while pending and (backend.max_running is None or len(running) < backend.max_running):
-                    cell = pending.pop(0)
-                    running[backend.start(cell)] = cell
-                bar.set_postfix(running=len(running), refresh=False)
-                for handle, status, error in backend.finished(list(running), timeout=0.5):
-                    cell = running.pop(handle)
-                    if status == 0:
-                        bar.update(1)
-                    elif not (stopping and status in INTERRUPTED_STATUSES):
-                        reason = f"exited with status {status}" if status is not None else f"was lost: {error}"
-                        failures.append(f"run '{cell.run_dir}' {reason}")
-    except BaseException:
-        _stop_and_wait(backend, running)
-        raise
+            failures = _train_cells(cells, backend, bar, received)
     finally:
         _restore_signals(previous)
     if failures:
@@ -493,6 +468,41 @@ def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, 
         name = signal.Signals(received[0]).name
         raise RunInterrupted(f"{name}: the study stopped; the runs it was training saved a checkpoint: run the same "
                              "study command again to continue", 128 + received[0])
+
+
+def _train_cells(cells: Sequence[GridCell], backend: GridBackend, bar: tqdm, received: list[int]) -> list[str]:
+    """:func:`run_grid`'s loop, inside the backend's context; returns the failures, one line each."""
+    pending, running = list(cells), {}
+    failures: list[str] = []
+    forwarded, stopping = 0, False
+    try:
+        while pending or running:
+            if (received or failures) and not stopping:
+                stopping = True
+                pending.clear()
+                if failures and not received:
+                    for handle in running:
+                        backend.stop(handle, signal.SIGTERM)
+            while forwarded < len(received):  # each signal passed on once
+                for handle in running:
+                    backend.stop(handle, received[forwarded])
+                forwarded += 1
+            while pending and (backend.max_running is None or len(running) < backend.max_running):
+                cell = pending.pop(0)
+                running[backend.start(cell)] = cell
+            bar.set_postfix(running=len(running))
+            for handle, status, error in backend.finished(list(running), timeout=0.25):
+                cell = running.pop(handle)
+                if status == 0:
+                    bar.set_postfix(running=len(running), refresh=False)
+                    bar.update(1)
+                elif not (stopping and status in INTERRUPTED_STATUSES):
+                    reason = f"exited with status {status}" if status is not None else f"was lost: {error}"
+                    failures.append(f"run '{cell.run_dir}' {reason}")
+    except BaseException:  # an error of the study itself: its cells stop at their safe point too
+        _stop_and_wait(backend, running)
+        raise
+    return failures
 
 
 def _stop_and_wait(backend: GridBackend, running: dict, timeout: float = 120.0) -> None:
