@@ -30,13 +30,14 @@ GRID = [
     "collector.total_frames=4000",
     "eval.episodes=4",
     "eval.oracle_episodes=0",
+    "report_reps=20",
 ]
 
 
 def results(root):
-    """What a backend must not change: every run's metrics and evaluations, and the study's eval.csv."""
+    """What a backend must not change: every run's metrics and evaluations, the study's eval.csv and report."""
     found = {}
-    for run_dir in sorted(path for path in root.iterdir() if path.is_dir() and path.name != "episodes"):
+    for run_dir in sorted(path for path in root.iterdir() if (path / RunFiles.METRICS).is_file()):
         with open(run_dir / RunFiles.METRICS, newline="") as handle:  # timings (*_s) left out
             rows = [{k: v for k, v in row.items() if not k.endswith("_s")} for row in csv.DictReader(handle)]
         summary = json.loads((run_dir / RunFiles.SUMMARY).read_text())
@@ -44,6 +45,7 @@ def results(root):
                                                                    "final_eval")}
     with open(root / "eval.csv", newline="") as handle:
         found["eval.csv"] = [{k: v for k, v in row.items() if k != "run"} for row in csv.DictReader(handle)]
+    found["report"] = sorted(path.name for path in (root / "report").iterdir())
     return found
 
 
