@@ -1,8 +1,8 @@
 """Reruns one of the paper's studies from one command: every method, several seeds, one evaluation.
 
-    python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II (~10 min / seed)
-    python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I (hours: run it in the background)
-    python recipes/study.py acc_sensitivity seeds=0,1,2,3,4   # lambda (reward / sigma_J units) and proxy vs PPO
+    python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II; 10 seeds (~10 min / seed)
+    python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I; 10 seeds (hours: run it in the background)
+    python recipes/study.py acc_sensitivity           # lambda (reward / sigma_J units) and proxy vs PPO; 5 seeds
     python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
     python recipes/study.py acc backend=pool workers=2                # 2 runs at once on this machine
@@ -29,7 +29,7 @@ The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare P
 ``lambda`` = 0.1, 1, 10 in reward units and in ``sigma_J`` units and with each rank proxy
 (``srpo-lam0.1sigma``, ``srpo-advantage``, ...; see ``torchrl_srpo/training/studies.py``).
 
-Options: ``seeds`` (comma list, default ``0,1,2``), ``methods`` (comma list, default all of the study's),
+Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
@@ -73,7 +73,7 @@ from torchrl_srpo.training.study_backends import (
     run_grid,
 )
 
-OPTIONS = {"seeds": "0,1,2", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
+OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
            "render_episodes": "1", "video_format": "mp4", "report_reps": str(DEFAULT_REPS), **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
@@ -97,7 +97,8 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]
         else:
             raise ConfigError(f"unknown option '{key}'; options: {sorted(OPTIONS)} or dotted recipe keys")
     try:
-        options["seeds"] = [int(s) for s in options["seeds"].split(",")]
+        options["seeds"] = ([int(s) for s in options["seeds"].split(",")] if options["seeds"]
+                            else list(STUDIES[names[0]].seeds))
         int(options["episodes"]), int(options["oracle_episodes"]), int(options["render_episodes"])
         options["report_reps"] = int(options["report_reps"])
     except ValueError as err:

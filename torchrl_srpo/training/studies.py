@@ -70,6 +70,7 @@ class Study:
             default: the paper's five, :data:`METHODS`.
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
         evaluation: options of ``recipes/evaluate.py``.
+        seeds: the seeds a study runs unless told otherwise (``seeds=`` on the command line).
     """
 
     description: str
@@ -77,6 +78,7 @@ class Study:
     methods: Mapping[str, MethodSpec] = field(default_factory=lambda: dict(METHODS))
     overrides: tuple[str, ...] = ()
     evaluation: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = tuple(range(10))
 
 
 STUDIES: dict[str, Study] = {
@@ -91,7 +93,8 @@ STUDIES: dict[str, Study] = {
         "nominal and the adversarial test env",
         env="highway",
         # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
-        overrides=("env.num_envs=64", "collector.total_frames=300000"),
+        # 50k frames: every method has settled on ending the episode within 2 steps by then (docs/results/)
+        overrides=("env.num_envs=64", "collector.total_frames=50000"),
     ),
     "acc_sensitivity": Study(
         "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
@@ -100,13 +103,15 @@ STUDIES: dict[str, Study] = {
         methods=sensitivity_methods(),
         overrides=("collector.total_frames=150000",),
         evaluation=("conditions=all",),
+        seeds=tuple(range(5)),
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "
         "evaluated on highway-env",
         env="highway",
         methods=sensitivity_methods(),
-        overrides=("env.num_envs=64", "collector.total_frames=100000"),
+        overrides=("env.num_envs=64", "collector.total_frames=50000"),
+        seeds=tuple(range(5)),
     ),
 }
 
