@@ -50,10 +50,6 @@ runs in training at their next safe point, each with a checkpoint; the same comm
 """
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
-
 import sys
 from pathlib import Path
 from typing import Sequence

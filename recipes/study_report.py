@@ -18,17 +18,14 @@ replications, default 2000), ``seed`` (of the bootstrap and the permutations, de
 """
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-os.environ.setdefault("MPLBACKEND", "Agg")  # figures are written to files, never shown
-
-from torchrl_srpo.eval.statistics import DEFAULT_REPS  # noqa: E402
-from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, write_study_report  # noqa: E402
-from torchrl_srpo.training.config import ConfigError  # noqa: E402
-from torchrl_srpo.training.run import run_cli  # noqa: E402
+from torchrl_srpo.eval.statistics import DEFAULT_REPS
+from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, write_study_report
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import run_cli
 
 OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD}
 USAGE = "python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>]"
