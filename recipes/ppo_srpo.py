@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
         actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device,
                                                       encoder=make_observation_encoder(cfg.env))
-        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma, critic=critic,
+                                                gae_lambda=cfg.ppo.gae_lambda)
         loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
         train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward

@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device, encoder=encoder)
         adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device,
                                                                            encoder=encoder)
-        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
+        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma, critic=critic,
+                                                gae_lambda=cfg.ppo.gae_lambda)
         players = {
             "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),
             "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,

@@ -166,3 +166,20 @@ def test_advantage_relative_clip_in_the_recipe(tmp_path):
     rows = read_rows(tmp_path / "clip")
     # batch 2 is clipped to 0.05 x |A| of batch 1, which is <= (running |A| after batch 2) / 0.9
     assert 0 < float(rows[1]["srpo_shaping_abs"]) <= 0.05 * float(credit["advantage_scale"]) / 0.9 + 1e-6
+
+
+def test_advantage_proxy_ranks_by_the_env_reward_advantage(tmp_path):
+    """srpo.proxy=advantage: GAE of the env reward runs before the shaping (it would otherwise find no advantage)."""
+    summary = ppo_srpo.main(["srpo.proxy=advantage", "env.num_envs=4", "env.acc.horizon=50",
+                             "collector.total_frames=400", "eval.episodes=4", "eval.oracle_episodes=0",
+                             "run.progress=false", f"run.root={tmp_path}", "run.name=advantage"])
+    assert summary["frames"] == 400
+    rows = read_rows(tmp_path / "advantage")
+    assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)
+
+
+def test_sac_refuses_the_advantage_proxy():
+    from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
+
+    with pytest.raises(ConfigError, match="srpo.proxy.*SAC does not estimate"):
+        load_config(SACTrainConfig, ROOT / "recipes" / "configs" / "sac_srpo.yaml", ["srpo.proxy=advantage"])

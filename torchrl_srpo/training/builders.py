@@ -19,11 +19,12 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, InitTracker, Transform, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
+from torchrl.objectives.value import GAE
 
 from torchrl_srpo.envs.acc import ACCEnv
 from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.training.config import to_dataclass
-from torchrl_srpo.transforms import ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
+from torchrl_srpo.transforms import AdvantageEstimate, ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 
 __all__ = [
@@ -240,8 +241,12 @@ def _credit_arguments(srpo_cfg: Any, reference: ReferencePolicy, gamma: float) -
     }
 
 
-def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
+def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, *, critic: nn.Module | None = None,
+              gae_lambda: float = 0.95):
     """The SRPO shaping chain and its reference policy, or ``(None, None)`` when disabled.
+
+    With ``srpo.proxy=advantage`` the chain starts with an :class:`AdvantageEstimate`: GAE of the
+    env reward under ``critic`` (required then), which the rank proxy reads.
 
     ``J_ref`` is taken from the batch that made the reference (Algorithm 1); the reference's
     optional evaluation rollouts (``ReferencePolicy(eval_env=...)``) are not used by the recipes.
@@ -256,7 +261,13 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
     if not srpo_cfg.enabled:
         return None, None
     reference = _make_reference(srpo_cfg, actor, gamma)
+    proxy = []
+    if srpo_cfg.proxy == "advantage":
+        if critic is None:
+            raise ValueError("srpo.proxy=advantage ranks steps by an advantage: make_srpo needs the critic")
+        proxy = [AdvantageEstimate(GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic))]
     shaping = Compose(
+        *proxy,
         _make_score(srpo_cfg, reference, gamma),
         RankCreditAssignment(
             **_credit_arguments(srpo_cfg, reference, gamma),

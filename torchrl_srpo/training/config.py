@@ -403,6 +403,8 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     if c.get("num_threads") is not None:
         _check(c.num_threads >= 1, "num_threads", c.num_threads, "must be >= 1 or null (torch's default)")
     if "sac" in c:
+        _check(c.srpo.proxy != "advantage", "srpo.proxy", c.srpo.proxy,
+               "ranks by an advantage, which SAC does not estimate: use reward or return_to_go")
         _check(not c.get("compile", False), "compile", c.get("compile"),
                "is for the PPO recipes: compiling SACLoss does not pay off (benchmarks/bench_updates.py)")
         s = c.sac

@@ -4,12 +4,14 @@ from __future__ import annotations
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import TrajectorySegments, segment_batch
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
+from torchrl_srpo.transforms.advantage import AdvantageEstimate
 from torchrl_srpo.transforms.bounds import BoundsShaping
 from torchrl_srpo.transforms.probe import ProbeScoreShaping
 from torchrl_srpo.transforms.rank_credit import RankCreditAssignment, average_ranks, rank_weights
 from torchrl_srpo.transforms.self_reflection import ReturnReference, SelfReflectionScore
 
 __all__ = [
+    "AdvantageEstimate",
     "AdversarialPerturbation",
     "BoundsShaping",
     "ProbeScoreShaping",
