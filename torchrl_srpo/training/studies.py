@@ -95,6 +95,7 @@ STUDIES: dict[str, Study] = {
         # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
         # 50k frames: every method has settled on ending the episode within 2 steps by then (docs/results/)
         overrides=("env.num_envs=64", "collector.total_frames=50000"),
+        evaluation=("highway_episodes=50",),  # the issue's >= 50 highway-env episodes per policy and test env
     ),
     "acc_sensitivity": Study(
         "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
@@ -111,6 +112,7 @@ STUDIES: dict[str, Study] = {
         env="highway",
         methods=sensitivity_methods(),
         overrides=("env.num_envs=64", "collector.total_frames=50000"),
+        evaluation=("highway_episodes=50",),
         seeds=tuple(range(5)),
     ),
 }
