@@ -310,3 +310,17 @@ def test_cli_regenerates_the_report(tmp_path, capsys):
     assert "PPO vs PPO+SRPO" in written[0].read_text()  # e.g. a sensitivity study: every setting against PPO
     with pytest.raises(ConfigError, match="reference = 'DQN': no such method"):
         study_report.main([str(folder), "reference=DQN"])
+
+
+def test_shaping_scale_compares_the_shaping_with_the_advantage(tmp_path):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1))
+    for seed, shaping in ((0, 0.01), (1, 0.03)):  # SRPO's |lambda g w| against |A| = 1: 1 % and 3 %
+        write_rows(folder / f"srpo-seed{seed}" / "metrics.csv", [
+            {"iteration": i, "frames": 1000 * i, "episode_return": -50.0, "srpo_shaping_abs": shaping,
+             "advantage_abs": 1.0} for i in range(1, 5)])
+    write_study_report(folder, reps=20)
+    rows = read_stats(folder / "report" / "shaping_scale.csv")
+    assert [r["method"] for r in rows] == ["PPO+SRPO"]  # PPO and SAC log no shaping
+    assert float(rows[0]["ratio_median"]) == pytest.approx(0.02) and float(rows[0]["ratio_max"]) == pytest.approx(0.03)
+    section = (folder / "report" / "report.md").read_text().split("## Shaping scale")[1]
+    assert "| PPO+SRPO | 2 | 0.0200 | [0.0100, 0.0300] | yes |" in section

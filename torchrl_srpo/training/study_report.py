@@ -282,22 +282,60 @@ def _build_table(spec: TableSpec, rows: list[dict[str, str]], methods: list[str]
     return table if table.scores else None
 
 
-def _training_curves(study_dir: Path, rows: list[dict[str, str]], env: str,
-                     methods: list[str]) -> dict[str, list[tuple[list[float], list[float]]]]:
-    curves: dict[str, list[tuple[list[float], list[float]]]] = {}
+def _run_metrics(study_dir: Path, rows: list[dict[str, str]], env: str,
+                 methods: list[str]) -> dict[str, list[list[dict[str, str]]]]:
+    """Each method's runs' ``metrics.csv`` rows (by seed), found next to ``eval.csv`` or at the logged path."""
+    logs: dict[str, list[list[dict[str, str]]]] = {}
     for method in methods:
         runs = sorted({(int(r[SEED]), r[RUN]) for r in rows if r[METHOD] == method and r[ENV] == env})
         for _, run in runs:
             candidates = [study_dir / Path(run).name / RunFiles.METRICS, Path(run) / RunFiles.METRICS]
             path = next((p for p in candidates if p.is_file()), None)
-            if path is None:
-                continue
-            with open(path, newline="") as handle:
-                logged = list(csv.DictReader(handle))
+            if path is not None:
+                with open(path, newline="") as handle:
+                    logs.setdefault(method, []).append(list(csv.DictReader(handle)))
+    return logs
+
+
+def _training_curves(logs: Mapping[str, list[list[dict[str, str]]]]) -> dict[str, list[tuple[list[float], list[float]]]]:
+    curves: dict[str, list[tuple[list[float], list[float]]]] = {}
+    for method, runs in logs.items():
+        for logged in runs:
             if logged and FRAMES in logged[0] and EPISODE_RETURN in logged[0]:
                 curves.setdefault(method, []).append(([_value(r, FRAMES) for r in logged],
                                                       [_value(r, EPISODE_RETURN) for r in logged]))
     return curves
+
+
+SHAPING_KEY, ADVANTAGE_KEY = "srpo_shaping_abs", "advantage_abs"  # metrics.csv: mean |lambda g w|, mean |A|
+SHAPING_NEGLIGIBLE = 0.05  # below this fraction of |A| a run's shaping is "too small to matter"
+
+
+def _shaping_scale(logs: Mapping[str, list[list[dict[str, str]]]]) -> list[dict[str, Any]]:
+    """Per method: mean per-step ``|lambda g w|`` over training against the mean per-step ``|A|``."""
+    out = []
+    for method, runs in logs.items():
+        ratios = []
+        for logged in runs:
+            if logged and SHAPING_KEY in logged[0] and ADVANTAGE_KEY in logged[0]:
+                shaping = np.nanmean([_value(r, SHAPING_KEY) for r in logged])
+                advantage = np.nanmean([_value(r, ADVANTAGE_KEY) for r in logged])
+                ratios.append(shaping / advantage if advantage > 0 else float("nan"))
+        if ratios:
+            ratios = np.asarray(ratios)
+            out.append({"method": method, "runs": len(ratios), "ratio_median": float(np.nanmedian(ratios)),
+                        "ratio_min": float(np.nanmin(ratios)), "ratio_max": float(np.nanmax(ratios))})
+    return out
+
+
+def _shaping_section(scale: list[dict[str, Any]]) -> list[str]:
+    body = [[r["method"], str(r["runs"]), _fmt(r["ratio_median"]), f"[{_fmt(r['ratio_min'])}, {_fmt(r['ratio_max'])}]",
+             "yes" if r["ratio_max"] < SHAPING_NEGLIGIBLE else "no"] for r in scale]
+    return ["## Shaping scale: per-step |λ g w| against the per-step advantage |A|", "",
+            f"Per run: the mean over training of `{SHAPING_KEY}` (mean |shaped − env reward| per step) divided by "
+            f"the mean of `{ADVANTAGE_KEY}` (mean |A| per step, before PPO's normalisation), from `metrics.csv`. "
+            f"'Negligible' = below {SHAPING_NEGLIGIBLE:.0%} of |A| in every run.", "",
+            *_markdown_table(["method", "runs", "median ratio", "[min, max]", "negligible"], body), ""]
 
 
 # ---------------------------------------------------------------------------------------- statistics
@@ -410,9 +448,9 @@ def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
     return rows
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+def _write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str] = STATS_COLUMNS) -> Path:
     with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=STATS_COLUMNS, restval="")
+        writer = csv.DictWriter(handle, fieldnames=list(columns), restval="")
         writer.writeheader()
         writer.writerows(rows)
     return path
@@ -687,7 +725,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         tables = [t for t in (_build_table(spec, rows, methods) for spec in TABLES[env]) if t is not None]
         first_table = first_table or (tables[0] if tables else None)
         _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
-        run_curves = _training_curves(study_dir, rows, env, methods)
+        logs = _run_metrics(study_dir, rows, env, methods)
+        run_curves = _training_curves(logs)
+        scale = _shaping_scale(logs)
         curves = sample_efficiency(run_curves, estimator=CURVE_ESTIMATOR, reps=reps, seed=seed) if run_curves else {}
         sections += [f"## {CURVE_SOURCE[env]} — {env}: training episode return", "", provenance, ""]
         if curves:
@@ -712,6 +752,10 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                 figures.append(_plot_profiles(stats, colors, reps, seed, out / f"profile_{name}.png"))
             written += figures
             sections += _table_section(stats, provenance, figures)
+        if scale:
+            name = "shaping_scale.csv" if len(envs) == 1 else f"{env}_shaping_scale.csv"
+            written.append(_write_csv(out / name, scale, columns=list(scale[0])))
+            sections += _shaping_section(scale)
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
     title = f"# Statistics of the study in `{study_dir.name}`: {reference} against each other method"
     report = out / REPORT_FILE
