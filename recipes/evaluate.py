@@ -45,7 +45,7 @@ from tqdm import tqdm
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
 from torchrl_srpo.training.checkpoints import LoadedRun, load_run
-from torchrl_srpo.training.config import ConfigError, to_dataclass
+from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
 from torchrl_srpo.training.run import run_cli
 
 OPTIONS: dict[str, Any] = {
@@ -74,26 +74,8 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
         >>> parse_arguments(["runs/a", "episodes=8"])[1]["episodes"]
         8
     """
-    run_dirs, options = [], dict(OPTIONS)
-    for item in argv:
-        if "=" not in item:
-            run_dirs.append(Path(item))
-            continue
-        key, value = item.split("=", 1)
-        if key not in OPTIONS:
-            raise ConfigError(f"option '{key}' is unknown; known options: {', '.join(OPTIONS)}")
-        default = OPTIONS[key]
-        if isinstance(default, bool):
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise ConfigError(f"option '{key}' = {value!r}: must be true or false")
-            options[key] = value.lower() in ("true", "1")
-        elif isinstance(default, int):
-            try:
-                options[key] = int(value.replace("_", ""))
-            except ValueError:
-                raise ConfigError(f"option '{key}' = {value!r}: must be an integer") from None
-        else:
-            options[key] = value
+    words, options = parse_options(argv, OPTIONS)
+    run_dirs = [Path(word) for word in words]
     if not run_dirs:
         raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
     for key in ("episodes", "highway_episodes"):

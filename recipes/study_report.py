@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 from torchrl_srpo.eval.statistics import DEFAULT_REPS
 from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, write_study_report
-from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
 OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD}
@@ -41,21 +41,8 @@ def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
         >>> parse_arguments(["studies/acc", "reps=100"])[1]["reps"]
         100
     """
-    folders, options = [], dict(OPTIONS)
-    for item in argv:
-        if "=" not in item:
-            folders.append(Path(item))
-            continue
-        key, value = item.split("=", 1)
-        if key not in OPTIONS:
-            raise ConfigError(f"option '{key}' is unknown; known options: {', '.join(OPTIONS)}")
-        if isinstance(OPTIONS[key], int):
-            try:
-                options[key] = int(value.replace("_", ""))
-            except ValueError:
-                raise ConfigError(f"option '{key}' = {value!r}: must be an integer") from None
-        else:
-            options[key] = value
+    words, options = parse_options(argv, OPTIONS)
+    folders = [Path(word) for word in words]
     if len(folders) != 1:
         raise ConfigError(f"name one study folder ({USAGE}); got {[str(f) for f in folders] or 'none'}")
     if options["reps"] < 1:

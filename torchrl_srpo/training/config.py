@@ -16,7 +16,7 @@ import importlib.util
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence, TypeVar
+from typing import Any, Mapping, Optional, Sequence, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -41,6 +41,7 @@ __all__ = [
     "SACConfig",
     "SACTrainConfig",
     "SRPOConfig",
+    "parse_options",
     "TrainConfig",
     "load_config",
     "validate_config",
@@ -544,3 +545,46 @@ def to_dataclass(node: Any) -> Any:
     """A config node as its dataclass instance (e.g. ``cfg.env.acc`` -> :class:`ACCConfig`)."""
     obj = OmegaConf.to_object(node) if isinstance(node, DictConfig) else node
     return dataclasses.replace(obj) if dataclasses.is_dataclass(obj) else obj
+
+
+def parse_options(argv: Sequence[str], defaults: Mapping[str, Any]) -> tuple[list[str], dict[str, Any]]:
+    """Splits a script's command line into positional words and ``key=value`` options.
+
+    Each option takes the type of its default (``bool``: true/false/1/0; ``int``: digits, ``_``
+    allowed; anything else: the string as given).
+
+    Args:
+        argv: the command line, without the program.
+        defaults: every known option and its default value.
+
+    Returns:
+        ``(positional, options)``: the words without ``=``, and ``defaults`` updated by ``argv``.
+
+    Raises:
+        ConfigError: an unknown option or a value of the wrong type, naming it.
+
+    Examples:
+        >>> parse_options(["runs/a", "episodes=1_000", "progress=false"], {"episodes": 64, "progress": True})
+        (['runs/a'], {'episodes': 1000, 'progress': False})
+    """
+    positional, options = [], dict(defaults)
+    for item in argv:
+        if "=" not in item:
+            positional.append(item)
+            continue
+        key, value = item.split("=", 1)
+        if key not in defaults:
+            raise ConfigError(f"option '{key}' is unknown; known options: {', '.join(defaults)}")
+        default = defaults[key]
+        if isinstance(default, bool):
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ConfigError(f"option '{key}' = {value!r}: must be true or false")
+            options[key] = value.lower() in ("true", "1")
+        elif isinstance(default, int):
+            try:
+                options[key] = int(value.replace("_", ""))
+            except ValueError:
+                raise ConfigError(f"option '{key}' = {value!r}: must be an integer") from None
+        else:
+            options[key] = value
+    return positional, options
