@@ -108,12 +108,12 @@ def make_observation_encoder(env_cfg) -> EgoRelativeKinematics | None:
     """
     choice = env_cfg.observation_encoder
     if choice not in ENCODERS:
-        raise ValueError(f"env.observation_encoder: unknown encoder '{choice}'; choose one of {list(ENCODERS)}")
+        raise ValueError(f"'env.observation_encoder' = {choice!r}: must be one of {list(ENCODERS)}")
     if choice == "auto":
         choice = "ego_relative" if env_cfg.name == "highway" else "none"
     if choice == "none":
         return None
     if env_cfg.name != "highway":
-        raise ValueError(f"env.observation_encoder={choice} reads highway's Kinematics observation; "
-                         f"env.name={env_cfg.name} has none")
+        raise ValueError(f"'env.observation_encoder' = {choice!r}: reads highway's Kinematics observation: "
+                         f"it needs env.name=highway")
     return EgoRelativeKinematics(int(env_cfg.highway.observed_vehicles))

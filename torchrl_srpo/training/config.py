@@ -24,7 +24,7 @@ import torch
 
 from torchrl_srpo.envs._acc_dynamics import ACCConfig
 from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.modules.encoders import ENCODERS
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
 from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES
 
@@ -378,10 +378,10 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     _check(0 <= c.seed <= MAX_SEED, "seed", c.seed, f"must be in [0, {MAX_SEED}]")
     _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
     _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")
-    _check(c.env.observation_encoder in ENCODERS, "env.observation_encoder", c.env.observation_encoder,
-           f"must be one of {list(ENCODERS)}")
-    _check(c.env.observation_encoder in ("auto", "none") or c.env.name == "highway", "env.observation_encoder",
-           c.env.observation_encoder, "reads highway's Kinematics observation: it needs env.name=highway")
+    try:  # the networks' encoder is built (cheaply: it has no parameters) by the function that checks its key
+        make_observation_encoder(c.env)
+    except ValueError as err:
+        raise ConfigError(f"config key {err}") from None
     _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")
     if c.collector.rollout_steps is not None:
         _check(c.collector.rollout_steps >= 1, "collector.rollout_steps", c.collector.rollout_steps, "must be >= 1")
