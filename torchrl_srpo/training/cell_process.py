@@ -20,13 +20,29 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable, Optional
 
-__all__ = ["CellProcess", "GridCell", "run_cell_task"]
+__all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task"]
 
 # The names of RunFiles.SUMMARY and its checkpoints (tests/test_study_backends.py checks they match).
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILES = ("checkpoint.pt", "checkpoint.prev.pt")
 
 LineWriter = Callable[[str, bool], None]
+
+
+def run_action(run_dir: str | Path) -> str:
+    """What a study does with a run directory now: ``"skip"`` (it has a summary: finished),
+    ``"resume"`` (it has a checkpoint) or ``"train"`` (nothing resumable: trained afresh).
+
+    Examples:
+        >>> run_action("no/such/run")
+        'train'
+    """
+    run_dir = Path(run_dir)
+    if (run_dir / SUMMARY_FILE).is_file():
+        return "skip"
+    if any((run_dir / name).is_file() for name in CHECKPOINT_FILES):
+        return "resume"
+    return "train"
 """``(line, is_stderr) -> None``: where a cell's output lines go."""
 
 
@@ -67,12 +83,8 @@ class GridCell:
 
     def current_command(self) -> Optional[list[str]]:
         """What to run now: ``None`` if the run has finished, the resume command once it has a checkpoint."""
-        run_dir = Path(self.cwd, self.run_dir)
-        if (run_dir / SUMMARY_FILE).is_file():
-            return None
-        if any((run_dir / name).is_file() for name in CHECKPOINT_FILES):
-            return self.resume_command
-        return self.command
+        action = run_action(Path(self.cwd, self.run_dir))
+        return None if action == "skip" else self.resume_command if action == "resume" else self.command
 
 
 class CellProcess:

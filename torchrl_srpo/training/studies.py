@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from torchrl_srpo.training.cell_process import run_action
 from torchrl_srpo.training.recipes import get_recipe
 from torchrl_srpo.training.run import RunFiles
 
@@ -157,9 +158,10 @@ def plan_runs(
         for method in methods:
             spec = study.methods[method]
             run_dir = root / f"{method}-seed{seed}"
-            if (run_dir / RunFiles.SUMMARY).is_file():
+            action = run_action(run_dir)
+            if action == "skip":
                 plans.append(RunPlan(method, seed, run_dir, "skip"))
-            elif (run_dir / RunFiles.CHECKPOINT).is_file() or (run_dir / RunFiles.PREVIOUS_CHECKPOINT).is_file():
+            elif action == "resume":
                 plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir)))
             else:
                 argv = [
