@@ -138,13 +138,14 @@ class NoiseTable:
 
 def lane_keeping_action(observation: np.ndarray, config: HighwayConfig, target_speed: float = 27.0) -> np.ndarray:
     """A simple lane-keeping controller on the (unnormalised) observation: steer to the
-    nearest lane centre, accelerate towards ``target_speed``; ``[2]`` float32 in [-1, 1]."""
-    ego = np.asarray(observation, dtype=np.float64).reshape(-1, 4)[0]
-    lane_y = round(ego[1] / sim.LANE_WIDTH) * sim.LANE_WIDTH
-    steering = -0.02 * (ego[1] - lane_y) - 0.05 * ego[3]
-    acceleration = 0.5 * (target_speed - ego[2])
-    action = [acceleration / config.acceleration_limit, steering / config.steering_limit]
-    return np.clip(np.asarray(action, dtype=np.float32), -1, 1)
+    nearest lane centre, accelerate towards ``target_speed``; ``[2]`` float32 in [-1, 1].
+
+    One observation through :func:`~torchrl_srpo.eval.highway_controllers.lane_keeping_policy`.
+    """
+    from torchrl_srpo.eval.highway_controllers import lane_keeping_policy  # eval builds on envs: lazily
+
+    td = TensorDict({"observation": torch.as_tensor(np.asarray(observation, dtype=np.float64))}, [])
+    return lane_keeping_policy(config, target_speed)(td)["action"].numpy()
 
 
 @dataclass

@@ -13,12 +13,10 @@ from collections.abc import Callable
 import torch
 from tensordict import NestedKey, TensorDictBase
 
+from torchrl_srpo.envs._highway_batched_sim import LANE_WIDTH, VEHICLE_LENGTH
 from torchrl_srpo.envs._highway_config import HighwayConfig
 
 __all__ = ["REFERENCE_CONTROLLERS", "idm_policy", "lane_keeping_policy", "road_exit_policy"]
-
-LANE_WIDTH = 4.0
-VEHICLE_LENGTH = 5.0
 
 
 def _ego_and_others(td: TensorDictBase, observation_key: NestedKey) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,7 +42,8 @@ def lane_keeping_policy(
 ) -> Callable[[TensorDictBase], TensorDictBase]:
     """Steer to the nearest lane centre, accelerate towards ``target_speed``; ignores traffic.
 
-    The alignment tests' controller (``highway_alignment.lane_keeping_action``), batched.
+    The alignment tests' controller (``highway_alignment.lane_keeping_action`` runs it on one
+    highway-env observation).
 
     Examples:
         >>> policy = lane_keeping_policy()
