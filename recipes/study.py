@@ -13,7 +13,8 @@ Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping abl
 defaults (``recipes/configs/``), as its own process (the script the recipe registry names, so
 its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
-the study. Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
+the study (each resume gets the command's overrides again: a larger ``collector.total_frames``
+extends finished runs, and a change to what a run was trained with is refused before training). Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
 ``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
 to ``training_curves.png`` (mean ± std over seeds). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC

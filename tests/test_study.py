@@ -48,6 +48,26 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     assert (root / "ppo-seed0" / "summary.json").is_file()
     assert len(json.loads((root / "study.json").read_text())["invocations"]) == 2  # each command recorded
 
+    # a larger budget reaches every run, the finished ones included
+    more = [a.replace("collector.total_frames=400", "collector.total_frames=800") for a in argv]
+    capsys.readouterr()
+    study.main(more)
+    out = capsys.readouterr().out
+    assert "srpo-seed0 (resume)" in out and "ppo-seed0 (resume)" in out
+    for run in ("srpo-seed0", "ppo-seed0"):
+        assert json.loads((root / run / "summary.json").read_text())["frames"] >= 800
+    assert list((root / "srpo-seed0").glob("summary_at_iteration_*.json"))  # the earlier end, kept aside
+    capsys.readouterr()
+    study.main(more)
+    assert "srpo-seed0 (skip)" in capsys.readouterr().out
+
+    # a change to what was trained is refused before anything is written, naming the run and the key
+    changed = [a.replace("env.num_envs=4", "env.num_envs=8") for a in more]
+    files = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
+    with pytest.raises(ConfigError, match=r"env.num_envs=8 \(trained with 4\).*srpo-seed0.*another root="):
+        study.main(changed)
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()} == files
+
 
 @pytest.mark.parametrize("argv, match", [
     (["carla"], "one study"),

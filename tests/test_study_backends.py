@@ -4,7 +4,9 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pickle
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -163,3 +165,50 @@ def test_a_cell_larger_than_every_ray_node_is_refused(tmp_path, local_ray):
 def test_cell_process_knows_the_run_file_names():
     assert cell_process.SUMMARY_FILE == RunFiles.SUMMARY
     assert cell_process.CHECKPOINT_FILES == (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT)
+    assert cell_process.LOCK_FILE == RunFiles.LOCK
+
+
+def test_a_retried_cell_waits_for_the_previous_attempt_to_release_the_run(tmp_path):
+    import fcntl
+
+    run_dir = tmp_path / "ppo-seed0"
+    run_dir.mkdir()
+    held = open(run_dir / RunFiles.LOCK, "a+")
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the lost attempt's recipe process holds it
+    with pytest.raises(TimeoutError, match="ppo-seed0.*in use"):
+        cell_process.wait_for_run_lock(run_dir, timeout=0.3, poll=0.05)
+    release = threading.Timer(0.5, lambda: fcntl.flock(held, fcntl.LOCK_UN))
+    release.start()
+    lines = []
+    started = time.monotonic()
+    cell = GridCell("ppo-seed0", "ppo-seed0", [sys.executable, "-c", "print('trained')"], [], cwd=str(tmp_path))
+    process = cell_process.CellProcess(cell, write_line=lambda line, is_stderr: lines.append(line), lock_timeout=30)
+    assert process.wait() == 0 and time.monotonic() - started >= 0.4
+    assert lines[0].startswith("waiting for the process still writing") and lines[-1] == "[ppo-seed0] trained"
+    held.close()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_killed_ray_worker_stops_its_recipe_process(tmp_path):
+    """SIGKILL of the process running a cell's task reaches the recipe as SIGTERM (its safe stop)."""
+    recipe = tmp_path / "recipe.py"
+    recipe.write_text(
+        "import os, signal, sys, time\n"
+        "signal.signal(signal.SIGTERM, lambda *a: (open(sys.argv[1], 'w').write('stopped'), sys.exit(143)))\n"
+        "open(sys.argv[2], 'w').write(str(os.getpid()))\n"
+        "time.sleep(60)\n"
+    )
+    stopped, pid_file = tmp_path / "stopped", tmp_path / "pid"
+    cell = GridCell("c", "c", [sys.executable, str(recipe), str(stopped), str(pid_file)], [], cwd=str(tmp_path))
+    worker = subprocess.Popen([sys.executable, "-c", (
+        "import pickle, sys; from torchrl_srpo.training.cell_process import run_cell_task; "
+        "run_cell_task(pickle.loads(bytes.fromhex(sys.argv[1])))"), pickle.dumps(cell).hex()])
+    deadline = time.monotonic() + 60
+    while not pid_file.is_file() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert pid_file.is_file(), "the recipe process did not start"
+    worker.kill()
+    worker.wait()
+    while not stopped.is_file() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert stopped.read_text() == "stopped"

@@ -11,38 +11,96 @@ pickled copy of it, so the worker never imports torch (the recipe's process does
 """
 from __future__ import annotations
 
+import ctypes
+import fcntl
+import json
 import os
 import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable, Optional
 
-__all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task"]
+__all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task", "wait_for_run_lock"]
 
-# The names of RunFiles.SUMMARY and its checkpoints (tests/test_study_backends.py checks they match).
+# The names of RunFiles.SUMMARY, its checkpoints and its lock (tests/test_study_backends.py checks they match).
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILES = ("checkpoint.pt", "checkpoint.prev.pt")
+LOCK_FILE = ".lock"
 
 LineWriter = Callable[[str, bool], None]
 
 
-def run_action(run_dir: str | Path) -> str:
-    """What a study does with a run directory now: ``"skip"`` (it has a summary: finished),
-    ``"resume"`` (it has a checkpoint) or ``"train"`` (nothing resumable: trained afresh).
+def run_action(run_dir: str | Path, total_frames: Optional[int] = None) -> str:
+    """What a study does with a run directory now: ``"skip"`` (finished), ``"resume"`` (it has
+    a checkpoint) or ``"train"`` (nothing resumable: trained afresh).
+
+    A run is finished when it has a summary that covers ``total_frames`` (any summary when
+    ``None``); a finished run asked for more frames is resumed, which extends it.
 
     Examples:
         >>> run_action("no/such/run")
         'train'
     """
     run_dir = Path(run_dir)
-    if (run_dir / SUMMARY_FILE).is_file():
+    summary = run_dir / SUMMARY_FILE
+    has_checkpoint = any((run_dir / name).is_file() for name in CHECKPOINT_FILES)
+    if summary.is_file() and (total_frames is None or not has_checkpoint or _trained_frames(summary) >= total_frames):
         return "skip"
-    if any((run_dir / name).is_file() for name in CHECKPOINT_FILES):
-        return "resume"
-    return "train"
+    return "resume" if has_checkpoint else "train"
+
+
+def _trained_frames(summary: Path) -> int:
+    try:
+        return int(json.loads(summary.read_text())["frames"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise RuntimeError(f"'{summary}' is not a run summary with its 'frames' ({err})") from None
+
+
+def wait_for_run_lock(run_dir: str | Path, timeout: float = 600.0, poll: float = 1.0,
+                      write_line: Optional[LineWriter] = None) -> None:
+    """Waits until no process holds the run directory's lock (``RunFiles.LOCK``).
+
+    A retried Ray task can start while the recipe process of the lost attempt is still saving
+    its last checkpoint; the retry waits for it instead of failing on a folder "in use".
+
+    Raises:
+        TimeoutError: the lock is still held after ``timeout`` seconds, naming the folder.
+    """
+    path = Path(run_dir, LOCK_FILE)
+    if not path.is_file():
+        return
+    deadline, told = time.monotonic() + timeout, False
+    with open(path, "a") as handle:
+        while True:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"'{run_dir}' is still in use by another process after {timeout:.0f} s") from None
+                if not told and write_line is not None:
+                    write_line(f"waiting for the process still writing '{run_dir}' to stop", True)
+                    told = True
+                time.sleep(poll)
+            else:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+                return
+
+
+def _terminate_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: the child gets SIGTERM (a checkpoint at its next safe point) when its parent dies."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+_PR_SET_PDEATHSIG = 1
+
+
 """``(line, is_stderr) -> None``: where a cell's output lines go."""
 
 
@@ -58,6 +116,8 @@ class GridCell:
         cwd: the folder the command runs in.
         num_cpus: the CPUs the run uses (what a Ray task reserves).
         num_gpus: the GPUs the run uses.
+        total_frames: the frames the study asks of the run: a finished run with fewer is
+            resumed (``None``: any finished run is left alone).
 
     Examples:
         >>> import tempfile
@@ -80,10 +140,11 @@ class GridCell:
     cwd: str
     num_cpus: float = 1.0
     num_gpus: float = 0.0
+    total_frames: Optional[int] = None
 
     def current_command(self) -> Optional[list[str]]:
         """What to run now: ``None`` if the run has finished, the resume command once it has a checkpoint."""
-        action = run_action(Path(self.cwd, self.run_dir))
+        action = run_action(Path(self.cwd, self.run_dir), self.total_frames)
         return None if action == "skip" else self.resume_command if action == "resume" else self.command
 
 
@@ -98,6 +159,11 @@ class CellProcess:
         cell: the cell.
         write_line: where its output lines go, prefixed ``[<name>]``; ``None``: the process
             writes to this process's stdout / stderr directly.
+        stop_with_parent: the recipe gets SIGTERM if this process dies (Linux), so a killed
+            Ray worker does not leave it training on, holding the run's lock.
+        lock_timeout: seconds to wait for the run's lock to be free (:func:`wait_for_run_lock`)
+            before deciding what to run, so that a retried Ray task does not race the process
+            of the attempt it replaces; 0: the recipe finds the folder in use and says so.
 
     Examples:
         >>> import tempfile
@@ -108,17 +174,21 @@ class CellProcess:
         0
     """
 
-    def __init__(self, cell: GridCell, write_line: Optional[LineWriter] = None) -> None:
+    def __init__(self, cell: GridCell, write_line: Optional[LineWriter] = None, stop_with_parent: bool = False,
+                 lock_timeout: float = 0.0) -> None:
         self.cell = cell
         self.process: Optional[subprocess.Popen] = None
         self._relays: list[threading.Thread] = []
+        if lock_timeout > 0:
+            wait_for_run_lock(Path(cell.cwd, cell.run_dir), lock_timeout, write_line=write_line or _print_line)
         command = cell.current_command()
         if command is None:  # finished since it was planned
             return
         pipe = subprocess.PIPE if write_line is not None else None
         env = dict(os.environ, PYTHONUNBUFFERED="1") if write_line is not None else None
         self.process = subprocess.Popen(command, cwd=cell.cwd, stdout=pipe, stderr=pipe, env=env, text=True,
-                                        errors="replace", start_new_session=True)
+                                        errors="replace", start_new_session=True,
+                                        preexec_fn=_terminate_with_parent if stop_with_parent and sys.platform == "linux" else None)
         if write_line is not None:
             for stream, is_stderr in ((self.process.stdout, False), (self.process.stderr, True)):
                 relay = threading.Thread(target=_relay_lines, args=(stream, f"[{cell.name}] ", is_stderr, write_line),
@@ -167,6 +237,9 @@ def _print_line(line: str, is_stderr: bool) -> None:
     print(line, file=sys.stderr if is_stderr else sys.stdout, flush=True)
 
 
+RETRY_LOCK_TIMEOUT = 600.0
+"""Seconds a Ray task waits for an earlier attempt's recipe process to release the run."""
+
 STOPPED_BEFORE_START = 128 + signal.SIGTERM
 """The status of a Ray task cancelled before its recipe started (as a recipe stopped by SIGTERM)."""
 
@@ -180,7 +253,7 @@ def run_cell_task(cell: GridCell) -> int:
     """
     process = None
     try:
-        process = CellProcess(cell, write_line=_print_line)
+        process = CellProcess(cell, write_line=_print_line, stop_with_parent=True, lock_timeout=RETRY_LOCK_TIMEOUT)
         while True:
             code = process.wait(timeout=0.25)
             if code is not None:

@@ -38,7 +38,7 @@ from torchrl_srpo.training.recipes import Recipe, get_recipe, read_run_config
 from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
 from torchrl_srpo.training.state import RunState
 
-__all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes"]
+__all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
 
 RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval",
                   "num_threads", "device", "compile", "eval.")
@@ -72,6 +72,42 @@ def config_changes(saved: Any, requested: Any) -> dict[str, list]:
 
 def _is_resumable(key: str) -> bool:
     return any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)
+
+
+def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Recipe, Any, dict[str, list]]:
+    """The config a resume of the run in ``path`` with ``overrides`` would train with, checked.
+
+    Only :data:`RESUMABLE_KEYS` may differ from the run's saved config; nothing is written.
+    A study calls it for every existing run before any training starts.
+
+    Args:
+        path: the run directory.
+        overrides: ``key=value`` overrides of the resume.
+
+    Returns:
+        ``(recipe, config, changes)``: the run's recipe, the resolved config (its ``resume``
+        set to ``path``) and ``{key: [saved, requested]}`` of what the resume changes.
+
+    Raises:
+        ConfigError: ``path`` is not a run directory, an override is bad, or it changes
+            what the run was trained with (naming the keys and both values).
+    """
+    path = Path(path)
+    if not (path / RunFiles.CONFIG).is_file():
+        raise ConfigError(f"resume: '{path}' is not a run directory (no {RunFiles.CONFIG})")
+    saved = read_run_config(path)
+    spec = get_recipe(saved.recipe)
+    cfg = load_config(spec.schema, path / RunFiles.CONFIG, [item for item in overrides if not item.startswith("resume=")])
+    cfg.resume = str(path)
+    changes = config_changes(saved, cfg)
+    refused = {key: change for key, change in changes.items() if not _is_resumable(key)}
+    if refused:
+        listed = ", ".join(f"{key}={new!r} (trained with {old!r})" for key, (old, new) in refused.items())
+        raise ConfigError(
+            f"resume: {listed} would change what '{path}' was trained with; a resume may only change "
+            f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
+            "start a new run (another run.name) to train with other values")
+    return spec, cfg, changes
 
 
 def _argv_value(argv: Sequence[str], key: str) -> str | None:
@@ -160,23 +196,10 @@ class Experiment:
 
     @classmethod
     def _resume(cls, path: Path, overrides: list[str], own: Recipe) -> Experiment | None:
-        if not (path / RunFiles.CONFIG).is_file():
-            raise ConfigError(f"resume: '{path}' is not a run directory (no {RunFiles.CONFIG})")
-        saved = read_run_config(path)
-        spec = get_recipe(saved.recipe)
+        spec, cfg, changes = resume_config(path, overrides)
         if spec.script != own.script:
             raise ConfigError(f"resume: '{path}' is a '{spec.name}' run: resume it with "
                               f"python recipes/{spec.script} resume={path}")
-        cfg = load_config(spec.schema, path / RunFiles.CONFIG, overrides)
-        cfg.resume = str(path)
-        changes = config_changes(saved, cfg)
-        refused = {key: change for key, change in changes.items() if not _is_resumable(key)}
-        if refused:
-            listed = ", ".join(f"{key}={new!r} (trained with {old!r})" for key, (old, new) in refused.items())
-            raise ConfigError(
-                f"resume: {listed} would change what '{path}' was trained with; a resume may only change "
-                f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
-                "start a new run (another run.name) to train with other values")
         if cfg.print_config:
             print(OmegaConf.to_yaml(cfg))
             return None
@@ -185,7 +208,7 @@ class Experiment:
             checkpoint = run.load_checkpoint()
             trained = checkpoint.get("config")
             if trained is not None:
-                mismatch = {k: v for k, v in config_changes(OmegaConf.create(trained), saved).items()
+                mismatch = {k: v for k, v in config_changes(OmegaConf.create(trained), cfg).items()
                             if not _is_resumable(k)}
                 if mismatch:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "

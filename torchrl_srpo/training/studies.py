@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from torchrl_srpo.training.cell_process import run_action
+from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.recipes import get_recipe
 from torchrl_srpo.training.run import RunFiles
 
@@ -129,6 +130,9 @@ class RunPlan:
         run_dir: where the run lives.
         action: ``"skip"`` (finished), ``"resume"`` (has a checkpoint) or ``"train"``.
         argv: the recipe's command line.
+        overrides: the study's ``key=value`` overrides of this run (the method's, the study's
+            and the command's); every resume of the run passes them again, so that e.g. a
+            larger ``collector.total_frames`` reaches a run that was interrupted or finished.
     """
 
     method: str
@@ -136,6 +140,7 @@ class RunPlan:
     run_dir: Path
     action: str
     argv: list[str] = field(default_factory=list)
+    overrides: list[str] = field(default_factory=list)
 
 
 def plan_runs(
@@ -144,7 +149,10 @@ def plan_runs(
     """The runs of a study and whether each is to be trained, resumed or skipped.
 
     A run directory without a checkpoint holds nothing resumable (the run died before its
-    first checkpoint): it is trained again (the recipe clears the leftovers).
+    first checkpoint): it is trained again (the recipe clears the leftovers). An existing
+    run is checked against the study's overrides here, before any training starts: a change
+    a resume may not make (:func:`~torchrl_srpo.training.experiment.resume_config`) is
+    refused, naming the run and the keys; a finished run asked for more frames is resumed.
 
     Args:
         study: the study.
@@ -152,17 +160,28 @@ def plan_runs(
         seeds: the seeds.
         methods: names in ``study.methods``.
         extra: ``key=value`` overrides for every method, after the study's own.
+
+    Raises:
+        ConfigError: an existing run was trained with other values than the study asks for.
     """
+    from torchrl_srpo.training.experiment import resume_config
+
     plans = []
     for seed in seeds:  # seed-major: an interrupted grid holds every method for its first seeds
         for method in methods:
-            spec = study.methods[method]
             run_dir = root / f"{method}-seed{seed}"
+            overrides = [*study.methods[method].overrides, *study.overrides, *extra]
             action = run_action(run_dir)
+            if action != "train":
+                try:
+                    _, cfg, _ = resume_config(run_dir, overrides)
+                except ConfigError as err:
+                    raise ConfigError(f"{err} (for a study: pass another root=)") from None
+                action = run_action(run_dir, cfg.collector.total_frames)
             if action == "skip":
-                plans.append(RunPlan(method, seed, run_dir, "skip"))
+                plans.append(RunPlan(method, seed, run_dir, "skip", overrides=overrides))
             elif action == "resume":
-                plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir)))
+                plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir, overrides), overrides))
             else:
                 argv = [
                     f"env.name={study.env}",
@@ -170,22 +189,20 @@ def plan_runs(
                     f"run.root={root}",
                     f"run.name={run_dir.name}",
                     "run.progress=false",
-                    *spec.overrides,
-                    *study.overrides,
-                    *extra,
+                    *overrides,
                 ]
-                plans.append(RunPlan(method, seed, run_dir, "train", argv))
+                plans.append(RunPlan(method, seed, run_dir, "train", argv, overrides))
     return plans
 
 
-def resume_argv(run_dir: Path) -> list[str]:
+def resume_argv(run_dir: Path, overrides: Sequence[str] = ()) -> list[str]:
     """The recipe's command line that continues the run in ``run_dir`` from its checkpoint.
 
     Examples:
-        >>> resume_argv(Path("studies/acc/ppo-seed0"))
-        ['resume=studies/acc/ppo-seed0', 'run.progress=false']
+        >>> resume_argv(Path("studies/acc/ppo-seed0"), ["collector.total_frames=60000"])
+        ['resume=studies/acc/ppo-seed0', 'run.progress=false', 'collector.total_frames=60000']
     """
-    return [f"resume={run_dir}", "run.progress=false"]
+    return [f"resume={run_dir}", "run.progress=false", *overrides]
 
 
 def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, title: str) -> Path:

@@ -388,7 +388,8 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
         options: the backend options.
     """
     from torchrl_srpo.training.config import load_config
-    from torchrl_srpo.training.recipes import RECIPES, read_run_config
+    from torchrl_srpo.training.experiment import resume_config
+    from torchrl_srpo.training.recipes import RECIPES
     from torchrl_srpo.training.studies import resume_argv
 
     cells = []
@@ -397,17 +398,18 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
             continue
         recipe = RECIPES[study.methods[plan.method].recipe]
         cfg = load_config(recipe.schema, recipe.defaults, plan.argv) if plan.action == "train" else \
-            read_run_config(plan.run_dir)
+            resume_config(plan.run_dir, plan.argv)[1]
         num_cpus, num_gpus = run_resources(cfg)
         script = [sys.executable, str(recipe.script_path), f"recipe={recipe.name}"]
         cells.append(GridCell(
             name=plan.run_dir.name,
             run_dir=str(plan.run_dir),
             command=[*script, *plan.argv],  # a fresh run clears an earlier attempt's leftovers
-            resume_command=[*script, *resume_argv(plan.run_dir)],
+            resume_command=[*script, *resume_argv(plan.run_dir, plan.overrides)],
             cwd=os.getcwd(),
             num_cpus=options.ray_num_cpus if options.ray_num_cpus is not None else num_cpus,
             num_gpus=options.ray_num_gpus if options.ray_num_gpus is not None else num_gpus,
+            total_frames=cfg.collector.total_frames,
         ))
     return cells
 
