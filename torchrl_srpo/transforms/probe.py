@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, segment_batch, write_step_tensor
-from torchrl_srpo.transforms.rank_credit import average_ranks, check_credit_arguments, proxy_values, rank_weights
+from torchrl_srpo.transforms.rank_credit import check_credit_arguments, credit_weights, scaled_shaping
 
 __all__ = ["ProbeScoreShaping"]
 
@@ -191,12 +191,11 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
         started = flagged_starts(tensordict, segments, self.init_key)
         if started is not None:
             complete = complete & started
-        if self.credit == "uniform":
-            positive = negative = 1.0 / segments.broadcast(segments.lengths).to(rewards.dtype)
-        else:
-            ranks = average_ranks(proxy_values(tensordict, rewards, segments, self.proxy, gamma=self.gamma), segments)
-            positive = rank_weights(ranks, torch.ones_like(ranks), segments, self.power)
-            negative = rank_weights(ranks, -torch.ones_like(ranks), segments, self.power)
+        positive, negative = (
+            credit_weights(tensordict, rewards, segments, torch.full_like(rewards, sign), credit=self.credit,
+                           proxy=self.proxy, power=self.power, gamma=self.gamma)
+            for sign in (1.0, -1.0)
+        )
         shaped_steps = segments.broadcast(complete)
         zero = torch.zeros_like(rewards)
         write_step_tensor(tensordict, self.positive_weight_key, torch.where(shaped_steps, positive, zero), like=self.reward_key)
@@ -208,10 +207,7 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
         rewards = read_step_tensor(tensordict, self.reward_key)
         score = float(self.probe_score)
         weights = read_step_tensor(tensordict, self.positive_weight_key if score > 0 else self.negative_weight_key)
-        lam = self.lam if self.lam_scale is None else self.lam * float(self.lam_scale.sigma_j)
-        shaping = (lam * score) * weights.to(rewards.dtype)
-        if self.max_shaping is not None:
-            shaping = shaping.clamp(-self.max_shaping, self.max_shaping)
+        shaping = scaled_shaping(score, weights.to(rewards.dtype), self.lam, self.lam_scale, self.max_shaping)
         write_step_tensor(tensordict, self.shaped_reward_key, rewards + shaping, like=self.reward_key)
         return tensordict
 

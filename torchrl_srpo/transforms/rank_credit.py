@@ -133,6 +133,45 @@ def rank_weights(
     return torch.where(scores == 0, 1.0 / lengths, weights)
 
 
+def credit_weights(
+    tensordict: TensorDictBase,
+    rewards: torch.Tensor,
+    segments: TrajectorySegments,
+    scores: torch.Tensor,
+    *,
+    credit: str,
+    proxy: str,
+    power: float,
+    gamma: float | None = None,
+    advantage_key: NestedKey | None = None,
+) -> torch.Tensor:
+    """How a trajectory's score is spread over its steps: ``1/T`` (``credit="uniform"``) or the
+    rank weights of Eqs. 6-7 over the ``proxy``'s average ranks (``credit="rank"``).
+
+    Args:
+        tensordict: the batch (the proxy may read its advantage).
+        rewards: ``[M]`` per-step rewards.
+        segments: the batch's segmentation.
+        scores: ``[M]`` the score (or only its sign) broadcast to the steps.
+        credit, proxy, power, gamma, advantage_key: as :class:`RankCreditAssignment` takes them.
+    """
+    if credit == "uniform":
+        return 1.0 / segments.broadcast(segments.lengths).to(rewards.dtype)
+    ranks = average_ranks(proxy_values(tensordict, rewards, segments, proxy, gamma=gamma, advantage_key=advantage_key),
+                          segments)
+    return rank_weights(ranks, scores, segments, power)
+
+
+def scaled_shaping(
+    scores: torch.Tensor | float, weights: torch.Tensor, lam: float, lam_scale: object | None, max_shaping: float | None
+) -> torch.Tensor:
+    """``lam * g * w`` (``lam`` in units of ``lam_scale.sigma_j`` when given), clipped to ``max_shaping``."""
+    if lam_scale is not None:
+        lam = lam * float(lam_scale.sigma_j)
+    shaping = lam * scores * weights
+    return shaping if max_shaping is None else shaping.clamp(-max_shaping, max_shaping)
+
+
 def check_credit_arguments(
     name: str,
     *,
@@ -388,12 +427,6 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         bound = (self.max_shaping_advantage_multiple * scale).to(shaping)
         return torch.maximum(torch.minimum(shaping, bound), -bound)
 
-    def _proxy_values(
-        self, tensordict: TensorDictBase, rewards: torch.Tensor, segments: TrajectorySegments
-    ) -> torch.Tensor:
-        return proxy_values(tensordict, rewards, segments, self.proxy, gamma=self.gamma,
-                            advantage_key=self.advantage_key)
-
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         rewards = read_step_tensor(tensordict, self.reward_key)
         scores = read_step_tensor(tensordict, self.score_key).to(rewards.dtype)
@@ -401,19 +434,13 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         segments = segment_batch(
             tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
         )
-        if self.credit == "uniform":
-            weights = 1.0 / segments.broadcast(segments.lengths).to(rewards.dtype)
-        else:
-            ranks = average_ranks(self._proxy_values(tensordict, rewards, segments), segments)
-            weights = rank_weights(ranks, scores, segments, self.power)
+        weights = credit_weights(tensordict, rewards, segments, scores, credit=self.credit, proxy=self.proxy,
+                                 power=self.power, gamma=self.gamma, advantage_key=self.advantage_key)
         unshaped = segments.broadcast(segments.padding)
         if valid is not None:
             unshaped = unshaped | ~valid.reshape(-1).bool()
         weights = torch.where(unshaped, torch.zeros_like(weights), weights)
-        lam = self.lam if self.lam_scale is None else self.lam * float(self.lam_scale.sigma_j)
-        shaping = lam * scores * weights
-        if self.max_shaping is not None:
-            shaping = shaping.clamp(-self.max_shaping, self.max_shaping)
+        shaping = scaled_shaping(scores, weights, self.lam, self.lam_scale, self.max_shaping)
         if self.max_shaping_advantage_multiple is not None:
             shaping = self._clip_relative(tensordict, rewards, shaping, ~segments.broadcast(segments.padding))
         write_step_tensor(tensordict, self.weight_key, weights, like=self.reward_key)
