@@ -53,13 +53,13 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import evaluate
 from torchrl_srpo.eval.statistics import DEFAULT_REPS
 from torchrl_srpo.training.study_report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
-from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 from torchrl_srpo.training.studies import STUDIES, plan_runs, plot_training_curves
 from torchrl_srpo.training.study_backends import (
@@ -70,45 +70,39 @@ from torchrl_srpo.training.study_backends import (
     run_grid,
 )
 
-OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": "64", "oracle_episodes": "16",
-           "render_episodes": "1", "video_format": "mp4", "report_reps": str(DEFAULT_REPS), **BACKEND_OPTIONS}
+OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": 64, "oracle_episodes": 16,
+           "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
-def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, str], list[str]]:
-    """Splits the command line into the study name, the study's options and the recipes' overrides."""
-    names = [a for a in argv if "=" not in a]
+def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, Any], list[str]]:
+    """Splits the command line into the study name, the study's options and the recipes' overrides.
+
+    Examples:
+        >>> name, options, extra = parse_arguments(["acc", "seeds=0,1", "collector.total_frames=1000"])
+        >>> name, options["seeds"], options["methods"][:2], extra
+        ('acc', [0, 1], ['srpo', 'traj_shaping'], ['collector.total_frames=1000'])
+    """
+    extra = [a for a in argv if "=" in a and "." in a.split("=", 1)[0] and a.split("=", 1)[0] not in OPTIONS]
+    ray_keys = [a.split("=", 1)[0] for a in extra if a.startswith("ray.")]
+    if ray_keys:  # the study's own dotted keys
+        raise ConfigError(f"unknown option '{ray_keys[0]}'; Ray options: {[k for k in OPTIONS if k.startswith('ray.')]}")
+    names, options = parse_options([a for a in argv if a not in extra], OPTIONS)
     if len(names) != 1 or names[0] not in STUDIES:
         raise ConfigError(f"name one study, one of {sorted(STUDIES)} (got {names or 'none'})")
-    options, extra = dict(OPTIONS), []
-    for item in argv:
-        if "=" not in item:
-            continue
-        key, value = item.split("=", 1)
-        if key in options:
-            options[key] = value
-        elif key.startswith("ray."):  # the study's own dotted keys
-            raise ConfigError(f"unknown option '{key}'; Ray options: {[k for k in OPTIONS if k.startswith('ray.')]}")
-        elif "." in key:
-            extra.append(item)
-        else:
-            raise ConfigError(f"unknown option '{key}'; options: {sorted(OPTIONS)} or dotted recipe keys")
+    study = STUDIES[names[0]]
     try:
-        options["seeds"] = ([int(s) for s in options["seeds"].split(",")] if options["seeds"]
-                            else list(STUDIES[names[0]].seeds))
-        int(options["episodes"]), int(options["oracle_episodes"]), int(options["render_episodes"])
-        options["report_reps"] = int(options["report_reps"])
+        options["seeds"] = [int(s) for s in options["seeds"].split(",")] if options["seeds"] else list(study.seeds)
     except ValueError as err:
-        raise ConfigError(f"seeds, episodes, oracle_episodes, render_episodes and report_reps take integers: "
-                          f"{err}") from None
+        raise ConfigError(f"option 'seeds' = {options['seeds']!r}: a comma list of integers ({err})") from None
     if options["report_reps"] < 1:
         raise ConfigError(f"option 'report_reps' = {options['report_reps']}: must be >= 1")
-    known = list(STUDIES[names[0]].methods)
+    known = list(study.methods)
     options["methods"] = options["methods"].split(",") if options["methods"] else known
     unknown = [m for m in options["methods"] if m not in known]
     if unknown:
         raise ConfigError(f"option 'methods': unknown method(s) {unknown}; study '{names[0]}' has {known}")
-    options["grid"] = parse_backend_options({key: options.pop(key) for key in BACKEND_OPTIONS})
+    options["grid"] = parse_backend_options({key: str(options.pop(key)) for key in BACKEND_OPTIONS})
     return names[0], options, extra
 
 

@@ -72,13 +72,14 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
 @pytest.mark.parametrize("argv, match", [
     (["carla"], "one study"),
     (["acc", "methods=srpo,dqn"], "dqn"),
-    (["acc", "seeds=a"], "integers"),
-    (["acc", "budget=3"], "unknown option 'budget'"),
+    (["acc", "seeds=a"], "option 'seeds' = 'a': a comma list of integers"),
+    (["acc", "budget=3"], "option 'budget' is unknown"),
     (["acc", "srpo.lamda=2"], "srpo.lamda"),
     (["acc", "render_episodes=-1"], "option 'render_episodes' = -1"),
     (["highway", "video_format=avi"], "option 'video_format' = 'avi'"),
     (["acc", "report_reps=0"], "option 'report_reps' = 0"),
-    (["acc", "report_reps=x"], "report_reps take integers"),
+    (["acc", "report_reps=x"], "option 'report_reps' = 'x': must be an integer"),
+    (["acc", "episodes=1.5"], "option 'episodes' = '1.5': must be an integer"),
 ])
 def test_study_errors_before_training(tmp_path, argv, match):
     with pytest.raises(ConfigError, match=match):
