@@ -14,9 +14,9 @@ defaults (``recipes/configs/``), as its own process (the script the recipe regis
 its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study (each resume gets the command's overrides again: a larger ``collector.total_frames``
-extends finished runs, and a change to what a run was trained with is refused before training). Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed,
-``eval.csv`` and ``eval_summary.csv`` written) and the training curves of all methods are drawn
-to ``training_curves.png`` (mean ± std over seeds). Then the first seed of every method is
+extends finished runs, and a change to what a run was trained with is refused before training).
+Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed, ``eval.csv``
+and ``eval_summary.csv`` written). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
 method (the adversarial test env). Last, the statistics report goes to ``report/``
@@ -61,7 +61,7 @@ from torchrl_srpo.training.study_report import record_invocation, write_study_re
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.training.studies import STUDIES, plan_runs, plot_training_curves
+from torchrl_srpo.training.studies import STUDIES, plan_runs
 from torchrl_srpo.training.study_backends import (
     BACKEND_OPTIONS,
     grid_cells,
@@ -125,12 +125,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     record_invocation(root, command)
     run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells))
 
-    by_method: dict[str, list[Path]] = {}
-    for plan in plans:
-        by_method.setdefault(plan.method, []).append(plan.run_dir)
-    curves = plot_training_curves(by_method, root / "training_curves.png", f"{name}: training episode return")
     rows = evaluate.main([str(p.run_dir) for p in plans] + [f"out={root / 'eval.csv'}", *evaluation])
-    print(f"training curves: {curves}")
     first_seeds = [load_run(plan.run_dir) for plan in plans if plan.seed == options["seeds"][0]]
     drawn = evaluate.render_runs(first_seeds, drawing_options, out_dir=root / "episodes",
                                  conditions=[RENDERED_CONDITION[study.env]])

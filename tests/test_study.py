@@ -28,7 +28,7 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     root = tmp_path / "acc"
     assert {row["method"] for row in rows} == {"PPO+SRPO", "PPO"}
     assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
-    for name in ("eval.csv", "eval_summary.csv", "training_curves.png", "study.json", "report/report.md",
+    for name in ("eval.csv", "eval_summary.csv", "study.json", "report/report.md",
                  "report/stats_acc_noise.csv", "report/sample_efficiency.png"):
         assert (root / name).is_file(), name
     report = (root / "report" / "report.md").read_text()

@@ -7,7 +7,6 @@ interrupted one resumes from its checkpoint, so rerunning the command continues 
 """
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -15,9 +14,8 @@ from typing import Mapping, Sequence
 from torchrl_srpo.training.cell_process import run_action
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.recipes import get_recipe
-from torchrl_srpo.training.run import RunFiles
 
-__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs", "plot_training_curves",
+__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
            "resume_argv", "sensitivity_methods"]
 
 
@@ -203,31 +201,3 @@ def resume_argv(run_dir: Path, overrides: Sequence[str] = ()) -> list[str]:
         ['resume=studies/acc/ppo-seed0', 'run.progress=false', 'collector.total_frames=60000']
     """
     return [f"resume={run_dir}", "run.progress=false", *overrides]
-
-
-def plot_training_curves(run_dirs: Mapping[str, Sequence[Path]], path: Path, title: str) -> Path:
-    """Mean training episode return over frames per method, ± its std over seeds (Figs. 3 and 5)."""
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7, 4))
-    ax = fig.subplots()
-    for method, dirs in run_dirs.items():
-        curves = []
-        for run_dir in dirs:
-            with open(Path(run_dir) / RunFiles.METRICS, newline="") as handle:
-                rows = list(csv.DictReader(handle))
-            curves.append(([float(r["frames"]) for r in rows], [float(r["episode_return"]) for r in rows]))
-        length = min(len(frames) for frames, _ in curves)
-        frames = np.array(curves[0][0][:length])
-        returns = np.array([values[:length] for _, values in curves])
-        mean, std = np.nanmean(returns, 0), np.nanstd(returns, 0)
-        ax.plot(frames, mean, label=f"{method} ({len(dirs)} seeds)")
-        ax.fill_between(frames, mean - std, mean + std, alpha=0.2)
-    ax.set(xlabel="frames", ylabel="training episode return", title=title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    return path
-
