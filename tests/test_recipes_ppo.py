@@ -176,6 +176,22 @@ def test_advantage_proxy_ranks_by_the_env_reward_advantage(tmp_path):
     assert summary["frames"] == 400
     rows = read_rows(tmp_path / "advantage")
     assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)
+    state = read_checkpoint(tmp_path / "advantage" / "checkpoint.pt")["state"]
+    assert not any("value" in key or "estimator" in key for key in state["shaping"])  # the critic is saved once
+    assert any(v.dim() == 2 for v in state["critic"].values())
+
+
+def test_advantage_estimate_loads_a_state_that_still_holds_the_critic():
+    from torch import nn
+    from torchrl.modules import ValueOperator
+    from torchrl.objectives.value import GAE
+
+    from torchrl_srpo.transforms import AdvantageEstimate
+
+    critic = ValueOperator(nn.Linear(3, 1), in_keys=["observation"])
+    estimate = AdvantageEstimate(GAE(gamma=0.99, lmbda=0.95, value_network=critic))
+    old_format = {f"estimator.value_network.module.{k}": v for k, v in critic.module.state_dict().items()}
+    assert estimate.load_state_dict(old_format) is not None and estimate.state_dict() == {}
 
 
 def test_sac_refuses_the_advantage_proxy():

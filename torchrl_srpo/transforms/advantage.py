@@ -21,7 +21,8 @@ class AdvantageEstimate(Transform):
 
     Args:
         estimator: a value estimator reading the env reward, writing the advantage key that
-            ``RankCreditAssignment(advantage_key=...)`` reads.
+            ``RankCreditAssignment(advantage_key=...)`` reads. Its value network is not part
+            of this transform's ``state_dict`` (nor moved by its ``.to``): it is the loss's.
 
     Examples:
         >>> from torch import nn
@@ -35,11 +36,22 @@ class AdvantageEstimate(Transform):
         >>> batch = AdvantageEstimate(GAE(gamma=0.99, lmbda=0.95, value_network=critic))(batch)
         >>> batch["advantage"].shape, batch["advantage"].requires_grad
         (torch.Size([2, 20, 1]), False)
+        >>> len(AdvantageEstimate(GAE(gamma=0.99, lmbda=0.95, value_network=critic)).state_dict())
+        0
     """
 
     def __init__(self, estimator: ValueEstimatorBase) -> None:
         super().__init__()
-        self.estimator = estimator
+        # Not a submodule: the critic belongs to the loss, which saves and moves it; registered
+        # here too, a checkpoint of the shaping chain would hold its weights a second time.
+        self.__dict__["estimator"] = estimator
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # Checkpoints written before the critic left this state hold it under "estimator.": the
+        # loss's own entry restores the same weights.
+        for key in [key for key in state_dict if key.startswith(f"{prefix}estimator.")]:
+            del state_dict[key]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
