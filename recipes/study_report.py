@@ -14,7 +14,8 @@ smallest difference these seeds can detect at 80 % power.
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
 ``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default
-``PPO+SRPO``, e.g. ``reference=PPO`` for a sensitivity study).
+``PPO+SRPO``, e.g. ``reference=PPO`` for a sensitivity study), ``seeds`` (a comma list: report only
+those seeds' runs, e.g. a replication on fresh seeds; default all).
 """
 from __future__ import annotations
 
@@ -27,8 +28,9 @@ from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, wr
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
-OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD}
-USAGE = "python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>]"
+OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD, "seeds": ""}
+USAGE = ("python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>] "
+         "[seeds=a,b,...]")
 
 
 def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
@@ -47,6 +49,10 @@ def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
         raise ConfigError(f"name one study folder ({USAGE}); got {[str(f) for f in folders] or 'none'}")
     if options["reps"] < 1:
         raise ConfigError(f"option 'reps' = {options['reps']}: must be >= 1")
+    try:
+        options["seeds"] = [int(s) for s in options["seeds"].split(",")] if options["seeds"] else None
+    except ValueError as err:
+        raise ConfigError(f"option 'seeds' = {options['seeds']!r}: a comma list of integers ({err})") from None
     return folders[0], options
 
 
@@ -56,7 +62,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     folder, options = parse_arguments(argv)
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
                                  command=f"`python recipes/study_report.py {' '.join(argv)}`",
-                                 reference=None if options["reference"] == REFERENCE_METHOD else options["reference"])
+                                 reference=None if options["reference"] == REFERENCE_METHOD else options["reference"],
+                                 seeds=options["seeds"])
     report = next(path for path in written if path.name == REPORT_FILE)
     print(f"study report: {report} ({len(written) - 1} tables and figures beside it)")
     return written

@@ -312,6 +312,19 @@ def test_cli_regenerates_the_report(tmp_path, capsys):
         study_report.main([str(folder), "reference=DQN"])
 
 
+def test_report_of_a_subset_of_seeds(tmp_path):
+    """seeds=: a replication on fresh seeds is reported from the same study folder."""
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1, 2, 3))
+    study_report.main([str(folder), f"out={tmp_path / 'fresh'}", "reps=20", "seeds=2,3"])
+    rows = read_stats(tmp_path / "fresh" / "stats_acc_noise.csv")
+    assert {r["seeds"] for r in rows} == {"2 3"} and {r["runs"] for r in rows} == {"2"}
+    assert "_Seeds 2, 3;" in (tmp_path / "fresh" / "report.md").read_text()
+    with pytest.raises(ConfigError, match=r"no runs of seed\(s\) \[7\]"):
+        study_report.main([str(folder), "seeds=2,7"])
+    with pytest.raises(ConfigError, match="option 'seeds' = 'x'"):
+        study_report.main([str(folder), "seeds=x"])
+
+
 def test_shaping_scale_compares_the_shaping_with_the_advantage(tmp_path):
     folder = fake_study(tmp_path / "acc", seeds=(0, 1))
     for seed, shaping in ((0, 0.01), (1, 0.03)):  # SRPO's |lambda g w| against |A| = 1: 1 % and 3 %

@@ -678,7 +678,8 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
 
 
 def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
-                       seed: int = 0, command: str | None = None, reference: str | None = None) -> list[Path]:
+                       seed: int = 0, command: str | None = None, reference: str | None = None,
+                       seeds: Sequence[int] | None = None) -> list[Path]:
     """Writes the statistics report of a study folder; returns the files written.
 
     Args:
@@ -691,13 +692,15 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         reference: the method compared with every other one (its ``eval.csv`` label, e.g.
             ``"PPO"`` in a sensitivity study); default :data:`REFERENCE_METHOD` where the study
             has it (else no comparisons).
+        seeds: report only the runs of these seeds (e.g. a replication on fresh seeds);
+            default: every run in ``eval.csv``.
 
     Returns:
         The paths of ``report.md``, the ``stats_<table>.csv`` files and the PNGs.
 
     Raises:
-        ConfigError: the folder does not exist, holds no (readable) ``eval.csv``, or has no
-            method ``reference``.
+        ConfigError: the folder does not exist, holds no (readable) ``eval.csv``, has no
+            method ``reference``, or no run of one of ``seeds``.
 
     Examples:
         >>> write_study_report("no/such/study")
@@ -707,6 +710,13 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     """
     study_dir = Path(study_dir)
     rows = _read_eval(study_dir)
+    if seeds is not None:
+        present = {int(r[SEED]) for r in rows}
+        missing = sorted(set(seeds) - present)
+        if missing:
+            raise ConfigError(f"seeds = {list(seeds)}: no runs of seed(s) {missing} in {study_dir / EVAL_FILE} "
+                              f"(it has {sorted(present)})")
+        rows = [r for r in rows if int(r[SEED]) in set(seeds)]
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
