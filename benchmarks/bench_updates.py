@@ -72,22 +72,29 @@ class PlainPPO:
         self.params = [*self.policy.parameters(), *self.value.parameters()]
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, fused=True)
         self.cfg, self.data = cfg, data
+        # plain floats, read once (a CleanRL-style ``args``): a config node's attribute costs ~10 us
+        self.clip_bounds = (math.log1p(-cfg.clip_epsilon), math.log1p(cfg.clip_epsilon))
+        self.entropy_coef, self.critic_coef = float(cfg.entropy_coef), float(cfg.critic_coef)
+        self.max_grad_norm = float(cfg.max_grad_norm)
         self.loss = torch.compile(self._loss) if compile else self._loss
 
     def _loss(self, obs, action, old_log_prob, advantage, target):
-        cfg = self.cfg
         loc, scale = self.policy(obs)
         log_prob = _tanh_normal_log_prob(action.clamp(-1 + EPS, 1 - EPS).atanh(), loc, scale)
         advantage = (advantage - advantage.mean()) / advantage.std().clamp_min(EPS)
         log_weight = (log_prob - old_log_prob).unsqueeze(-1)
-        clipped = log_weight.clamp(math.log1p(-cfg.clip_epsilon), math.log1p(cfg.clip_epsilon))
+        clipped = log_weight.clamp(*self.clip_bounds)
         loss_objective = -torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage).mean()
         sample = loc + scale * torch.randn_like(loc)  # one-sample entropy estimate, as ClipPPOLoss
         entropy = -_tanh_normal_log_prob(sample, loc, scale).mean()
-        loss_entropy = -cfg.entropy_coef * entropy
-        loss_critic = cfg.critic_coef * F.smooth_l1_loss(self.value(obs), target)
+        loss_entropy = -self.entropy_coef * entropy
+        loss_critic = self.critic_coef * F.smooth_l1_loss(self.value(obs), target)
         total = loss_objective + loss_critic + loss_entropy
-        return total, torch.stack([loss_objective, loss_critic, loss_entropy, entropy]).detach()
+        with torch.no_grad():  # the two diagnostics ours logs (CleanRL computes them too)
+            kl_approx = -log_weight.mean()
+            clip_fraction = (clipped != log_weight).float().mean()
+        terms = [loss_objective, loss_critic, loss_entropy, entropy, kl_approx, clip_fraction]
+        return total, torch.stack(terms).detach()
 
     def update(self) -> int:
         cfg, data = self.cfg, self.data
@@ -109,7 +116,7 @@ class PlainPPO:
                 total, terms = self.loss(*(column[start : start + minibatch] for column in shuffled))
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
-                torch.nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm, foreach=True)
+                torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm, foreach=True)
                 self.optimizer.step()
                 history.append(terms)
         torch.stack(history).mean(0).tolist()
@@ -198,7 +205,8 @@ class PlainSAC:
         flat = data.reshape(-1)
         self.storage = [flat["observation"], flat["action"], flat["next", "reward"], flat["next", "observation"],
                         flat["next", "terminated"].float()]
-        self.cfg = cfg
+        self.gamma, self.tau, self.batch_size = float(cfg.gamma), float(cfg.tau), int(cfg.batch_size)
+        self.max_grad_norm = cfg.max_grad_norm
         self.loss = torch.compile(self._loss) if compile else self._loss
 
     def _sample_action(self, obs):
@@ -211,7 +219,7 @@ class PlainSAC:
         with torch.no_grad():
             next_action, next_log_prob = self._sample_action(next_obs)
             next_q = torch.stack([net(torch.cat([next_obs, next_action], -1)) for net in self.targets]).min(0).values
-            target = reward + self.cfg.gamma * (1 - terminated) * (next_q - alpha * next_log_prob.unsqueeze(-1))
+            target = reward + self.gamma * (1 - terminated) * (next_q - alpha * next_log_prob.unsqueeze(-1))
         q = torch.stack([net(torch.cat([obs, action], -1)) for net in self.qnets])
         loss_qvalue = (q - target).pow(2).squeeze(-1).sum(0).mean()
         new_action, log_prob = self._sample_action(obs)
@@ -229,15 +237,16 @@ class PlainSAC:
         history = []
         n = self.storage[0].shape[0]
         for _ in range(steps):
-            index = torch.randint(n, (self.cfg.batch_size,))
+            index = torch.randint(n, (self.batch_size,))
             total, terms = self.loss(*(column[index] for column in self.storage))
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
-            torch.nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm, foreach=True)
+            if self.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm, foreach=True)
             self.optimizer.step()
             with torch.no_grad():
                 for net, target in zip(self.qnets, self.targets):
-                    torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), self.cfg.tau)
+                    torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), self.tau)
             history.append(terms)
         torch.stack(history).mean(0).tolist()
         return steps

@@ -6,7 +6,7 @@ import copy
 import pytest
 import torch
 from torch import nn
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs import ExplorationType, InitTracker, TransformedEnv, set_exploration_type
 from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo import ACCEnv
@@ -157,3 +157,45 @@ def test_training_env_leaves_out_the_acc_reward_terms():
     keys = env.rollout(3).keys(True)
     assert ("next", "reward") in keys and ("next", "collision") in keys
     assert not any("reward_safety" in str(key) for key in keys)
+
+
+def test_plain_torch_ppo_baseline_computes_our_loss_terms():
+    """``benchmarks/bench_updates.py``'s plain-torch PPO does the math of ``ClipPPOLoss`` (a fair baseline).
+
+    Same minibatch, same networks, same noise for the one-sample entropy estimate: every term
+    our update logs (objective, critic, entropy bonus, entropy, KL estimate, clip fraction) and
+    the gradients of the total agree.
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_updates", builders.__file__.replace(
+        "torchrl_srpo/training/builders.py", "benchmarks/bench_updates.py"))
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    torch.manual_seed(0)
+    env = TransformedEnv(ACCEnv(batch_size=4, seed=0), InitTracker())
+    actor, critic = builders.make_ppo_actor_critic(env, PPO_CFG)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sampled actions, as a collector's
+        data = env.rollout(25, actor, break_when_any_done=False)
+        actor.module[0].module.loc_net[-1].bias.add_(0.3)  # a policy that moved since: ratios != 1, some clipped
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
+    builders._estimate_advantage(loss, data)
+    minibatch = data.reshape(-1)[:64]
+    plain = bench.PlainPPO(actor, critic, data, PPO_CFG)
+
+    torch.manual_seed(5)
+    terms = loss(minibatch)
+    ours_total = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+    ours_grads = torch.autograd.grad(ours_total, [*actor.parameters(), *critic.parameters()])
+    torch.manual_seed(5)
+    columns = [minibatch[key] for key in ("observation", "action", "action_log_prob", "advantage", "value_target")]
+    plain_total, plain_terms = plain.loss(*columns)
+    plain_grads = torch.autograd.grad(plain_total, [*plain.policy.parameters(), *plain.value.parameters()])
+
+    assert 0 < float(terms["clip_fraction"]) < 1  # the clipped branch is exercised
+    for key, value in zip(builders.PPO_LOGGED_TERMS, plain_terms):
+        torch.testing.assert_close(value, terms[key].detach().reshape(()), rtol=1e-4, atol=1e-6, msg=key)
+    torch.testing.assert_close(plain_total, ours_total, rtol=1e-4, atol=1e-6)
+    for a, b in zip(ours_grads, plain_grads):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

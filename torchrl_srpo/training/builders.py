@@ -424,6 +424,7 @@ def ppo_update(
     num_steps = flat.numel()
     minibatch = min(int(ppo_cfg.minibatch_size), num_steps)
     params = list(loss.parameters())
+    max_grad_norm = float(ppo_cfg.max_grad_norm)  # read once: a config node's attribute costs ~10 us
     logged = [key for key in PPO_LOGGED_TERMS if key in loss.out_keys]
     history = []
     for _ in range(int(ppo_cfg.epochs)):
@@ -433,7 +434,7 @@ def ppo_update(
             total = terms["loss_objective"] + terms["loss_critic"] + terms.get("loss_entropy", 0.0)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
-            torch.nn.utils.clip_grad_norm_(params, ppo_cfg.max_grad_norm, foreach=True)
+            torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
             optimizer.step()
             history.append(torch.stack([terms[key].detach() for key in logged]))
     means = torch.stack(history).mean(0).tolist() if history else [float("nan")] * len(logged)
@@ -542,6 +543,7 @@ def sac_update(
         Mean of each loss term over the update (NaN when ``num_steps`` is 0, e.g. in warm-up).
     """
     params = list(loss.parameters())
+    max_grad_norm = sac_cfg.max_grad_norm  # read once, not at every step
     logged = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
     history: dict[str, list[torch.Tensor]] = {key: [] for key in logged}
     for _ in range(int(num_steps)):
@@ -549,8 +551,8 @@ def sac_update(
         total = terms["loss_actor"] + terms["loss_qvalue"] + terms["loss_alpha"]
         optimizer.zero_grad(set_to_none=True)
         total.backward()
-        if sac_cfg.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(params, sac_cfg.max_grad_norm, foreach=True)
+        if max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True)
         optimizer.step()
         target_updater.step()
         for key in logged:
