@@ -11,7 +11,11 @@ repeated (median):
 - **plain torch**: the same update written directly on tensors (CleanRL-style): copies of the
   same networks, the same Adam, the same loss terms (TanhNormal log-prob through ``atanh``, the
   one-sample Monte-Carlo entropy, smooth-L1 value loss, advantage normalisation per minibatch;
-  SAC v2 with twin Q, learned temperature and the soft target update), the same gradient clip;
+  SAC v2 with twin Q, learned temperature and the soft target update), the same gradient clip,
+  and the same logged terms (PPO: also the KL estimate and the clip fraction, as CleanRL);
+  hyperparameters are read once as plain floats, as CleanRL's ``args``
+  (``tests/test_updates.py`` checks that the plain PPO loss gives ``ClipPPOLoss``'s terms and
+  gradients);
 - **before**: the update as it was before issue 11, for the record: PPO with a host sync of
   every loss term at every step, TensorDict indexing of the whole batch per minibatch and a
   functional ``ClipPPOLoss``; SAC with ``vmap``'d twin critics; both with Adam and
