@@ -258,10 +258,10 @@ class TrainConfig:
             a loaded 2-core machine).
         compile: PPO recipes (``ppo_srpo``, ``ppo``, ``rarl``): ``torch.compile`` the loss's
             forward and backward (:func:`~torchrl_srpo.training.builders.maybe_compile`). The
-            first gradient step then compiles, 15-40 s on CPU (less with inductor's on-disk
-            cache warm), counted in the run's wall time; a compiled step costs ~0.6x an eager
-            one, which pays off only in runs of well over 10k gradient steps (the main job has
-            11k: it ran slower with it). SAC recipes reject it: ``SACLoss`` recompiles for many
+            first gradient step then compiles, 40-80 s on a loaded 2-core CPU with inductor's
+            on-disk cache cold (~25 s warm), counted in the run's wall time; a compiled step
+            costs 0.5-0.8x an eager one, which did not pay off in the main job, cold or warm
+            (README "Training speed"). SAC recipes reject it: ``SACLoss`` recompiles for many
             steps and a compiled step is no faster (``benchmarks/bench_updates.py --compile``).
         resume: a run directory to continue from its last checkpoint.
         print_config: print the resolved config and exit.
