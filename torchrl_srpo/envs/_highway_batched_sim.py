@@ -713,10 +713,14 @@ def simulate(
     dt: float,
     lanes_count: int,
     adversarial: bool,
-    draw_noise=None,
+    noise_draws: torch.Tensor | None = None,
     resample_every_frame: bool = True,
 ) -> HighwayScenes:
     """``AbstractEnv._simulate``: hold the ego's command for ``frames`` physics frames.
+
+    The reference implementation in torch ops (any device);
+    :func:`torchrl_srpo.envs._highway_frame_kernel.simulate_cpp` is the fused CPU kernel
+    with the same arguments and results.
 
     Args:
         scenes: the state before the step.
@@ -725,25 +729,37 @@ def simulate(
         dt: frame length [s].
         lanes_count: number of lanes.
         adversarial: perturb the traffic's control with ``scenes.noise``.
-        draw_noise: ``draw_noise(scenes, mask) -> [B, V, 2]`` new (acceleration, yaw-rate)
-            perturbations, used where ``mask`` (``[B, V]``) is set: at every frame for
-            the acting traffic (``resample_every_frame``), else once per step for all of it.
+        noise_draws: ``[noise_draw_count(frames, resample_every_frame), B, V, 2]`` the step's
+            pre-drawn (acceleration, yaw-rate) perturbations (adversarial only). With
+            ``resample_every_frame`` draw ``f`` replaces the noise of the acting
+            (non-crashed) traffic at frame ``f``; otherwise draw 0 replaces all the
+            traffic's noise once, before the first frame.
         resample_every_frame: the adversary's ``noise_resampling == "frame"``.
     """
     scenes = replace(scenes, ego_acceleration=acceleration.to(scenes.x.dtype), ego_steering=steering.to(scenes.x.dtype))
     npc = torch.arange(scenes.num_vehicles, device=scenes.x.device) > 0
+    if adversarial:
+        expected = (noise_draw_count(frames, resample_every_frame), *scenes.x.shape, 2)
+        if noise_draws is None or tuple(noise_draws.shape) != expected:
+            got = None if noise_draws is None else list(noise_draws.shape)
+            raise ValueError(f"simulate: adversarial simulation needs noise_draws of shape {list(expected)}, got {got}")
+        noise_draws = noise_draws.to(scenes.x.dtype)
     if adversarial and not resample_every_frame:
-        mask = npc.expand_as(scenes.crashed)
-        scenes = replace(scenes, noise=torch.where(mask.unsqueeze(-1), draw_noise(scenes, mask), scenes.noise))
-    for _ in range(frames):
+        scenes = replace(scenes, noise=torch.where(npc.view(1, -1, 1), noise_draws[0], scenes.noise))
+    for frame in range(frames):
         if adversarial and resample_every_frame:
             mask = npc & ~scenes.crashed
-            scenes = replace(scenes, noise=torch.where(mask.unsqueeze(-1), draw_noise(scenes, mask), scenes.noise))
+            scenes = replace(scenes, noise=torch.where(mask.unsqueeze(-1), noise_draws[frame], scenes.noise))
         traffic_acceleration, traffic_steering, target_lane, timer = traffic_control(scenes, lanes_count, adversarial)
         scenes = replace(scenes, target_lane=target_lane, timer=timer)
         scenes = step_vehicles(scenes, traffic_acceleration, traffic_steering, dt, lanes_count)
         scenes = handle_collisions(scenes, dt)
     return scenes
+
+
+def noise_draw_count(frames: int, resample_every_frame: bool) -> int:
+    """How many ``[B, V, 2]`` noise draws one step of :func:`simulate` uses."""
+    return frames if resample_every_frame else 1
 
 
 def observe(

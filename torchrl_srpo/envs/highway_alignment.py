@@ -108,14 +108,14 @@ class NoiseTable:
 
     :meth:`install` makes every ``NoisyIDMVehicle`` of a highway-env scene read its draw
     from the table (indexed by the env's frame counter) instead of its RNG; the table is
-    also the batched env's ``noise_source``, called once per frame (or once per step with
-    ``noise_resampling="policy_step"``).
+    also the batched env's ``noise_source``, called once per step for that step's draws
+    (one per frame, or the step's first frame's with ``noise_resampling="policy_step"``).
     """
 
-    def __init__(self, scenes: int, frames: int, vehicles: int, std: tuple[float, float], seed: int, frames_per_call: int):
+    def __init__(self, scenes: int, frames: int, vehicles: int, std: tuple[float, float], seed: int, frames_per_step: int):
         rng = np.random.default_rng(seed)
         self.values = rng.normal(0.0, std, size=(scenes, frames, vehicles, 2))
-        self.frames_per_call = frames_per_call
+        self.frames_per_step = frames_per_step
         self._calls = 0
 
     def install(self, env: SRPOHighwayEnv, scene: int) -> None:
@@ -130,10 +130,11 @@ class NoiseTable:
 
                 vehicle.resample_control_noise = resample
 
-    def __call__(self, scenes: HighwayScenes, mask: torch.Tensor) -> torch.Tensor:
-        frame = self._calls * self.frames_per_call
+    def __call__(self, scenes: HighwayScenes, draws: int) -> torch.Tensor:
+        frame = self._calls * self.frames_per_step
         self._calls += 1
-        return torch.as_tensor(self.values[:, frame], dtype=scenes.x.dtype, device=scenes.x.device)
+        values = self.values[:, frame : frame + draws].swapaxes(0, 1)  # [draws, scenes, vehicles, 2]
+        return torch.as_tensor(np.ascontiguousarray(values), dtype=scenes.x.dtype, device=scenes.x.device)
 
 
 def lane_keeping_action(observation: np.ndarray, config: HighwayConfig, target_speed: float = 27.0) -> np.ndarray:
@@ -197,6 +198,7 @@ def align_episodes(
     atol: float | None = None,
     progress: bool = False,
     prepare: Callable[[SRPOHighwayEnv, int], None] | None = None,
+    kernel: str = "auto",
 ) -> AlignmentReport:
     """Reset ``scenes`` highway-env scenes, copy them into one :class:`BatchedHighwayEnv`, step both.
 
@@ -212,6 +214,7 @@ def align_episodes(
         dtype: the batched env's precision.
         config: base task config (default: the paper's).
         rtol, atol: tolerances (default 1e-6 / 1e-6 in float64, 1e-3 / 1e-3 in float32).
+        kernel: the batched env's frame kernel (``"auto"``: the C++ one on CPU).
         progress: show a tqdm bar.
         prepare: ``prepare(env, scene)`` edits each highway-env scene after its reset, before
             it is copied (e.g. to stage a collision); lanes and the observation are then
@@ -246,11 +249,13 @@ def align_episodes(
         a = config.adversary
         noise = NoiseTable(
             scenes, steps * frames, 1 + vehicles_count, (a.acceleration_noise_std, a.yaw_rate_noise_std), seed,
-            frames_per_call=1 if a.noise_resampling == "frame" else frames,
+            frames_per_step=frames,
         )
         for k, env in enumerate(envs):
             noise.install(env, k)
-    batched = BatchedHighwayEnv(config, batch_size=scenes, adversarial=adversarial, dtype=dtype, noise_source=noise)
+    batched = BatchedHighwayEnv(
+        config, batch_size=scenes, adversarial=adversarial, dtype=dtype, noise_source=noise, kernel=kernel
+    )
     batched.set_scenes(scenes_from_highway_envs(envs, dtype=dtype))
 
     live = np.ones(scenes, dtype=bool)

@@ -21,6 +21,7 @@ Examples:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import torch
@@ -29,12 +30,33 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs import _highway_frame_kernel as frame_kernel
 from torchrl_srpo.envs._highway_config import HighwayConfig
 from torchrl_srpo.envs._highway_sim import REWARD_TERM_NAMES, NOISE_RESAMPLING_MODES
 
-__all__ = ["BatchedHighwayEnv", "HighwayScenes"]
+__all__ = ["BatchedHighwayEnv", "HighwayScenes", "KERNELS"]
 
 HighwayScenes = sim.HighwayScenes
+KERNELS = ("auto", "cpp", "torch")
+
+
+def _resolve_kernel(kernel: str, device: torch.device) -> str:
+    """``"cpp"`` or ``"torch"`` for the requested ``kernel`` on ``device`` (see :class:`BatchedHighwayEnv`)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"BatchedHighwayEnv: kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "torch" or (kernel == "auto" and device.type != "cpu"):
+        return "torch"
+    if kernel == "cpp":
+        frame_kernel.check_device(device)
+    try:
+        frame_kernel.load_kernel()
+    except frame_kernel.KernelUnavailable as error:
+        if kernel == "cpp":
+            raise RuntimeError(f"BatchedHighwayEnv(kernel='cpp'): the C++ frame kernel is unavailable: {error}") from error
+        reason = str(error).splitlines()[0]
+        warnings.warn(f"BatchedHighwayEnv: C++ frame kernel unavailable ({reason}); using the torch kernel", stacklevel=3)
+        return "torch"
+    return "cpp"
 
 
 def _check_config(config: HighwayConfig) -> None:
@@ -94,9 +116,17 @@ class BatchedHighwayEnv(EnvBase):
             are float32 either way, as highway-env's.
         seed: seed of the env's generator.
         reward_terms_key: where the reward terms are written.
-        noise_source: ``noise_source(scenes, mask) -> [B, V, 2]`` replaces the adversary's
-            Gaussian draws (acceleration [m/s^2], yaw rate [rad/s]); for replaying another
-            simulator's draws.
+        noise_source: ``noise_source(scenes, draws) -> [draws, B, V, 2]`` replaces the
+            adversary's Gaussian draws (acceleration [m/s^2], yaw rate [rad/s]) of one step:
+            called once per step, ``draws`` is the number of frames (``noise_resampling=
+            "frame"``; draw ``f`` is used at frame ``f`` by the non-crashed traffic) or 1
+            (``"policy_step"``); for replaying another simulator's draws.
+        kernel: the simulator of a step's physics frames. ``"cpp"``: the fused C++ frame
+            kernel (CPU only; compiled with the system C++ compiler on first use, cached);
+            ``"torch"``: the torch reference (any device); ``"auto"`` (default): ``"cpp"`` on
+            CPU when it builds and loads (else a one-line warning and ``"torch"``), ``"torch"``
+            on other devices. Both give the same results for the same seed (to the last ulps
+            of their transcendental functions). The resolved choice is :attr:`kernel`.
 
     Examples:
         >>> env = BatchedHighwayEnv(batch_size=2, adversarial=True, seed=1)
@@ -118,6 +148,7 @@ class BatchedHighwayEnv(EnvBase):
         seed: int | None = None,
         reward_terms_key: NestedKey = "reward_terms",
         noise_source=None,
+        kernel: str = "auto",
     ) -> None:
         config = HighwayConfig() if config is None else config
         _check_config(config)
@@ -126,7 +157,9 @@ class BatchedHighwayEnv(EnvBase):
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"BatchedHighwayEnv: dtype must be torch.float32 or torch.float64, got {dtype}")
         device = torch.device("cpu" if device is None else device)
+        resolved_kernel = _resolve_kernel(kernel, device)
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        self.kernel = resolved_kernel
         self.config = config
         self.adversarial = bool(adversarial)
         self.sim_dtype = dtype
@@ -137,6 +170,8 @@ class BatchedHighwayEnv(EnvBase):
         prefix = self.reward_terms_key if isinstance(self.reward_terms_key, tuple) else (self.reward_terms_key,)
         self._term_keys = {name: (*prefix, name) for name in REWARD_TERM_NAMES}
         self.noise_source = noise_source
+        self._resample_every_frame = config.adversary.noise_resampling == "frame"
+        self._simulate = frame_kernel.simulate_cpp if self.kernel == "cpp" else sim.simulate
         self._generator = torch.Generator(device=device)
         self._generator.manual_seed(0 if seed is None else int(seed))
         self._make_specs()
@@ -185,14 +220,17 @@ class BatchedHighwayEnv(EnvBase):
             device=self.device,
         )
 
-    def _draw_noise(self, scenes: HighwayScenes, mask: torch.Tensor) -> torch.Tensor:
+    def _draw_noise(self) -> torch.Tensor:
+        """The adversary's noise draws for one step, ``[draws, B, V, 2]`` (see ``noise_source``)."""
+        scenes = self.scenes
+        draws = sim.noise_draw_count(self.frames, self._resample_every_frame)
         if self.noise_source is not None:
-            return self.noise_source(scenes, mask).to(scenes.x.dtype)
+            return self.noise_source(scenes, draws).to(scenes.x.dtype)
         adversary = self.config.adversary
         std = torch.tensor(
             [adversary.acceleration_noise_std, adversary.yaw_rate_noise_std], dtype=scenes.x.dtype, device=self.device
         )
-        shape = (*scenes.x.shape, 2)
+        shape = (draws, *scenes.x.shape, 2)
         return torch.randn(shape, generator=self._generator, device=self.device, dtype=scenes.x.dtype) * std
 
     def set_scenes(self, scenes: HighwayScenes) -> None:
@@ -266,7 +304,7 @@ class BatchedHighwayEnv(EnvBase):
         c = self.config
         acceleration, steering, commanded_acceleration, commanded_steering = self._commands(tensordict.get("action"))
         lane_before = self.scenes.lane[:, 0]
-        scenes = sim.simulate(
+        scenes = self._simulate(
             self.scenes,
             acceleration,
             steering,
@@ -274,8 +312,8 @@ class BatchedHighwayEnv(EnvBase):
             dt=self.dt,
             lanes_count=c.lanes_count,
             adversarial=self.adversarial,
-            draw_noise=self._draw_noise,
-            resample_every_frame=c.adversary.noise_resampling == "frame",
+            noise_draws=self._draw_noise() if self.adversarial else None,
+            resample_every_frame=self._resample_every_frame,
         )
         terms = sim.reward_terms(
             scenes,
