@@ -33,15 +33,15 @@ import torch
 
 from torchrl_srpo.envs import _highway_batched_sim as sim
 
-__all__ = ["KernelUnavailable", "load_kernel", "simulate_cpp", "kernel_library_path"]
+__all__ = ["KernelUnavailable", "kernel_library_path", "load_kernel", "simulate_cpp"]
 
 SOURCE = Path(__file__).with_name("_highway_frame_kernel.cpp")
 HEADER_NAME = "highway_frame_kernel_constants.h"
 ABI_VERSION = 1
 # -ffp-contract=off: no fused multiply-adds, so every product and sum is rounded as torch's
-# separate ops round it; no -ffast-math (it would reorder and approximate). -march=native
-# was measured no faster (the time is in libm's transcendental calls) and would tie the
-# cached library to the build machine's CPU.
+# separate ops round it; no -ffast-math (it would reorder and approximate); -fno-math-errno
+# only lets sqrt compile to the instruction (same result). -march=native is not used: the
+# time is in the transcendental functions, and it would tie the cached library to one CPU.
 COMPILE_FLAGS = ("-std=c++17", "-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
 
 # The kernel's state pointers, in this order (the header's FIELD_* enum is generated from it).
@@ -93,7 +93,7 @@ def _cache_dir() -> Path:
 
 
 def kernel_library_path() -> tuple[Path, str]:
-    """``(library path, compiler)``: where the library for this source, flags and compiler lives."""
+    """``(library path, compiler)``: where the library for this source, the flags and compiler lives."""
     compiler = _compiler()
     try:
         version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60, check=True).stdout
@@ -112,22 +112,16 @@ def _build(library: Path, compiler: str) -> None:
         Path(build_dir, HEADER_NAME).write_text(constants_header())
         partial = Path(build_dir, library.name)
         command = [compiler, *COMPILE_FLAGS, f"-I{build_dir}", str(SOURCE), "-o", str(partial)]
-        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        try:
+            result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        except (OSError, subprocess.SubprocessError) as error:
+            raise KernelUnavailable(f"compiling the frame kernel failed ({' '.join(command)}): {error}") from error
         if result.returncode != 0:
             raise KernelUnavailable(f"compiling the frame kernel failed ({' '.join(command)}):\n{result.stderr[-2000:]}")
         os.replace(partial, library)  # atomic: other processes see no file or the whole one
 
 
-@functools.lru_cache(maxsize=None)
-def load_kernel() -> ctypes.CDLL:
-    """The loaded kernel library, built first if needed (once per process).
-
-    Raises:
-        KernelUnavailable: no compiler, a failed compile, or a library that does not load.
-    """
-    library, compiler = kernel_library_path()
-    if not library.exists():
-        _build(library, compiler)
+def _load(library: Path) -> ctypes.CDLL:
     try:
         kernel = ctypes.CDLL(str(library))
     except OSError as error:
@@ -141,6 +135,19 @@ def load_kernel() -> ctypes.CDLL:
         function.argtypes = arguments
         function.restype = ctypes.c_int
     return kernel
+
+
+@functools.lru_cache(maxsize=None)
+def load_kernel() -> ctypes.CDLL:
+    """The loaded kernel library, built first if needed (once per process).
+
+    Raises:
+        KernelUnavailable: no compiler, a failed compile, or a library that does not load.
+    """
+    library, compiler = kernel_library_path()
+    if not library.exists():
+        _build(library, compiler)
+    return _load(library)
 
 
 def check_device(device: torch.device) -> None:
