@@ -1,0 +1,248 @@
+"""The fused C++ frame kernel agrees with the torch reference ``simulate``, and is chosen safely.
+
+Each comparison starts both kernels from the same state (the torch result of the previous
+step), so a difference cannot accumulate; float64 must agree to ~1e-12 relative and in
+every discrete field (lanes, targets, crashes, pending impacts).
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from dataclasses import fields, replace
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+
+from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs import _highway_frame_kernel as frame_kernel
+from torchrl_srpo.envs._highway_config import HighwayAdversaryConfig, HighwayConfig
+from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv, _resolve_kernel
+
+FRAMES, DT, LANES = 15, 1 / 15, 4
+
+
+def _compare(reference: sim.HighwayScenes, ours: sim.HighwayScenes, rtol: float, atol: float) -> float:
+    """Assert the two states agree; return the largest relative difference of the float fields."""
+    largest = 0.0
+    for f in fields(reference):
+        expected, actual = getattr(reference, f.name), getattr(ours, f.name)
+        assert actual.dtype == expected.dtype and actual.shape == expected.shape, f.name
+        if expected.dtype in (torch.bool, torch.int64):
+            mismatched = (expected != actual).nonzero()
+            assert mismatched.numel() == 0, f"{f.name} differs at {mismatched[:5].tolist()}"
+        else:
+            torch.testing.assert_close(actual, expected, rtol=rtol, atol=atol, msg=f.name)
+            relative = ((actual - expected).abs() / expected.abs().clamp(min=1.0)).max().item()
+            largest = max(largest, relative)
+    return largest
+
+
+def _both(scenes, acceleration, steering, **kwargs):
+    return sim.simulate(scenes, acceleration, steering, **kwargs), frame_kernel.simulate_cpp(
+        scenes, acceleration, steering, **kwargs
+    )
+
+
+def _noise(generator, draws, scenes, scale=(1.0, 0.2)):
+    std = torch.tensor(scale, dtype=scenes.x.dtype)
+    return torch.randn((draws, *scenes.x.shape, 2), generator=generator, dtype=scenes.x.dtype) * std
+
+
+@pytest.mark.parametrize("adversarial", [False, True])
+@pytest.mark.parametrize("vehicles", [8, 20])
+def test_cpp_kernel_matches_torch_on_random_scenes(vehicles, adversarial):
+    generator = torch.Generator().manual_seed(vehicles + adversarial)
+    batch = 96
+    scenes = sim.spawn_scenes(batch, lanes_count=LANES, vehicles_count=vehicles, vehicles_density=1.0,
+                              ego_spacing=2.0, generator=generator, dtype=torch.float64)
+    events = dict.fromkeys(("lane_changes", "aborts", "traffic_crashes", "off_road_ego", "crashed_ego"), 0)
+    largest = 0.0
+    for step in range(10):
+        acceleration = torch.rand(batch, generator=generator, dtype=torch.float64) * 10 - 5
+        # half the scenes steer hard (off-road ego), half gently
+        steering = (torch.rand(batch, generator=generator, dtype=torch.float64) * 2 - 1) * 0.3
+        steering[: batch // 2] *= 0.05
+        draws = sim.noise_draw_count(FRAMES, True)
+        noise = _noise(generator, draws, scenes) if adversarial else None
+        reference, ours = _both(scenes, acceleration, steering, frames=FRAMES, dt=DT, lanes_count=LANES,
+                                adversarial=adversarial, noise_draws=noise)
+        largest = max(largest, _compare(reference, ours, rtol=1e-12, atol=1e-12))
+        starting = (reference.target_lane != reference.lane) & ~(scenes.target_lane != scenes.lane)
+        events["lane_changes"] += int(starting[:, 1:].sum())
+        events["aborts"] += int(((scenes.target_lane != scenes.lane) & (reference.target_lane != scenes.target_lane)
+                                 & (reference.target_lane == reference.lane))[:, 1:].sum())
+        events["traffic_crashes"] += int((reference.crashed & ~scenes.crashed)[:, 1:].sum())
+        events["off_road_ego"] += int((~sim.on_road(reference)).sum())
+        events["crashed_ego"] += int(reference.crashed[:, 0].sum())
+        scenes = reference
+    assert largest < 1e-12
+    for name in ("lane_changes", "traffic_crashes", "off_road_ego", "crashed_ego"):
+        assert events[name] > 0, (name, events)
+
+
+def _staged_collisions(batch: int) -> sim.HighwayScenes:
+    """``test_staged_traffic_collisions_match_highway_env``'s pile-up, plus a lane change."""
+    scenes = sim.spawn_scenes(batch, lanes_count=LANES, vehicles_count=5, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    x, y, speed, heading = scenes.x.clone(), scenes.y.clone(), scenes.speed.clone(), scenes.heading.clone()
+    for scene in range(batch):
+        base = 300.0 + 7.0 * scene
+        placements = [(0.0, 0.0, 25.0), (base, 4.0, 20.0), (base + 5.2, 4.0, 10.0), (base + 2.0, 6.6, 15.0),
+                      (base + 60, 8.0, 30.0), (base + 40, 12.0, 22.0)]
+        for vehicle, (px, py, v) in enumerate(placements):
+            x[scene, vehicle], y[scene, vehicle], speed[scene, vehicle] = px, py, v
+        heading[scene, 1:] = 0.05 * (scene % 3 - 1)
+    lane = sim.closest_lane(x, y, heading, LANES)
+    target_lane = lane.clone()
+    target_lane[:, 5] = 2  # vehicle 5 changes from lane 3 to lane 2
+    return replace(scenes, x=x, y=y, speed=speed, heading=heading, lane=lane, target_lane=target_lane)
+
+
+def _staged_abort(batch: int) -> sim.HighwayScenes:
+    """Vehicle 1 changes into lane 1 while vehicle 2, just ahead, changes into it from lane 2:
+    vehicle 1 aborts; vehicle 3 (behind, also heading to lane 1) sees vehicle 1's new target."""
+    scenes = sim.spawn_scenes(batch, lanes_count=LANES, vehicles_count=3, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    gap = torch.linspace(6.0, 60.0, batch, dtype=torch.float64)
+    x = torch.stack((torch.zeros_like(gap), 100.0 + 0 * gap, 100.0 + gap, 90.0 + 0 * gap), dim=1)
+    y = torch.tensor([12.0, 0.0, 8.0, 8.0], dtype=torch.float64).expand(batch, 4).clone()
+    speed = torch.tensor([25.0, 25.0, 22.0, 24.0], dtype=torch.float64).expand(batch, 4).clone()
+    lane = torch.tensor([3, 0, 2, 2]).expand(batch, 4).clone()
+    target_lane = torch.tensor([3, 1, 1, 1]).expand(batch, 4).clone()
+    return replace(scenes, x=x, y=y, speed=speed, lane=lane, target_lane=target_lane,
+                   heading=torch.zeros_like(x), crashed=torch.zeros_like(scenes.crashed))
+
+
+@pytest.mark.parametrize("adversarial", [False, True])
+def test_cpp_kernel_matches_torch_frame_by_frame_on_staged_scenes(adversarial):
+    generator = torch.Generator().manual_seed(5)
+    impacts = crashes = aborts = 0
+    for scenes in (_staged_collisions(6), _staged_abort(8)):
+        batch = scenes.batch_size
+        before = scenes
+        for frame in range(FRAMES):
+            noise = _noise(generator, 1, scenes) if adversarial else None
+            zero = torch.zeros(batch, dtype=torch.float64)
+            reference, ours = _both(scenes, zero, zero, frames=1, dt=DT, lanes_count=LANES,
+                                    adversarial=adversarial, noise_draws=noise)
+            _compare(reference, ours, rtol=1e-12, atol=1e-12)
+            impacts += int(reference.has_impact.sum())
+            crashes += int((reference.crashed & ~scenes.crashed).sum())
+            if frame == 0 and scenes.num_vehicles == 4:
+                aborts += int((reference.target_lane[:, 1] == 0).sum())
+            scenes = reference
+        assert not torch.equal(before.x, scenes.x)
+    assert impacts >= 4 and crashes >= 8
+    assert 0 < aborts < 8  # the abort rule fires for the short gaps only
+
+
+def test_policy_step_noise_and_float32():
+    generator = torch.Generator().manual_seed(9)
+    for dtype in (torch.float64, torch.float32):
+        scenes = sim.spawn_scenes(64, lanes_count=3, vehicles_count=10, vehicles_density=1.0, ego_spacing=2.0,
+                                  generator=generator, dtype=dtype)
+        for _ in range(4):
+            noise = _noise(generator, sim.noise_draw_count(5, False), scenes)
+            zero = torch.zeros(64, dtype=dtype)
+            reference, ours = _both(scenes, zero, zero + 0.01, frames=5, dt=0.2, lanes_count=3, adversarial=True,
+                                    noise_draws=noise, resample_every_frame=False)
+            if dtype == torch.float64:
+                _compare(reference, ours, rtol=1e-12, atol=1e-12)
+            else:  # float32: the same decisions, positions within float32 rounding of 1-2 km
+                assert torch.equal(reference.lane, ours.lane) and torch.equal(reference.crashed, ours.crashed)
+                torch.testing.assert_close(ours.x, reference.x, rtol=1e-5, atol=1e-2)
+                torch.testing.assert_close(ours.speed, reference.speed, rtol=1e-4, atol=1e-3)
+            scenes = reference
+
+
+def _rollout(env: BatchedHighwayEnv, steps: int) -> list[TensorDict]:
+    generator = torch.Generator().manual_seed(0)
+    td = env.reset()
+    outputs = []
+    for _ in range(steps):
+        action = torch.rand(env.batch_size[0], 2, generator=generator) * 2 - 1
+        action[:, 1] *= 0.1
+        td = env.step(td.set("action", action))
+        outputs.append(td["next"].clone())
+        td = step_mdp(td)
+    return outputs
+
+
+@pytest.mark.parametrize("resampling", ["frame", "policy_step"])
+def test_env_kernels_give_the_same_episodes_for_the_same_seed(resampling):
+    config = HighwayConfig(adversary=HighwayAdversaryConfig(noise_resampling=resampling))
+    torch_env = BatchedHighwayEnv(config, batch_size=16, adversarial=True, seed=4, kernel="torch")
+    cpp_env = BatchedHighwayEnv(config, batch_size=16, adversarial=True, seed=4, kernel="cpp")
+    assert (torch_env.kernel, cpp_env.kernel) == ("torch", "cpp")
+    for expected, actual in zip(_rollout(torch_env, 4), _rollout(cpp_env, 4)):
+        for key in expected.keys(True, True):
+            torch.testing.assert_close(actual[key], expected[key], rtol=1e-5, atol=1e-4, msg=str(key))
+    _compare(torch_env.scenes, cpp_env.scenes, rtol=1e-9, atol=1e-9)
+
+
+def test_auto_is_cpp_on_cpu_and_torch_elsewhere():
+    assert BatchedHighwayEnv(batch_size=2, seed=0).kernel == "cpp"
+    assert _resolve_kernel("auto", torch.device("meta")) == "torch"
+    assert _resolve_kernel("torch", torch.device("cpu")) == "torch"
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        BatchedHighwayEnv(batch_size=2, kernel="numba")
+
+
+@pytest.mark.parametrize("device", ["meta", "cuda"])
+def test_cpp_kernel_refuses_a_non_cpu_device(device):
+    with pytest.raises(ValueError, match="CPU tensors only"):
+        BatchedHighwayEnv(batch_size=2, device=device, kernel="cpp")
+    scenes = sim.spawn_scenes(2, lanes_count=LANES, vehicles_count=2, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=None, dtype=torch.float64).to("meta")
+    with pytest.raises(ValueError, match="CPU tensors only"):
+        frame_kernel.simulate_cpp(scenes, scenes.ego_acceleration, scenes.ego_steering, frames=1, dt=DT,
+                                  lanes_count=LANES, adversarial=False)
+
+
+@pytest.fixture
+def no_compiler(monkeypatch, tmp_path):
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-g++"))
+    monkeypatch.setenv("TORCHRL_SRPO_CACHE", str(tmp_path / "cache"))
+    frame_kernel.load_kernel.cache_clear()
+    yield
+    frame_kernel.load_kernel.cache_clear()
+
+
+def test_missing_compiler_refuses_cpp_and_auto_falls_back_with_a_warning(no_compiler):
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
+        BatchedHighwayEnv(batch_size=2, kernel="cpp")
+    with pytest.warns(UserWarning, match="C\\+\\+ frame kernel unavailable .*no C\\+\\+ compiler.*using the torch kernel"):
+        env = BatchedHighwayEnv(batch_size=2, seed=0)
+    assert env.kernel == "torch"
+    env.rollout(2, break_when_any_done=False)
+
+
+def test_concurrent_builds_are_atomic(tmp_path):
+    """Several processes building into an empty cache at once all load a whole library."""
+    cache = tmp_path / "cache"
+    code = (
+        "from torchrl_srpo.envs import _highway_frame_kernel as k; "
+        "lib = k.load_kernel(); print(lib.highway_kernel_abi_version())"
+    )
+    environment = {**os.environ, "TORCHRL_SRPO_CACHE": str(cache)}
+    processes = [subprocess.Popen([sys.executable, "-c", code], env=environment, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    results = [process.communicate(timeout=600) for process in processes]
+    for process, (out, err) in zip(processes, results):
+        assert process.returncode == 0, err
+        assert out.strip() == str(frame_kernel.ABI_VERSION)
+    assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob(".build-*"))
+
+
+def test_generated_header_carries_the_python_constants():
+    header = frame_kernel.constants_header()
+    for name in ("VEHICLE_LENGTH", "LANE_WIDTH", "KP_LATERAL", "_TWO_SQRT_AB", "POLITENESS"):
+        value = float(getattr(sim, name))
+        assert f"constexpr double {name} = {value.hex()};" in header
+    assert f"constexpr double PI = {math.pi.hex()};" in header
+    for index, name in enumerate(frame_kernel.KERNEL_FIELDS):
+        assert f"FIELD_{name.upper()} = {index}," in header
