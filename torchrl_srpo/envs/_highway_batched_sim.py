@@ -113,14 +113,13 @@ class HighwayScenes:
     def to(self, device: torch.device | str) -> HighwayScenes:
         return HighwayScenes(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
-    def where(self, mask: torch.Tensor, other: HighwayScenes) -> HighwayScenes:
-        """Scenes of ``other`` where ``mask`` (``[B]`` bool) is set, of ``self`` elsewhere."""
-        values = {}
-        for f in fields(self):
-            mine, theirs = getattr(self, f.name), getattr(other, f.name)
-            m = mask.reshape(mask.shape + (1,) * (mine.dim() - 1))
-            values[f.name] = torch.where(m, theirs, mine)
-        return HighwayScenes(**values)
+    def put(self, mask: torch.Tensor, other: HighwayScenes) -> HighwayScenes:
+        """These scenes with the ones where ``mask`` (``[B]`` bool) is set replaced, in order,
+        by the ``mask.sum()`` scenes of ``other``."""
+        (rows,) = mask.nonzero(as_tuple=True)
+        return HighwayScenes(
+            **{f.name: getattr(self, f.name).index_put((rows,), getattr(other, f.name)) for f in fields(self)}
+        )
 
 
 def not_zero(x: torch.Tensor, eps: float = NOT_ZERO_EPS) -> torch.Tensor:

@@ -182,10 +182,16 @@ class Scene {
         apply(function, out.data(), V);
     }
 
-    void cache_trigonometry() {
-        map(Math::cos, heading, cos_heading);
-        map(Math::sin, heading, sin_heading);
+    // sines[v], cosines[v] = sin(angles[v]), cos(angles[v]), in one loop (the compiler's sincos)
+    void sin_cos(const T* angles, std::vector<T>& sines, std::vector<T>& cosines) const {
+        for (int64_t v = 0; v < V; ++v) {
+            const T angle = angles[v];
+            sines[v] = std::sin(angle);
+            cosines[v] = std::cos(angle);
+        }
     }
+
+    void cache_trigonometry() { sin_cos(heading, sin_heading, cos_heading); }
 
     // ------------------------------------------------------------------ neighbours
     // `neighbours`: the front vehicle of `k` in `lane` is the member j != k with the smallest
@@ -393,9 +399,8 @@ class Scene {
         map(Math::tan, steering.data(), beta);
         for (int64_t v = 0; v < V; ++v) beta[v] = T(0.5) * beta[v];
         map(Math::atan, beta.data(), beta);
-        for (int64_t v = 0; v < V; ++v) cos_course[v] = heading[v] + beta[v];
-        map(Math::sin, cos_course.data(), sin_course);
-        map(Math::cos, cos_course.data(), cos_course);
+        for (int64_t v = 0; v < V; ++v) work[v] = heading[v] + beta[v];
+        sin_cos(work.data(), sin_course, cos_course);
         map(Math::sin, beta.data(), sin_beta);
         for (int64_t v = 0; v < V; ++v) {
             const T v0 = speed[v];

@@ -265,8 +265,9 @@ class BatchedHighwayEnv(EnvBase):
             self.scenes = self._spawn(self.batch_size[0])
         else:
             mask = reset.reshape(self.batch_size)
-            if bool(mask.any()):
-                self.scenes = self.scenes.where(mask, self._spawn(self.batch_size[0]))
+            count = int(mask.sum())
+            if count:  # new scenes for the reset ones only
+                self.scenes = self.scenes.put(mask, self._spawn(count))
         zeros = torch.zeros(self.batch_size, dtype=self.sim_dtype, device=self.device)
         out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros))
         false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
