@@ -16,10 +16,11 @@ fixed "keep going straight" action ([0, 0]) and reset when an episode ends.
 Finally one episode of the TorchRL env is profiled with cProfile.
 
 With ``--batched`` it instead compares, interleaved and at the paper's setting (1 Hz
-decisions, 15 frames per step), policy steps per second of :class:`BatchedHighwayEnv` at
-batch 1, 64, 1024 and 4096 against our highway-env TorchRL env and EnvPool's C++
-``highway-v0`` (5 discrete meta-actions only; ``pip install envpool``, optional), with 8 and
-20 vehicles, then profiles one batched step.
+decisions, 15 frames per step), policy steps per second (wall clock and process CPU) of
+:class:`BatchedHighwayEnv` with its C++ and its torch frame kernel at batch 1, 64, 1024 and
+4096 against our highway-env TorchRL env and EnvPool's C++ ``highway-v0`` (5 discrete
+meta-actions only; ``pip install envpool``, optional), with 8 and 20 vehicles; then splits a
+batch-1024 step's CPU time by layer (kernel, observation, reward, TorchRL) and profiles it.
 
 Usage::
 
@@ -139,8 +140,9 @@ def component_times(stats: pstats.Stats) -> dict[str, float]:
     return totals
 
 
-def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -> float | None:
-    """EnvPool's highway-v0 (one thread, ``batch`` envs, action 1 = IDLE); ``None`` if not installed."""
+def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -> tuple[float, float] | None:
+    """(wall, process-CPU) steps per second of EnvPool's highway-v0 (one thread, ``batch`` envs,
+    action 1 = IDLE); ``None`` if not installed."""
     try:
         import envpool
     except ImportError:
@@ -149,19 +151,20 @@ def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -
                        seed=seed, vehicles_count=vehicles)
     env.reset()
     action = np.ones(batch, dtype=np.int32)
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         env.step(action)
-    rate = steps * batch / (time.perf_counter() - start)
+    rates = steps * batch / (time.perf_counter() - wall), steps * batch / (time.process_time() - cpu)
     env.close()
-    return rate
+    return rates
 
 
-def batched_steps_per_second(env, steps: int) -> float:
+def batched_steps_per_second(env, steps: int) -> tuple[float, float]:
+    """(wall, process-CPU) steps per second of ``env.rollout`` (done scenes reset alone)."""
     start_td = env.reset()
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     td = env.rollout(steps, straight_action, break_when_any_done=False, auto_reset=False, tensordict=start_td)
-    return td.numel() / (time.perf_counter() - start)
+    return td.numel() / (time.perf_counter() - wall), td.numel() / (time.process_time() - cpu)
 
 
 def scene_bytes(env) -> float:
@@ -172,59 +175,121 @@ def scene_bytes(env) -> float:
     return total / scenes.batch_size
 
 
+def step_breakdown(vehicles: int, batch: int, steps: int) -> dict[str, float]:
+    """Process-CPU milliseconds per policy step of ``batch`` scenes, by layer: each frame kernel
+    alone, the observation, the reward terms, ``BatchedHighwayEnv._step`` (kernel + outputs),
+    TorchRL's ``env.step`` and ``env.rollout`` (with the partial resets of done scenes)."""
+    from tensordict import TensorDict
+
+    from torchrl_srpo.envs import _highway_batched_sim as sim
+    from torchrl_srpo.envs._highway_frame_kernel import simulate_cpp
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    env = BatchedHighwayEnv(HighwayConfig(vehicles_count=vehicles), batch_size=batch, seed=0, kernel="cpp")
+    zeros = torch.zeros(batch, dtype=env.sim_dtype)
+    c = env.config
+    scenes = env.scenes
+
+    def per_step(function) -> float:
+        function()  # warm-up
+        start = time.process_time()
+        for _ in range(steps):
+            function()
+        return 1e3 * (time.process_time() - start) / steps
+
+    simulate = dict(frames=env.frames, dt=env.dt, lanes_count=c.lanes_count, adversarial=False)
+    action = TensorDict({"action": torch.zeros(batch, 2)}, [batch])
+    times = {
+        "C++ frame kernel (simulate_cpp)": per_step(lambda: simulate_cpp(scenes, zeros, zeros, **simulate)),
+        "torch frame kernel (simulate)": per_step(lambda: sim.simulate(scenes, zeros, zeros, **simulate)),
+        "observation (observe, torch)": per_step(lambda: env._observation(scenes)),
+        "reward terms (torch)": per_step(
+            lambda: sim.reward_terms(scenes, zeros, zeros, zeros, zeros.bool(), c.reward)
+        ),
+        "BatchedHighwayEnv._step (C++)": per_step(lambda: env._step(action)),
+        "EnvBase.step (TorchRL)": per_step(lambda: env.step(action.clone())),
+    }
+    env.reset()
+    start = time.process_time()
+    env.rollout(steps, straight_action, break_when_any_done=False)
+    times["EnvBase.rollout per step (with resets)"] = 1e3 * (time.process_time() - start) / steps
+    return times
+
+
 def profile_batched_step(vehicles: int, batch: int, top: int) -> str:
     from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
 
     env = BatchedHighwayEnv(HighwayConfig(vehicles_count=vehicles), batch_size=batch, seed=0)
     env.rollout(1, straight_action)
-    profiler = cProfile.Profile()
+    profiler = cProfile.Profile(time.process_time)
     profiler.enable()
-    env.rollout(3, straight_action, break_when_any_done=False)
+    env.rollout(10, straight_action, break_when_any_done=False)
     profiler.disable()
     stream = io.StringIO()
     stats = pstats.Stats(profiler, stream=stream)
-    stream.write(f"3 steps of {batch} scenes, {vehicles} vehicles: {stats.total_tt:.2f} s under cProfile\n")
+    stream.write(f"10 steps of {batch} scenes, {vehicles} vehicles ({env.kernel} kernel): "
+                 f"{stats.total_tt:.2f} s process CPU under cProfile\n")
     stats.sort_stats("tottime").print_stats(top)
     return stream.getvalue()
+
+
+def _ratio_line(label: str, ours: tuple[float, float], theirs: tuple[float, float], goal: float) -> str:
+    wall, cpu = ours[0] / theirs[0], ours[1] / theirs[1]
+    verdict = "met" if wall >= goal else "MISSED"
+    return f"{'':8s} {label:34s} {wall:8.2f}x wall  {cpu:8.2f}x cpu  (goal >= {goal:g}x: {verdict} on wall)"
 
 
 def batched_benchmark(args) -> None:
     from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
 
     batches = (1, 64, 1024, 4096)
+    kernels = {"C++": "cpp", "torch": "torch"}
     results: dict = {"load_avg_start": os.getloadavg()}
     print(
         f"# bench_highway --batched  {datetime.datetime.now().isoformat(timespec='minutes')}  "
         f"{platform.processor() or platform.machine()}  cpus={os.cpu_count()}  1 torch thread  "
         f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}"
     )
-    header = f"{'vehicles':>8s} {'variant':26s} {'steps/s':>10s}   runs"
-    print(header)
+    print(f"{'vehicles':>8s} {'variant':34s} {'wall st/s':>10s} {'cpu st/s':>10s}   wall runs")
     for vehicles in (8, 20):
         config = HighwayConfig(vehicles_count=vehicles)
         reference = make_highway_env(config, seed=args.seed)
-        envs = {b: BatchedHighwayEnv(config, batch_size=b, seed=args.seed) for b in batches}
-        runs: dict[str, list[float]] = defaultdict(list)
+        envs = {
+            f"{label} kernel, batch {b}": (b, BatchedHighwayEnv(config, batch_size=b, seed=args.seed, kernel=kernel))
+            for b in batches
+            for label, kernel in kernels.items()
+        }
+        runs: dict[str, list[tuple[float, float]]] = defaultdict(list)
         for repeat in range(args.repeats):
-            runs["highway-env (torchrl env)"].append(torchrl_steps_per_second(reference, args.steps, args.seed + repeat)[0])
-            rate = envpool_steps_per_second(vehicles, 1024, max(2, args.steps // 10), args.seed + repeat)
+            runs["highway-env (torchrl env)"].append(torchrl_steps_per_second(reference, args.steps, args.seed + repeat))
+            rate = envpool_steps_per_second(vehicles, 1024, max(2, args.steps // 2), args.seed + repeat)
             if rate is not None:
                 runs["EnvPool highway-v0, 1024"].append(rate)
-            for b, env in envs.items():
-                steps = max(2, min(args.steps, 20_000 // b))
-                runs[f"batched, batch {b}"].append(batched_steps_per_second(env, steps))
-        median = {name: statistics.median(v) for name, v in runs.items()}
+            for name, (b, env) in envs.items():
+                runs[name].append(batched_steps_per_second(env, max(2, min(args.steps, 20_000 // b))))
+        median = {name: tuple(statistics.median(r[k] for r in v) for k in (0, 1)) for name, v in runs.items()}
         for name, values in runs.items():
-            print(f"{vehicles:8d} {name:26s} {median[name]:10.0f}   ({', '.join(f'{v:.0f}' for v in values)})")
-        base = median["highway-env (torchrl env)"]
-        ours = median["batched, batch 1024"]
-        envpool = median.get("EnvPool highway-v0, 1024")
-        print(f"{'':8s} batch 1024 / highway-env   {ours / base:10.0f}x  (goal >= 1000x: {'met' if ours >= 1000 * base else 'MISSED'})")
-        if envpool:
-            print(f"{'':8s} batch 1024 / EnvPool       {ours / envpool:10.2f}x  (goal >= 10x: {'met' if ours >= 10 * envpool else 'MISSED'})")
-        print(f"{'':8s} state per scene: {scene_bytes(envs[1024]):.0f} bytes")
-        results[f"{vehicles} vehicles"] = {"runs": runs, "median": median, "bytes_per_scene": scene_bytes(envs[1024])}
+            print(f"{vehicles:8d} {name:34s} {median[name][0]:10.0f} {median[name][1]:10.0f}   "
+                  f"({', '.join(f'{v[0]:.0f}' for v in values)})")
+        ours = median["C++ kernel, batch 1024"]
+        print(_ratio_line("C++ batch 1024 / highway-env", ours, median["highway-env (torchrl env)"], 1000))
+        if "EnvPool highway-v0, 1024" in median:
+            print(_ratio_line("C++ batch 1024 / EnvPool 1024", ours, median["EnvPool highway-v0, 1024"], 10))
+        print(_ratio_line("C++ / torch kernel, batch 1024", ours, median["torch kernel, batch 1024"], 1))
+        print(f"{'':8s} state per scene: {scene_bytes(envs['C++ kernel, batch 1024'][1]):.0f} bytes")
+        results[f"{vehicles} vehicles"] = {
+            "runs_wall_cpu": runs, "median_wall_cpu": median,
+            "bytes_per_scene": scene_bytes(envs["C++ kernel, batch 1024"][1]),
+        }
+    print("\nprocess-CPU ms per policy step, batch 1024 (share of the rollout step)")
+    for vehicles in (8, 20):
+        breakdown = step_breakdown(vehicles, 1024, max(2, args.steps // 2))
+        total = breakdown["EnvBase.rollout per step (with resets)"]
+        for name, ms in breakdown.items():
+            print(f"{vehicles:8d} {name:40s} {ms:8.2f} ms  ({100 * ms / total:5.1f} %)")
+        results[f"{vehicles} vehicles"]["breakdown_cpu_ms_per_step"] = breakdown
     results["load_avg_end"] = os.getloadavg()
+    print(f"# load_avg at the end: {'/'.join(f'{x:.1f}' for x in os.getloadavg())}")
     if not args.no_profile:
         profile = profile_batched_step(8, 1024, args.profile_top)
         print("\n" + profile)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
@@ -87,6 +87,17 @@ def _check_config(config: HighwayConfig) -> None:
             f"{config.vehicles_density}: vehicles could reach the end of highway-v0's 10 km road "
             f"({reach:.0f} m), which the batched simulator does not model; use a shorter duration"
         )
+
+
+def _state_version(scenes: HighwayScenes) -> tuple:
+    """The scenes object with its tensors and their in-place modification counts (torch's ``_version``)."""
+    return (scenes, *((getattr(scenes, f.name), getattr(scenes, f.name)._version) for f in fields(scenes)))
+
+
+def _same_state(a: tuple | None, b: tuple) -> bool:
+    return a is not None and len(a) == len(b) and a[0] is b[0] and all(
+        x[0] is y[0] and x[1] == y[1] for x, y in zip(a[1:], b[1:])
+    )
 
 
 class BatchedHighwayEnv(EnvBase):
@@ -176,6 +187,9 @@ class BatchedHighwayEnv(EnvBase):
         self._generator.manual_seed(0 if seed is None else int(seed))
         self._make_specs()
         self.scenes = self._spawn(batch_size)
+        # the last observation and the state it observed (partial resets recompute only the
+        # reset scenes' rows)
+        self._last_observation: tuple[tuple | None, torch.Tensor | None] = (None, None)
 
     # ------------------------------------------------------------------------------ specs
     @property
@@ -242,10 +256,10 @@ class BatchedHighwayEnv(EnvBase):
             )
         self.scenes = scenes.to(self.device)
 
-    def _observation(self) -> torch.Tensor:
+    def _observation(self, scenes: HighwayScenes) -> torch.Tensor:
         c = self.config
         observation = sim.observe(
-            self.scenes,
+            scenes,
             observed_vehicles=c.observed_vehicles,
             see_behind=c.observation_see_behind,
             normalize=c.observation_normalize,
@@ -253,23 +267,30 @@ class BatchedHighwayEnv(EnvBase):
         )
         return observation.reshape(observation.shape[0], *self.observation_shape).to(torch.float32)
 
-    def _output(self, terms: dict[str, torch.Tensor]) -> TensorDict:
-        out = TensorDict({"observation": self._observation()}, batch_size=self.batch_size, device=self.device)
+    def _output(self, terms: dict[str, torch.Tensor], observation: torch.Tensor) -> TensorDict:
+        out = TensorDict({"observation": observation}, batch_size=self.batch_size, device=self.device)
         for name, key in self._term_keys.items():
             out.set(key, terms[name].unsqueeze(-1).to(torch.float32))
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         reset = None if tensordict is None else tensordict.get("_reset", None)
+        observed_state, observation = self._last_observation
         if reset is None:
             self.scenes = self._spawn(self.batch_size[0])
+            observation = self._observation(self.scenes)
         else:
             mask = reset.reshape(self.batch_size)
             count = int(mask.sum())
-            if count:  # new scenes for the reset ones only
-                self.scenes = self.scenes.put(mask, self._spawn(count))
+            if not _same_state(observed_state, _state_version(self.scenes)):
+                observation = self._observation(self.scenes)
+            if count:  # new scenes (and their observation) for the reset ones only
+                fresh = self._spawn(count)
+                self.scenes = self.scenes.put(mask, fresh)
+                observation = observation.index_put((mask.nonzero(as_tuple=True)[0],), self._observation(fresh))
+        self._last_observation = (_state_version(self.scenes), observation)
         zeros = torch.zeros(self.batch_size, dtype=self.sim_dtype, device=self.device)
-        out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros))
+        out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros), observation)
         false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
@@ -330,7 +351,9 @@ class BatchedHighwayEnv(EnvBase):
         if c.offroad_terminal:
             terminated = terminated | ~sim.on_road(scenes)
         truncated = time >= c.duration
-        out = self._output(terms)
+        observation = self._observation(self.scenes)
+        self._last_observation = (_state_version(self.scenes), observation)
+        out = self._output(terms, observation)
         reward = sum(terms[name] for name in REWARD_TERM_NAMES)
         out.update(
             {
