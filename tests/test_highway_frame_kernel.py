@@ -184,6 +184,21 @@ def test_env_kernels_give_the_same_episodes_for_the_same_seed(resampling):
     _compare(torch_env.scenes, cpp_env.scenes, rtol=1e-9, atol=1e-9)
 
 
+def test_threads_split_the_scenes_without_changing_the_result():
+    generator = torch.Generator().manual_seed(3)
+    scenes = sim.spawn_scenes(37, lanes_count=LANES, vehicles_count=8, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=generator, dtype=torch.float64)
+    noise = _noise(generator, FRAMES, scenes)
+    steering = torch.linspace(-0.2, 0.2, 37, dtype=torch.float64)
+    kwargs = dict(frames=FRAMES, dt=DT, lanes_count=LANES, adversarial=True, noise_draws=noise)
+    single = frame_kernel.simulate_cpp(scenes, steering, steering, **kwargs)
+    for threads in (2, 3, 64):
+        split = frame_kernel.simulate_cpp(scenes, steering, steering, threads=threads, **kwargs)
+        _compare(single, split, rtol=0.0, atol=0.0)
+    with pytest.raises(ValueError, match="threads"):
+        BatchedHighwayEnv(batch_size=2, threads=0)
+
+
 def test_auto_is_cpp_on_cpu_and_torch_elsewhere():
     assert BatchedHighwayEnv(batch_size=2, seed=0).kernel == "cpp"
     assert _resolve_kernel("auto", torch.device("meta")) == "torch"

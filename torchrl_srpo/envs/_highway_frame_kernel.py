@@ -18,6 +18,7 @@ with the tensors' ``data_ptr()``.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import functools
 import hashlib
@@ -150,6 +151,11 @@ def load_kernel() -> ctypes.CDLL:
     return _load(library)
 
 
+@functools.lru_cache(maxsize=None)
+def _thread_pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="highway-kernel")
+
+
 def check_device(device: torch.device) -> None:
     """Refuse a non-CPU device for the C++ kernel, with the alternative."""
     if torch.device(device).type != "cpu":
@@ -170,10 +176,13 @@ def simulate_cpp(
     adversarial: bool,
     noise_draws: torch.Tensor | None = None,
     resample_every_frame: bool = True,
+    threads: int = 1,
 ) -> sim.HighwayScenes:
     """:func:`~torchrl_srpo.envs._highway_batched_sim.simulate` in one C++ call (same arguments).
 
     The input scenes are left untouched; the result is a new :class:`HighwayScenes`.
+    ``threads > 1`` splits the scenes into that many contiguous chunks stepped by parallel
+    calls (ctypes releases the GIL); scenes are independent, so the result is the same.
 
     Raises:
         ValueError: tensors not on the CPU, or of the wrong dtype/shape.
@@ -213,10 +222,15 @@ def simulate_cpp(
             )
     pointers = (ctypes.c_void_p * len(KERNEL_FIELDS))(*(out[name].data_ptr() for name in KERNEL_FIELDS))
     function = kernel.highway_simulate_float64 if dtype == torch.float64 else kernel.highway_simulate_float32
-    status = function(
-        pointers, noise_draws.data_ptr() if adversarial else None, batch, num_vehicles, lanes_count, frames,
-        float(dt), int(adversarial), int(resample_every_frame), 0, batch,
-    )
+    arguments = (pointers, noise_draws.data_ptr() if adversarial else None, batch, num_vehicles, lanes_count,
+                 frames, float(dt), int(adversarial), int(resample_every_frame))
+    chunks = min(max(int(threads), 1), batch)
+    bounds = [batch * k // chunks for k in range(chunks + 1)]
+    if chunks == 1:
+        status = function(*arguments, 0, batch)
+    else:
+        pool = _thread_pool(chunks)
+        status = max(pool.map(lambda k: function(*arguments, bounds[k], bounds[k + 1]), range(chunks)))
     if status != 0:
         raise ValueError(f"simulate_cpp: the kernel refused the sizes (B={batch}, V={num_vehicles}, "
                          f"lanes={lanes_count}, frames={frames})")

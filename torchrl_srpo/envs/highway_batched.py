@@ -20,6 +20,7 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import fields, replace
@@ -138,6 +139,8 @@ class BatchedHighwayEnv(EnvBase):
             CPU when it builds and loads (else a one-line warning and ``"torch"``), ``"torch"``
             on other devices. Both give the same results for the same seed (to the last ulps
             of their transcendental functions). The resolved choice is :attr:`kernel`.
+        threads: C++ kernel only: step the scenes in this many parallel chunks (default 1;
+            the results do not depend on it).
 
     Examples:
         >>> env = BatchedHighwayEnv(batch_size=2, adversarial=True, seed=1)
@@ -160,6 +163,7 @@ class BatchedHighwayEnv(EnvBase):
         reward_terms_key: NestedKey = "reward_terms",
         noise_source=None,
         kernel: str = "auto",
+        threads: int = 1,
     ) -> None:
         config = HighwayConfig() if config is None else config
         _check_config(config)
@@ -182,7 +186,12 @@ class BatchedHighwayEnv(EnvBase):
         self._term_keys = {name: (*prefix, name) for name in REWARD_TERM_NAMES}
         self.noise_source = noise_source
         self._resample_every_frame = config.adversary.noise_resampling == "frame"
-        self._simulate = frame_kernel.simulate_cpp if self.kernel == "cpp" else sim.simulate
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"BatchedHighwayEnv: threads must be a positive int, got {threads!r}")
+        if self.kernel == "cpp":
+            self._simulate = functools.partial(frame_kernel.simulate_cpp, threads=threads)
+        else:
+            self._simulate = sim.simulate
         self._generator = torch.Generator(device=device)
         self._generator.manual_seed(0 if seed is None else int(seed))
         self._make_specs()
