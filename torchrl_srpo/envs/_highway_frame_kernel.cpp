@@ -14,6 +14,7 @@
 #include <cmath>
 #include <algorithm>
 #include <cstdint>
+#include <limits>
 #include <vector>
 
 #include "highway_frame_kernel_constants.h"
@@ -28,6 +29,9 @@ enum class Math { sin, cos, tan, atan, asin };
 
 template <typename T>
 T scalar_math(Math function, T value) {
+    // sin, tan, atan, asin(+-0) = +-0 and cos(+-0) = 1 exactly (C99 Annex F): the lane-centred,
+    // straight-driving traffic (most of a nominal scene) needs no libm call
+    if (value == T(0)) return function == Math::cos ? T(1) : value;
     switch (function) {
         case Math::sin: return std::sin(value);
         case Math::cos: return std::cos(value);
@@ -186,6 +190,11 @@ class Scene {
     void sin_cos(const T* angles, std::vector<T>& sines, std::vector<T>& cosines) const {
         for (int64_t v = 0; v < V; ++v) {
             const T angle = angles[v];
+            if (angle == T(0)) {  // as in scalar_math
+                sines[v] = angle;
+                cosines[v] = T(1);
+                continue;
+            }
             sines[v] = std::sin(angle);
             cosines[v] = std::cos(angle);
         }
@@ -197,13 +206,17 @@ class Scene {
     // `neighbours`: the front vehicle of `k` in `lane` is the member j != k with the smallest
     // x_j >= x_k (the largest index on ties); the rear one the member with the largest
     // x_j < x_k (the smallest index on ties). -1: none, or `lane` off the road.
+    // (Branch-free scans: which member wins is data-dependent and unpredictable.)
     int64_t front_of(int64_t k, int64_t lane_index) const {
         if (lane_index < 0 || lane_index >= L) return -1;
         const uint8_t* members = in_lane.data() + lane_index * V;
+        const T own_x = x[k];
         int64_t best = -1;
+        T best_x = std::numeric_limits<T>::infinity();
         for (int64_t j = 0; j < V; ++j) {
-            if (j == k || !members[j] || !(x[j] >= x[k])) continue;
-            if (best < 0 || x[j] <= x[best]) best = j;
+            const bool better = (j != k) & (members[j] != 0) & (x[j] >= own_x) & (x[j] <= best_x);
+            best = better ? j : best;
+            best_x = better ? x[j] : best_x;
         }
         return best;
     }
@@ -211,10 +224,13 @@ class Scene {
     int64_t rear_of(int64_t k, int64_t lane_index) const {
         if (lane_index < 0 || lane_index >= L) return -1;
         const uint8_t* members = in_lane.data() + lane_index * V;
+        const T own_x = x[k];
         int64_t best = -1;
+        T best_x = -std::numeric_limits<T>::infinity();
         for (int64_t j = 0; j < V; ++j) {
-            if (!members[j] || !(x[j] < x[k])) continue;
-            if (best < 0 || x[j] > x[best]) best = j;
+            const bool better = (members[j] != 0) & (x[j] < own_x) & ((best < 0) | (x[j] > best_x));
+            best = better ? j : best;
+            best_x = better ? x[j] : best_x;
         }
         return best;
     }
