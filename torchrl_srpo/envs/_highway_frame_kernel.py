@@ -147,7 +147,10 @@ def load_kernel() -> ctypes.CDLL:
     """
     library, compiler = kernel_library_path()
     if not library.exists():
-        _build(library, compiler)
+        try:
+            _build(library, compiler)
+        except OSError as error:  # e.g. an unwritable cache directory
+            raise KernelUnavailable(f"cannot build the frame kernel in {library.parent}: {error}") from error
     return _load(library)
 
 

@@ -1,4 +1,4 @@
-"""The SRPO ``highway-v0`` task with ``B`` scenes stepped at once in torch.
+"""The SRPO ``highway-v0`` task with ``B`` scenes stepped at once (fused C++ kernel on CPU, torch elsewhere).
 
 :class:`BatchedHighwayEnv` is a re-implementation of highway-env 1.12.1's ``highway-v0``
 (straight road, IDM/MOBIL traffic, kinematic bicycle model, rectangle collisions, the
@@ -102,7 +102,7 @@ def _same_state(a: tuple | None, b: tuple) -> bool:
 
 
 class BatchedHighwayEnv(EnvBase):
-    """``B`` scenes of the paper's ``highway-v0`` task, stepped with vectorised torch ops.
+    """``B`` scenes of the paper's ``highway-v0`` task, stepped by a fused C++ or a torch frame kernel.
 
     Output keys (as :func:`~torchrl_srpo.envs.highway.make_highway_env`, per scene):
     ``"observation"`` (``[20]`` or ``[5, 4]``: ego + 4 nearest vehicles, absolute x, y, vx,
