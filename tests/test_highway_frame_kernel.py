@@ -117,11 +117,28 @@ def _staged_abort(batch: int) -> sim.HighwayScenes:
                    heading=torch.zeros_like(x), crashed=torch.zeros_like(scenes.crashed))
 
 
+def _staged_ties(batch: int) -> sim.HighwayScenes:
+    """Vehicles at the same x (in one lane, in adjacent lanes, between lanes): the neighbour
+    search's tie rules (front: largest index; rear: smallest), with MOBIL due for everyone."""
+    scenes = sim.spawn_scenes(batch, lanes_count=LANES, vehicles_count=6, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    shift = torch.arange(batch, dtype=torch.float64).unsqueeze(1) * 3.0
+    x = torch.tensor([0.0, 100.0, 100.0, 80.0, 100.0, 120.0, 80.0], dtype=torch.float64) + shift
+    x[:, 0] = 0.0
+    y = torch.tensor([0.0, 4.0, 4.0, 4.0, 8.0, 6.0, 12.0], dtype=torch.float64).expand(batch, 7).clone()
+    speed = torch.tensor([25.0, 22.0, 16.0, 26.0, 22.0, 21.0, 26.0], dtype=torch.float64).expand(batch, 7).clone()
+    heading = torch.zeros_like(x)
+    lane = sim.closest_lane(x, y, heading, LANES)
+    timer = torch.full_like(x, 1.5)
+    return replace(scenes, x=x, y=y, speed=speed, heading=heading, lane=lane, target_lane=lane.clone(), timer=timer,
+                   target_speed=torch.full_like(x, 28.0), crashed=torch.zeros_like(scenes.crashed))
+
+
 @pytest.mark.parametrize("adversarial", [False, True])
 def test_cpp_kernel_matches_torch_frame_by_frame_on_staged_scenes(adversarial):
     generator = torch.Generator().manual_seed(5)
     impacts = crashes = aborts = 0
-    for scenes in (_staged_collisions(6), _staged_abort(8)):
+    for scenes in (_staged_collisions(6), _staged_abort(8), _staged_ties(4)):
         batch = scenes.batch_size
         before = scenes
         for frame in range(FRAMES):

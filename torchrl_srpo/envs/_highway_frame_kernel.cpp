@@ -127,7 +127,9 @@ class Scene {
           changing(num_vehicles),
           acting(num_vehicles),
           corners(static_cast<size_t>(num_vehicles * 8)),
-          has_corners(num_vehicles) {}
+          has_corners(num_vehicles),
+          order(num_vehicles),
+          rank(num_vehicles) {}
 
     void bind(const State<T>& state, int64_t scene) {
         const int64_t offset = scene * V;
@@ -147,6 +149,7 @@ class Scene {
         ego_acceleration = state.ego_acceleration + scene;
         ego_steering = state.ego_steering + scene;
         cache_trigonometry();
+        for (int64_t v = 0; v < V; ++v) order[v] = V - 1 - v;  // a start for the insertion sort
     }
 
     void resample_noise(const T* draws, bool skip_crashed) {
@@ -179,6 +182,8 @@ class Scene {
     std::vector<uint8_t> changing, acting;
     std::vector<T> corners;  // [V, 4, 2]
     std::vector<uint8_t> has_corners;
+    std::vector<int64_t> order;  // vehicles by x ascending, ties by descending index (torch's sort)
+    std::vector<int64_t> rank;   // position of each vehicle in `order`
 
     // out[v] = function(in[v]) for every vehicle
     void map(Math function, const T* in, std::vector<T>& out) const {
@@ -203,36 +208,52 @@ class Scene {
     void cache_trigonometry() { sin_cos(heading, sin_heading, cos_heading); }
 
     // ------------------------------------------------------------------ neighbours
+    // `order` by (x ascending, index descending), by insertion sort from the last frame's
+    // order (nearly sorted: vehicles rarely overtake within a frame).
+    bool before(int64_t a, int64_t b) const { return x[a] < x[b] || (x[a] == x[b] && a > b); }
+
+    void sort_by_position() {
+        for (int64_t p = 1; p < V; ++p) {
+            const int64_t vehicle = order[p];
+            int64_t q = p;
+            while (q > 0 && before(vehicle, order[q - 1])) {
+                order[q] = order[q - 1];
+                --q;
+            }
+            order[q] = vehicle;
+        }
+        for (int64_t p = 0; p < V; ++p) rank[order[p]] = p;
+    }
+
+    // The first position in `order` with x >= x_k.
+    int64_t first_not_behind(int64_t k) const {
+        int64_t p = rank[k];
+        while (p > 0 && x[order[p - 1]] == x[k]) --p;
+        return p;
+    }
+
     // `neighbours`: the front vehicle of `k` in `lane` is the member j != k with the smallest
     // x_j >= x_k (the largest index on ties); the rear one the member with the largest
-    // x_j < x_k (the smallest index on ties). -1: none, or `lane` off the road.
-    // (Branch-free scans: which member wins is data-dependent and unpredictable.)
+    // x_j < x_k (the smallest index on ties). -1: none, or `lane` off the road. In `order`:
+    // the first member from k's tie group on, and the last one before it.
     int64_t front_of(int64_t k, int64_t lane_index) const {
         if (lane_index < 0 || lane_index >= L) return -1;
         const uint8_t* members = in_lane.data() + lane_index * V;
-        const T own_x = x[k];
-        int64_t best = -1;
-        T best_x = std::numeric_limits<T>::infinity();
-        for (int64_t j = 0; j < V; ++j) {
-            const bool better = (j != k) & (members[j] != 0) & (x[j] >= own_x) & (x[j] <= best_x);
-            best = better ? j : best;
-            best_x = better ? x[j] : best_x;
+        for (int64_t p = first_not_behind(k); p < V; ++p) {
+            const int64_t j = order[p];
+            if (j != k && members[j]) return j;
         }
-        return best;
+        return -1;
     }
 
     int64_t rear_of(int64_t k, int64_t lane_index) const {
         if (lane_index < 0 || lane_index >= L) return -1;
         const uint8_t* members = in_lane.data() + lane_index * V;
-        const T own_x = x[k];
-        int64_t best = -1;
-        T best_x = -std::numeric_limits<T>::infinity();
-        for (int64_t j = 0; j < V; ++j) {
-            const bool better = (members[j] != 0) & (x[j] < own_x) & ((best < 0) | (x[j] > best_x));
-            best = better ? j : best;
-            best_x = better ? x[j] : best_x;
+        for (int64_t p = first_not_behind(k) - 1; p >= 0; --p) {
+            const int64_t j = order[p];
+            if (members[j]) return j;
         }
-        return best;
+        return -1;
     }
 
     // ------------------------------------------------------------------------- IDM
@@ -360,6 +381,7 @@ class Scene {
             const T centre = lane_centre<T>(l);
             for (int64_t j = 0; j < V; ++j) in_lane[l * V + j] = on_lane(y[j] - centre, x[j], 1.0);
         }
+        sort_by_position();
         lane_change_policy();
         steering_control();
         for (int64_t v = 1; v < V; ++v) {

@@ -55,7 +55,7 @@ def _resolve_kernel(kernel: str, device: torch.device) -> str:
         if kernel == "cpp":
             raise RuntimeError(f"BatchedHighwayEnv(kernel='cpp'): the C++ frame kernel is unavailable: {error}") from error
         reason = str(error).splitlines()[0]
-        warnings.warn(f"BatchedHighwayEnv: C++ frame kernel unavailable ({reason}); using the torch kernel", stacklevel=3)
+        warnings.warn(f"BatchedHighwayEnv: C++ frame kernel unavailable ({reason}); using the torch kernel", stacklevel=4)
         return "torch"
     return "cpp"
 
