@@ -404,13 +404,12 @@ class Scene {
         const T beyond_end = std::max(px - T(ROAD_LENGTH), T(0));
         const T before_start = std::max(T(0) - px, T(0));
         int64_t best = 0;
-        T best_distance = T(0);
-        for (int64_t l = 0; l < L; ++l) {
+        T best_distance = std::numeric_limits<T>::infinity();
+        for (int64_t l = 0; l < L; ++l) {  // branch-free: the first minimum
             const T distance = std::abs(py - lane_centre<T>(l)) + beyond_end + before_start + T(1.0) * angle;
-            if (l == 0 || distance < best_distance) {
-                best = l;
-                best_distance = distance;
-            }
+            const bool closer = (l == 0) | (distance < best_distance);
+            best = closer ? l : best;
+            best_distance = closer ? distance : best_distance;
         }
         return best;
     }
@@ -546,6 +545,27 @@ class Scene {
         translation[1] = best_distance * axis_y;
     }
 
+    // A sufficient condition for `polygons_intersecting` to report neither flag (so that it
+    // can be skipped without changing anything): along vehicle i's lateral edge normal, one of
+    // the eight axes it tests, the exact gap between the two rectangles' projections, less the
+    // relative displacement, exceeds a margin far above the rounding of either computation.
+    // This is the common close pair: vehicles side by side in adjacent lanes.
+    bool clearly_apart(int64_t i, int64_t j) const {
+        const T normal_x = -sin_heading[i], normal_y = cos_heading[i];
+        const T centre_gap = std::abs((x[j] - x[i]) * normal_x + (y[j] - y[i]) * normal_y);
+        const T sin_relative = std::abs(sin_heading[j] * cos_heading[i] - cos_heading[j] * sin_heading[i]);
+        const T cos_relative = std::abs(cos_heading[j] * cos_heading[i] + sin_heading[j] * sin_heading[i]);
+        const T half_extents = T(VEHICLE_WIDTH / 2) + T(VEHICLE_LENGTH / 2) * sin_relative +
+                               T(VEHICLE_WIDTH / 2) * cos_relative;
+        const T step = T(dt);
+        const T relative_x = speed[i] * cos_heading[i] * step - speed[j] * cos_heading[j] * step;
+        const T relative_y = speed[i] * sin_heading[i] * step - speed[j] * sin_heading[j] * step;
+        const T displacement = std::abs(relative_x * normal_x + relative_y * normal_y);
+        const T margin = T(1024) * std::numeric_limits<T>::epsilon() *
+                         (std::abs(x[i]) + std::abs(y[i]) + std::abs(x[j]) + std::abs(y[j]) + T(100));
+        return centre_gap - half_extents - displacement > margin;
+    }
+
     // `handle_collisions`: every pair i < j in highway-env's loop order (the last pair wins a
     // vehicle's impact); the spherical pre-check uses v_i dt.
     void handle_collisions() {
@@ -558,6 +578,7 @@ class Scene {
                 // |dx| clearly beyond the reach implies the rounded distance is too (cheap early out)
                 if (std::abs(dx) > std::abs(reach) * T(1.0001)) continue;
                 if (std::sqrt(dx * dx + dy * dy) > reach) continue;
+                if (clearly_apart(i, j)) continue;
                 bool intersecting, will_intersect;
                 T translation[2];
                 polygons_intersecting(i, j, &intersecting, &will_intersect, translation);
