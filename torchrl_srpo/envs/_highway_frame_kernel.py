@@ -127,12 +127,16 @@ def _load(library: Path) -> ctypes.CDLL:
         kernel = ctypes.CDLL(str(library))
     except OSError as error:
         raise KernelUnavailable(f"loading {library} failed: {error}") from error
-    if kernel.highway_kernel_abi_version() != ABI_VERSION:
-        raise KernelUnavailable(f"{library} has ABI {kernel.highway_kernel_abi_version()}, expected {ABI_VERSION}")
+    try:
+        version = kernel.highway_kernel_abi_version()
+        functions = [kernel.highway_simulate_float64, kernel.highway_simulate_float32]
+    except AttributeError as error:
+        raise KernelUnavailable(f"{library} lacks the kernel's entry points: {error}") from error
+    if version != ABI_VERSION:
+        raise KernelUnavailable(f"{library} has ABI {version}, expected {ABI_VERSION}")
     arguments = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4 + [ctypes.c_double, ctypes.c_int, ctypes.c_int]
     arguments += [ctypes.c_int64] * 2
-    for name in ("highway_simulate_float64", "highway_simulate_float32"):
-        function = getattr(kernel, name)
+    for function in functions:
         function.argtypes = arguments
         function.restype = ctypes.c_int
     return kernel
