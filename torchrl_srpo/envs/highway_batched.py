@@ -1,4 +1,4 @@
-"""The SRPO ``highway-v0`` task with ``B`` scenes stepped at once in torch.
+"""The SRPO ``highway-v0`` task with ``B`` scenes stepped at once (fused C++ kernel on CPU, torch elsewhere).
 
 :class:`BatchedHighwayEnv` is a re-implementation of highway-env 1.12.1's ``highway-v0``
 (straight road, IDM/MOBIL traffic, kinematic bicycle model, rectangle collisions, the
@@ -20,8 +20,10 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import replace
+import warnings
+from dataclasses import fields, replace
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
@@ -29,12 +31,33 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs import _highway_frame_kernel as frame_kernel
 from torchrl_srpo.envs._highway_config import HighwayConfig
 from torchrl_srpo.envs._highway_sim import REWARD_TERM_NAMES, NOISE_RESAMPLING_MODES
 
-__all__ = ["BatchedHighwayEnv", "HighwayScenes"]
+__all__ = ["BatchedHighwayEnv", "HighwayScenes", "KERNELS"]
 
 HighwayScenes = sim.HighwayScenes
+KERNELS = ("auto", "cpp", "torch")
+
+
+def _resolve_kernel(kernel: str, device: torch.device) -> str:
+    """``"cpp"`` or ``"torch"`` for the requested ``kernel`` on ``device`` (see :class:`BatchedHighwayEnv`)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"BatchedHighwayEnv: kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "torch" or (kernel == "auto" and device.type != "cpu"):
+        return "torch"
+    if kernel == "cpp":
+        frame_kernel.check_device(device)
+    try:
+        frame_kernel.load_kernel()
+    except frame_kernel.KernelUnavailable as error:
+        if kernel == "cpp":
+            raise RuntimeError(f"BatchedHighwayEnv(kernel='cpp'): the C++ frame kernel is unavailable: {error}") from error
+        reason = str(error).splitlines()[0]
+        warnings.warn(f"BatchedHighwayEnv: C++ frame kernel unavailable ({reason}); using the torch kernel", stacklevel=4)
+        return "torch"
+    return "cpp"
 
 
 def _check_config(config: HighwayConfig) -> None:
@@ -67,8 +90,19 @@ def _check_config(config: HighwayConfig) -> None:
         )
 
 
+def _state_version(scenes: HighwayScenes) -> tuple:
+    """The scenes object with its tensors and their in-place modification counts (torch's ``_version``)."""
+    return (scenes, *((getattr(scenes, f.name), getattr(scenes, f.name)._version) for f in fields(scenes)))
+
+
+def _same_state(a: tuple | None, b: tuple) -> bool:
+    return a is not None and len(a) == len(b) and a[0] is b[0] and all(
+        x[0] is y[0] and x[1] == y[1] for x, y in zip(a[1:], b[1:])
+    )
+
+
 class BatchedHighwayEnv(EnvBase):
-    """``B`` scenes of the paper's ``highway-v0`` task, stepped with vectorised torch ops.
+    """``B`` scenes of the paper's ``highway-v0`` task, stepped by a fused C++ or a torch frame kernel.
 
     Output keys (as :func:`~torchrl_srpo.envs.highway.make_highway_env`, per scene):
     ``"observation"`` (``[20]`` or ``[5, 4]``: ego + 4 nearest vehicles, absolute x, y, vx,
@@ -94,9 +128,19 @@ class BatchedHighwayEnv(EnvBase):
             are float32 either way, as highway-env's.
         seed: seed of the env's generator.
         reward_terms_key: where the reward terms are written.
-        noise_source: ``noise_source(scenes, mask) -> [B, V, 2]`` replaces the adversary's
-            Gaussian draws (acceleration [m/s^2], yaw rate [rad/s]); for replaying another
-            simulator's draws.
+        noise_source: ``noise_source(scenes, draws) -> [draws, B, V, 2]`` replaces the
+            adversary's Gaussian draws (acceleration [m/s^2], yaw rate [rad/s]) of one step:
+            called once per step, ``draws`` is the number of frames (``noise_resampling=
+            "frame"``; draw ``f`` is used at frame ``f`` by the non-crashed traffic) or 1
+            (``"policy_step"``); for replaying another simulator's draws.
+        kernel: the simulator of a step's physics frames. ``"cpp"``: the fused C++ frame
+            kernel (CPU only; compiled with the system C++ compiler on first use, cached);
+            ``"torch"``: the torch reference (any device); ``"auto"`` (default): ``"cpp"`` on
+            CPU when it builds and loads (else a one-line warning and ``"torch"``), ``"torch"``
+            on other devices. Both give the same results for the same seed (to the last ulps
+            of their transcendental functions). The resolved choice is :attr:`kernel`.
+        threads: C++ kernel only: step the scenes in this many parallel chunks (default 1;
+            the results do not depend on it).
 
     Examples:
         >>> env = BatchedHighwayEnv(batch_size=2, adversarial=True, seed=1)
@@ -118,6 +162,8 @@ class BatchedHighwayEnv(EnvBase):
         seed: int | None = None,
         reward_terms_key: NestedKey = "reward_terms",
         noise_source=None,
+        kernel: str = "auto",
+        threads: int = 1,
     ) -> None:
         config = HighwayConfig() if config is None else config
         _check_config(config)
@@ -126,7 +172,9 @@ class BatchedHighwayEnv(EnvBase):
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"BatchedHighwayEnv: dtype must be torch.float32 or torch.float64, got {dtype}")
         device = torch.device("cpu" if device is None else device)
+        resolved_kernel = _resolve_kernel(kernel, device)
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        self.kernel = resolved_kernel
         self.config = config
         self.adversarial = bool(adversarial)
         self.sim_dtype = dtype
@@ -137,10 +185,20 @@ class BatchedHighwayEnv(EnvBase):
         prefix = self.reward_terms_key if isinstance(self.reward_terms_key, tuple) else (self.reward_terms_key,)
         self._term_keys = {name: (*prefix, name) for name in REWARD_TERM_NAMES}
         self.noise_source = noise_source
+        self._resample_every_frame = config.adversary.noise_resampling == "frame"
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"BatchedHighwayEnv: threads must be a positive int, got {threads!r}")
+        if self.kernel == "cpp":
+            self._simulate = functools.partial(frame_kernel.simulate_cpp, threads=threads)
+        else:
+            self._simulate = sim.simulate
         self._generator = torch.Generator(device=device)
         self._generator.manual_seed(0 if seed is None else int(seed))
         self._make_specs()
         self.scenes = self._spawn(batch_size)
+        # the last observation and the state it observed (partial resets recompute only the
+        # reset scenes' rows)
+        self._last_observation: tuple[tuple | None, torch.Tensor | None] = (None, None)
 
     # ------------------------------------------------------------------------------ specs
     @property
@@ -185,14 +243,17 @@ class BatchedHighwayEnv(EnvBase):
             device=self.device,
         )
 
-    def _draw_noise(self, scenes: HighwayScenes, mask: torch.Tensor) -> torch.Tensor:
+    def _draw_noise(self) -> torch.Tensor:
+        """The adversary's noise draws for one step, ``[draws, B, V, 2]`` (see ``noise_source``)."""
+        scenes = self.scenes
+        draws = sim.noise_draw_count(self.frames, self._resample_every_frame)
         if self.noise_source is not None:
-            return self.noise_source(scenes, mask).to(scenes.x.dtype)
+            return self.noise_source(scenes, draws).to(scenes.x.dtype)
         adversary = self.config.adversary
         std = torch.tensor(
             [adversary.acceleration_noise_std, adversary.yaw_rate_noise_std], dtype=scenes.x.dtype, device=self.device
         )
-        shape = (*scenes.x.shape, 2)
+        shape = (draws, *scenes.x.shape, 2)
         return torch.randn(shape, generator=self._generator, device=self.device, dtype=scenes.x.dtype) * std
 
     def set_scenes(self, scenes: HighwayScenes) -> None:
@@ -204,10 +265,10 @@ class BatchedHighwayEnv(EnvBase):
             )
         self.scenes = scenes.to(self.device)
 
-    def _observation(self) -> torch.Tensor:
+    def _observation(self, scenes: HighwayScenes) -> torch.Tensor:
         c = self.config
         observation = sim.observe(
-            self.scenes,
+            scenes,
             observed_vehicles=c.observed_vehicles,
             see_behind=c.observation_see_behind,
             normalize=c.observation_normalize,
@@ -215,22 +276,30 @@ class BatchedHighwayEnv(EnvBase):
         )
         return observation.reshape(observation.shape[0], *self.observation_shape).to(torch.float32)
 
-    def _output(self, terms: dict[str, torch.Tensor]) -> TensorDict:
-        out = TensorDict({"observation": self._observation()}, batch_size=self.batch_size, device=self.device)
+    def _output(self, terms: dict[str, torch.Tensor], observation: torch.Tensor) -> TensorDict:
+        out = TensorDict({"observation": observation}, batch_size=self.batch_size, device=self.device)
         for name, key in self._term_keys.items():
             out.set(key, terms[name].unsqueeze(-1).to(torch.float32))
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         reset = None if tensordict is None else tensordict.get("_reset", None)
+        observed_state, observation = self._last_observation
         if reset is None:
             self.scenes = self._spawn(self.batch_size[0])
+            observation = self._observation(self.scenes)
         else:
             mask = reset.reshape(self.batch_size)
-            if bool(mask.any()):
-                self.scenes = self.scenes.where(mask, self._spawn(self.batch_size[0]))
+            count = int(mask.sum())
+            if not _same_state(observed_state, _state_version(self.scenes)):
+                observation = self._observation(self.scenes)
+            if count:  # new scenes (and their observation) for the reset ones only
+                fresh = self._spawn(count)
+                self.scenes = self.scenes.put(mask, fresh)
+                observation = observation.index_put((mask.nonzero(as_tuple=True)[0],), self._observation(fresh))
+        self._last_observation = (_state_version(self.scenes), observation)
         zeros = torch.zeros(self.batch_size, dtype=self.sim_dtype, device=self.device)
-        out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros))
+        out = self._output(dict.fromkeys(REWARD_TERM_NAMES, zeros), observation)
         false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
@@ -266,7 +335,7 @@ class BatchedHighwayEnv(EnvBase):
         c = self.config
         acceleration, steering, commanded_acceleration, commanded_steering = self._commands(tensordict.get("action"))
         lane_before = self.scenes.lane[:, 0]
-        scenes = sim.simulate(
+        scenes = self._simulate(
             self.scenes,
             acceleration,
             steering,
@@ -274,8 +343,8 @@ class BatchedHighwayEnv(EnvBase):
             dt=self.dt,
             lanes_count=c.lanes_count,
             adversarial=self.adversarial,
-            draw_noise=self._draw_noise,
-            resample_every_frame=c.adversary.noise_resampling == "frame",
+            noise_draws=self._draw_noise() if self.adversarial else None,
+            resample_every_frame=self._resample_every_frame,
         )
         terms = sim.reward_terms(
             scenes,
@@ -291,7 +360,9 @@ class BatchedHighwayEnv(EnvBase):
         if c.offroad_terminal:
             terminated = terminated | ~sim.on_road(scenes)
         truncated = time >= c.duration
-        out = self._output(terms)
+        observation = self._observation(self.scenes)
+        self._last_observation = (_state_version(self.scenes), observation)
+        out = self._output(terms, observation)
         reward = sum(terms[name] for name in REWARD_TERM_NAMES)
         out.update(
             {
