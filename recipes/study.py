@@ -1,7 +1,7 @@
 """Reruns one of the paper's studies from one command: every method, several seeds, one evaluation.
 
     python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II; 10 seeds (~10 min / seed)
-    python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I; 10 seeds (hours: run it in the background)
+    python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I; 10 seeds (~4 min / seed)
     python recipes/study.py acc_sensitivity           # lambda (reward / sigma_J units) and proxy vs PPO; 5 seeds
     python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
