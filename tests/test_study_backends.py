@@ -209,6 +209,6 @@ def test_a_killed_ray_worker_stops_its_recipe_process(tmp_path):
     assert pid_file.is_file(), "the recipe process did not start"
     worker.kill()
     worker.wait()
-    while not stopped.is_file() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert stopped.read_text() == "stopped"
+    while not (stopped.is_file() and stopped.read_text() == "stopped") and time.monotonic() < deadline:
+        time.sleep(0.1)  # the handler creates the file, then writes it
+    assert stopped.is_file() and stopped.read_text() == "stopped"
