@@ -738,11 +738,7 @@ def simulate(
     scenes = replace(scenes, ego_acceleration=acceleration.to(scenes.x.dtype), ego_steering=steering.to(scenes.x.dtype))
     npc = torch.arange(scenes.num_vehicles, device=scenes.x.device) > 0
     if adversarial:
-        expected = (noise_draw_count(frames, resample_every_frame), *scenes.x.shape, 2)
-        if noise_draws is None or tuple(noise_draws.shape) != expected:
-            got = None if noise_draws is None else list(noise_draws.shape)
-            raise ValueError(f"simulate: adversarial simulation needs noise_draws of shape {list(expected)}, got {got}")
-        noise_draws = noise_draws.to(scenes.x.dtype)
+        noise_draws = checked_noise_draws(noise_draws, scenes, frames, resample_every_frame, "simulate")
     if adversarial and not resample_every_frame:
         scenes = replace(scenes, noise=torch.where(npc.view(1, -1, 1), noise_draws[0], scenes.noise))
     for frame in range(frames):
@@ -759,6 +755,18 @@ def simulate(
 def noise_draw_count(frames: int, resample_every_frame: bool) -> int:
     """How many ``[B, V, 2]`` noise draws one step of :func:`simulate` uses."""
     return frames if resample_every_frame else 1
+
+
+def checked_noise_draws(
+    noise_draws: torch.Tensor | None, scenes: HighwayScenes, frames: int, resample_every_frame: bool, caller: str
+) -> torch.Tensor:
+    """A step's ``noise_draws`` in the scenes' dtype, refused (naming ``caller``) unless its shape
+    is ``[noise_draw_count(frames, resample_every_frame), B, V, 2]``."""
+    expected = (noise_draw_count(frames, resample_every_frame), *scenes.x.shape, 2)
+    if noise_draws is None or tuple(noise_draws.shape) != expected:
+        got = None if noise_draws is None else list(noise_draws.shape)
+        raise ValueError(f"{caller}: adversarial simulation needs noise_draws of shape {list(expected)}, got {got}")
+    return noise_draws.to(scenes.x.dtype)
 
 
 def observe(

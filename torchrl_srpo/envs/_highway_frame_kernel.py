@@ -217,16 +217,11 @@ def simulate_cpp(
                 f"simulate_cpp: scenes.{name} must be a CPU {expected} tensor of shape {list(shape)}, "
                 f"got {value.dtype} {list(value.shape)} on {value.device}"
             )
-    draws = sim.noise_draw_count(frames, resample_every_frame)
     if adversarial:
-        if noise_draws is None:
-            raise ValueError("simulate_cpp: adversarial simulation needs noise_draws")
-        noise_draws = noise_draws.to(dtype).contiguous()
-        if tuple(noise_draws.shape) != (draws, batch, num_vehicles, 2) or noise_draws.device.type != "cpu":
-            raise ValueError(
-                f"simulate_cpp: noise_draws must be a CPU tensor of shape {[draws, batch, num_vehicles, 2]}, "
-                f"got {list(noise_draws.shape)} on {noise_draws.device}"
-            )
+        noise_draws = sim.checked_noise_draws(noise_draws, scenes, frames, resample_every_frame, "simulate_cpp")
+        if noise_draws.device.type != "cpu":
+            raise ValueError(f"simulate_cpp: noise_draws must be a CPU tensor, got one on {noise_draws.device}")
+        noise_draws = noise_draws.contiguous()
     pointers = (ctypes.c_void_p * len(KERNEL_FIELDS))(*(out[name].data_ptr() for name in KERNEL_FIELDS))
     function = kernel.highway_simulate_float64 if dtype == torch.float64 else kernel.highway_simulate_float32
     arguments = (pointers, noise_draws.data_ptr() if adversarial else None, batch, num_vehicles, lanes_count,
