@@ -201,12 +201,11 @@ def simulate_cpp(
     check_device(scenes.x.device)
     batch, num_vehicles = scenes.x.shape
     kernel = load_kernel()
+    commands = {"ego_acceleration": acceleration, "ego_steering": steering}  # replace the scenes' ones
     out = {}
     for f in fields(scenes):
-        value = getattr(scenes, f.name)
+        value = commands[f.name].to(dtype) if f.name in commands else getattr(scenes, f.name)
         out[f.name] = value.clone(memory_format=torch.contiguous_format) if f.name in KERNEL_FIELDS else value
-    out["ego_acceleration"] = acceleration.to(dtype).clone(memory_format=torch.contiguous_format)
-    out["ego_steering"] = steering.to(dtype).clone(memory_format=torch.contiguous_format)
     for name in KERNEL_FIELDS:
         value = out[name]
         expected = _INTEGER_FIELDS.get(name, dtype)
