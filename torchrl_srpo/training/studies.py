@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 from torchrl_srpo.training.cell_process import run_action
 from torchrl_srpo.training.config import ConfigError
@@ -131,6 +131,8 @@ class RunPlan:
         overrides: the study's ``key=value`` overrides of this run (the method's, the study's
             and the command's); every resume of the run passes them again, so that e.g. a
             larger ``collector.total_frames`` reaches a run that was interrupted or finished.
+        config: for an existing run, the config its resume trains with (checked); ``None``
+            for a fresh run.
     """
 
     method: str
@@ -139,6 +141,7 @@ class RunPlan:
     action: str
     argv: list[str] = field(default_factory=list)
     overrides: list[str] = field(default_factory=list)
+    config: Any = None
 
 
 def plan_runs(
@@ -177,9 +180,9 @@ def plan_runs(
                     raise ConfigError(f"{err} (for a study: pass another root=)") from None
                 action = run_action(run_dir, cfg.collector.total_frames)
             if action == "skip":
-                plans.append(RunPlan(method, seed, run_dir, "skip", overrides=overrides))
+                plans.append(RunPlan(method, seed, run_dir, "skip", overrides=overrides, config=cfg))
             elif action == "resume":
-                plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir, overrides), overrides))
+                plans.append(RunPlan(method, seed, run_dir, "resume", resume_argv(run_dir, overrides), overrides, cfg))
             else:
                 argv = [
                     f"env.name={study.env}",

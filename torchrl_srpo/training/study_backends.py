@@ -388,7 +388,6 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
         options: the backend options.
     """
     from torchrl_srpo.training.config import load_config
-    from torchrl_srpo.training.experiment import resume_config
     from torchrl_srpo.training.recipes import RECIPES
     from torchrl_srpo.training.studies import resume_argv
 
@@ -397,8 +396,7 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
         if plan.action == "skip":
             continue
         recipe = RECIPES[study.methods[plan.method].recipe]
-        cfg = load_config(recipe.schema, recipe.defaults, plan.argv) if plan.action == "train" else \
-            resume_config(plan.run_dir, plan.argv)[1]
+        cfg = load_config(recipe.schema, recipe.defaults, plan.argv) if plan.action == "train" else plan.config
         num_cpus, num_gpus = run_resources(cfg)
         script = [sys.executable, str(recipe.script_path), f"recipe={recipe.name}"]
         cells.append(GridCell(
