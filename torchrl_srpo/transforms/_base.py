@@ -1,9 +1,14 @@
 """Common base of the SRPO batch transforms."""
 from __future__ import annotations
 
+from typing import Sequence
+
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
+
+from torchrl_srpo.transforms._segments import TrajectorySegments, segment_batch
 
 __all__ = ["TrajectoryBatchTransform"]
 
@@ -20,14 +25,32 @@ class TrajectoryBatchTransform(Transform):
     * at replay-buffer write time, with ``rb.append_transform(t, invert=True)`` (the forward
       pass then runs in ``extend``, and sampling leaves the stored values untouched).
 
-    Subclasses implement :meth:`_apply_batch`.
+    Subclasses implement :meth:`_apply_batch` and call :meth:`_set_trajectory_keys` in their
+    constructor.
     """
+
+    DEFAULT_DONE_KEYS = (("next", "done"), ("next", "truncated"))
 
     ENV_ERR = (
         "{name} works on batches of whole trajectories and cannot be appended to an environment. "
         "Call it on the collected batch (or inside Compose), or add it to a replay buffer with "
         "`rb.append_transform(transform, invert=True)` so that it runs when data is written."
     )
+
+    def _set_trajectory_keys(
+        self,
+        done_keys: Sequence[NestedKey] | None,
+        traj_key: NestedKey | None,
+        mask_key: NestedKey | None,
+    ) -> None:
+        """Stores the keys :meth:`segments` reads (``done_keys=None``: done or truncated)."""
+        self.done_keys = tuple(done_keys) if done_keys is not None else self.DEFAULT_DONE_KEYS
+        self.traj_key = traj_key
+        self.mask_key = mask_key
+
+    def segments(self, tensordict: TensorDictBase) -> TrajectorySegments:
+        """The batch's trajectory segmentation, read through this transform's keys."""
+        return segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key)
 
     def _env_error(self) -> ValueError:
         return ValueError(self.ENV_ERR.format(name=type(self).__name__))

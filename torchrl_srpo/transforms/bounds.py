@@ -8,7 +8,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import read_step_tensor, segment_batch, write_step_tensor
+from torchrl_srpo.transforms._segments import read_step_tensor, write_step_tensor
 from torchrl_srpo.transforms.self_reflection import ReturnReference
 
 __all__ = ["BoundsShaping"]
@@ -107,12 +107,7 @@ class BoundsShaping(TrajectoryBatchTransform):
         self.policy_return = policy_return
         self.horizon = horizon
         self.check_bounds = check_bounds
-        self.done_keys = tuple(done_keys) if done_keys is not None else (
-            ("next", "done"),
-            ("next", "truncated"),
-        )
-        self.traj_key = traj_key
-        self.mask_key = mask_key
+        self._set_trajectory_keys(done_keys, traj_key, mask_key)
 
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         reward_key, shaped_key = self.in_keys[0], self.out_keys[0]
@@ -122,9 +117,7 @@ class BoundsShaping(TrajectoryBatchTransform):
                 f"BoundsShaping: {reward_key!r} has values in [{rewards.min().item():.4g}, "
                 f"{rewards.max().item():.4g}], outside the declared bounds [{self.r_min}, {self.r_max}]."
             )
-        segments = segment_batch(
-            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
-        )
+        segments = self.segments(tensordict)
         complete = segments.ends_with_done
         if self.policy_return is not None:
             policy_return = torch.as_tensor(self.policy_return, dtype=torch.float64)

@@ -7,16 +7,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, segment_batch, write_step_tensor
-from torchrl_srpo.transforms.rank_credit import check_credit_arguments, credit_weights, scaled_shaping
+from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, write_step_tensor
+from torchrl_srpo.transforms.rank_credit import CreditShapingTransform, credit_weights, scaled_shaping
 
 __all__ = ["ProbeScoreShaping"]
 
 PROBE_PROXIES = ("reward", "return_to_go")
 
 
-class ProbeScoreShaping(TrajectoryBatchTransform):
+class ProbeScoreShaping(CreditShapingTransform):
     """Shapes replayed transitions with the self-reflection score of the latest on-policy probe.
 
     The paper's note (ii): "for off-policy training, ``g`` can be computed from short on-policy
@@ -118,10 +117,6 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
                 f"{name}: proxy must be one of {PROBE_PROXIES} (no advantage exists when data is written), "
                 f"got proxy={proxy!r}."
             )
-        check_credit_arguments(
-            name, lam=lam, proxy=proxy, proxies=PROBE_PROXIES, credit=credit, power=power, gamma=gamma,
-            max_shaping=max_shaping, lam_scale=lam_scale,
-        )
         in_keys = list(in_keys) if in_keys is not None else [("next", "reward")]
         out_keys = (
             list(out_keys) if out_keys is not None
@@ -135,17 +130,10 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
                 f"out_keys={out_keys}, probe_keys={probe_keys}."
             )
         super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self._set_credit_options(lam=lam, proxy=proxy, proxies=PROBE_PROXIES, credit=credit, power=power,
+                                 gamma=gamma, max_shaping=max_shaping, lam_scale=lam_scale)
+        self._set_trajectory_keys(done_keys, traj_key, mask_key)
         self.probe_keys = probe_keys
-        self.lam = float(lam)
-        self.proxy = proxy
-        self.power = float(power)
-        self.credit = credit
-        self.gamma = None if gamma is None else float(gamma)
-        self.__dict__["lam_scale"] = lam_scale  # not a submodule: a ReferencePolicy is saved once, elsewhere
-        self.max_shaping = None if max_shaping is None else float(max_shaping)
-        self.done_keys = tuple(done_keys) if done_keys is not None else (("next", "done"), ("next", "truncated"))
-        self.traj_key = traj_key
-        self.mask_key = mask_key
         self.init_key = init_key
         self.register_buffer("probe_score", torch.zeros((), dtype=torch.float64))
         self.register_buffer("num_probes", torch.zeros((), dtype=torch.long))
@@ -176,7 +164,7 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
             probe: on-policy rollouts of the current policy, passed through
                 :class:`~torchrl_srpo.SelfReflectionScore` (``probe_keys`` entries present).
         """
-        segments = segment_batch(probe, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key)
+        segments = self.segments(probe)
         scores = read_step_tensor(probe, self.probe_keys[0])[segments.starts]
         valid = probe.get(self.probe_keys[1]).reshape(-1)[segments.starts].bool() & ~segments.padding
         if valid.any():
@@ -186,7 +174,7 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Write time (rb.extend): the rank weights of both signs of each stored trajectory.
         rewards = read_step_tensor(tensordict, self.reward_key)
-        segments = segment_batch(tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key)
+        segments = self.segments(tensordict)
         complete = segments.ends_with_done & ~segments.padding
         started = flagged_starts(tensordict, segments, self.init_key)
         if started is not None:
@@ -213,6 +201,5 @@ class ProbeScoreShaping(TrajectoryBatchTransform):
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(lam={self.lam}, proxy={self.proxy!r}, power={self.power}, "
-            f"credit={self.credit!r}, probe_score={float(self.probe_score):.4g})"
+            f"{type(self).__name__}({self._credit_repr()}, probe_score={float(self.probe_score):.4g})"
         )

@@ -12,11 +12,10 @@ from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms._segments import (
     TrajectorySegments,
     read_step_tensor,
-    segment_batch,
     write_step_tensor,
 )
 
-__all__ = ["RankCreditAssignment", "average_ranks", "proxy_values", "rank_weights"]
+__all__ = ["CreditShapingTransform", "RankCreditAssignment", "average_ranks", "proxy_values", "rank_weights"]
 
 PROXIES = ("reward", "return_to_go", "advantage")
 CREDITS = ("rank", "uniform")
@@ -172,45 +171,65 @@ def scaled_shaping(
     return shaping if max_shaping is None else shaping.clamp(-max_shaping, max_shaping)
 
 
-def check_credit_arguments(
-    name: str,
-    *,
-    lam: float,
-    proxy: str,
-    proxies: Sequence[str],
-    credit: str,
-    power: float,
-    gamma: float | None,
-    max_shaping: float | None,
-    lam_scale: object | None,
-) -> None:
-    """The argument checks shared by the transforms that spread a score by rank weights.
+class CreditShapingTransform(TrajectoryBatchTransform):
+    """The options shared by the transforms that spread a score over a trajectory's steps.
 
-    Raises:
-        ValueError / TypeError: naming the transform and the argument at fault.
+    :class:`RankCreditAssignment` and :class:`~torchrl_srpo.ProbeScoreShaping` both shape the
+    reward with ``lam * g * w``, ``w`` from :func:`credit_weights`; this base checks and stores
+    the arguments that define ``w`` and the scale of ``lam``.
     """
-    if not lam >= 0:
-        raise ValueError(f"{name}: lam must be >= 0, got lam={lam}.")
-    if proxy not in proxies:
-        raise ValueError(f"{name}: proxy must be one of {tuple(proxies)}, got proxy={proxy!r}.")
-    if credit not in CREDITS:
-        raise ValueError(f"{name}: credit must be one of {CREDITS}, got credit={credit!r}.")
-    if not power > 0:
-        raise ValueError(f"{name}: power must be > 0, got power={power}.")
-    if proxy == "return_to_go" and gamma is None:
-        raise ValueError(f"{name}: proxy='return_to_go' needs gamma.")
-    if gamma is not None and not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"{name}: gamma must be in [0, 1], got gamma={gamma}.")
-    if max_shaping is not None and not max_shaping > 0:
-        raise ValueError(f"{name}: max_shaping must be > 0, got max_shaping={max_shaping}.")
-    if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
-        raise TypeError(
-            f"{name}: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
-            "pass a ReferencePolicy (or an object exposing sigma_j) or None."
-        )
+
+    def _set_credit_options(
+        self,
+        *,
+        lam: float,
+        proxy: str,
+        proxies: Sequence[str],
+        credit: str,
+        power: float,
+        gamma: float | None,
+        max_shaping: float | None,
+        lam_scale: object | None,
+    ) -> None:
+        """Checks and stores the credit options.
+
+        Raises:
+            ValueError / TypeError: naming the transform and the argument at fault.
+        """
+        name = type(self).__name__
+        if not lam >= 0:
+            raise ValueError(f"{name}: lam must be >= 0, got lam={lam}.")
+        if proxy not in proxies:
+            raise ValueError(f"{name}: proxy must be one of {tuple(proxies)}, got proxy={proxy!r}.")
+        if credit not in CREDITS:
+            raise ValueError(f"{name}: credit must be one of {CREDITS}, got credit={credit!r}.")
+        if not power > 0:
+            raise ValueError(f"{name}: power must be > 0, got power={power}.")
+        if proxy == "return_to_go" and gamma is None:
+            raise ValueError(f"{name}: proxy='return_to_go' needs gamma.")
+        if gamma is not None and not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"{name}: gamma must be in [0, 1], got gamma={gamma}.")
+        if max_shaping is not None and not max_shaping > 0:
+            raise ValueError(f"{name}: max_shaping must be > 0, got max_shaping={max_shaping}.")
+        if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
+            raise TypeError(
+                f"{name}: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
+                "pass a ReferencePolicy (or an object exposing sigma_j) or None."
+            )
+        self.lam = float(lam)
+        self.proxy = proxy
+        self.power = float(power)
+        self.credit = credit
+        self.gamma = None if gamma is None else float(gamma)
+        # Not a module attribute: a ReferencePolicy must not be registered (and saved) twice.
+        self.__dict__["lam_scale"] = lam_scale
+        self.max_shaping = None if max_shaping is None else float(max_shaping)
+
+    def _credit_repr(self) -> str:
+        return f"lam={self.lam}, proxy={self.proxy!r}, power={self.power}, credit={self.credit!r}"
 
 
-class RankCreditAssignment(TrajectoryBatchTransform):
+class RankCreditAssignment(CreditShapingTransform):
     """Spreads each trajectory's self-reflection score over its steps and shapes the reward.
 
     Reads the per-step score ``g`` written by :class:`SelfReflectionScore` and computes weights
@@ -311,10 +330,6 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
-        check_credit_arguments(
-            "RankCreditAssignment", lam=lam, proxy=proxy, proxies=PROXIES, credit=credit, power=power,
-            gamma=gamma, max_shaping=max_shaping, lam_scale=lam_scale,
-        )
         if max_shaping_advantage_multiple is not None and not max_shaping_advantage_multiple > 0:
             raise ValueError(
                 "RankCreditAssignment: max_shaping_advantage_multiple must be > 0, got "
@@ -332,14 +347,8 @@ class RankCreditAssignment(TrajectoryBatchTransform):
                 f"[weight_key, shaped_reward_key]; got in_keys={in_keys}, out_keys={out_keys}."
             )
         super().__init__(in_keys=in_keys, out_keys=out_keys)
-        self.lam = float(lam)
-        self.proxy = proxy
-        self.power = float(power)
-        self.credit = credit
-        self.gamma = None if gamma is None else float(gamma)
-        # Not a module attribute: a ReferencePolicy must not be registered (and saved) twice.
-        self.__dict__["lam_scale"] = lam_scale
-        self.max_shaping = None if max_shaping is None else float(max_shaping)
+        self._set_credit_options(lam=lam, proxy=proxy, proxies=PROXIES, credit=credit, power=power, gamma=gamma,
+                                 max_shaping=max_shaping, lam_scale=lam_scale)
         self.max_shaping_advantage_multiple = (
             None if max_shaping_advantage_multiple is None else float(max_shaping_advantage_multiple)
         )
@@ -351,12 +360,7 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         self.register_buffer("reward_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("reward_scale_count", torch.zeros((), dtype=torch.long))
         self.advantage_key = advantage_key
-        self.done_keys = tuple(done_keys) if done_keys is not None else (
-            ("next", "done"),
-            ("next", "truncated"),
-        )
-        self.traj_key = traj_key
-        self.mask_key = mask_key
+        self._set_trajectory_keys(done_keys, traj_key, mask_key)
 
     @property
     def reward_key(self) -> NestedKey:
@@ -431,9 +435,7 @@ class RankCreditAssignment(TrajectoryBatchTransform):
         rewards = read_step_tensor(tensordict, self.reward_key)
         scores = read_step_tensor(tensordict, self.score_key).to(rewards.dtype)
         valid = tensordict.get(self.valid_key, None)
-        segments = segment_batch(
-            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
-        )
+        segments = self.segments(tensordict)
         weights = credit_weights(tensordict, rewards, segments, scores, credit=self.credit, proxy=self.proxy,
                                  power=self.power, gamma=self.gamma, advantage_key=self.advantage_key)
         unshaped = segments.broadcast(segments.padding)
@@ -449,7 +451,6 @@ class RankCreditAssignment(TrajectoryBatchTransform):
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(lam={self.lam}, proxy={self.proxy!r}, power={self.power}, "
-            f"credit={self.credit!r}, max_shaping={self.max_shaping}, "
+            f"{type(self).__name__}({self._credit_repr()}, max_shaping={self.max_shaping}, "
             f"max_shaping_advantage_multiple={self.max_shaping_advantage_multiple})"
         )

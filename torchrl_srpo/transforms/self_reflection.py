@@ -12,7 +12,6 @@ from torchrl_srpo.transforms._segments import (
     TrajectorySegments,
     flagged_starts,
     read_step_tensor,
-    segment_batch,
     write_step_tensor,
 )
 
@@ -137,12 +136,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         self.gamma = float(gamma)
         self.g_max = float(g_max)
         self.eps = float(eps)
-        self.done_keys = tuple(done_keys) if done_keys is not None else (
-            ("next", "done"),
-            ("next", "truncated"),
-        )
-        self.traj_key = traj_key
-        self.mask_key = mask_key
+        self._set_trajectory_keys(done_keys, traj_key, mask_key)
         self.init_key = init_key
         self.update_reference = update_reference
         self.track_open_trajectories = track_open_trajectories
@@ -200,9 +194,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
 
         Does not update the memory of open trajectories.
         """
-        segments = segment_batch(
-            tensordict, done_keys=self.done_keys, traj_key=self.traj_key, mask_key=self.mask_key
-        )
+        segments = self.segments(tensordict)
         complete = segments.ends_with_done
         started = flagged_starts(tensordict, segments, self.init_key)
         if started is not None:
