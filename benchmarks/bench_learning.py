@@ -483,6 +483,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"{evaluator.random_mean + args.target * (evaluator.oracle_mean - evaluator.random_mean):.2f}")
     for method, seed in tqdm(todo, desc="runs", unit="run", dynamic_ncols=True, position=0):
         cap = args.sb3_max_frames if method == "sb3_ppo" else args.max_frames
+        load_before = os.getloadavg()[0]
         with tqdm(total=cap, desc=f"{method} seed {seed}", unit="frames", dynamic_ncols=True, leave=False,
                   position=1) as bar:
             if method == "sb3_ppo":
@@ -492,11 +493,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
             else:
                 row = run_ours(method, seed, args, evaluator, bar)
         row["oracle_mean"], row["random_mean"] = evaluator.oracle_mean, evaluator.random_mean
+        row["load_avg"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]  # 1-min load, start and end
         results.append(row)
         write_results(args, results, machine)
         status = "reached" if row["reached"] else f"NOT reached within {cap:,} frames (best {row['best_score']:.3f})"
-        tqdm.write(f"{METHODS[method]} seed {seed}: {status}: {row['frames']:,} frames, {row['wall_s']:.1f} s train "
-                   f"(+{row['eval_s']:.1f} s evaluation)")
+        tqdm.write(f"{METHODS[method]} seed {seed}: {status}: {row['frames']:,} frames, {row['wall_s']:.1f} s train, "
+                   f"{row['cpu_s']:.1f} s CPU (+{row['eval_s']:.1f} s evaluation; load {row['load_avg'][0]:.1f} -> "
+                   f"{row['load_avg'][1]:.1f})")
     table, _ = summarize(results, args.target, args.override)
     print(f"\nACC, target: normalised score >= {args.target} on {args.eval_episodes} fixed nominal scenarios "
           f"(deterministic policy); wall time excludes evaluations; torch threads = {args.threads}.")
