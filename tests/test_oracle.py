@@ -61,6 +61,20 @@ def test_open_loop_fast_path_matches_the_step_by_step_dynamics(scenario):
     assert torch.equal(fast.collided, closed.collided) and torch.equal(fast.lengths, closed.lengths)
 
 
+def test_open_loop_gradient_matches_the_step_by_step_dynamics(scenario):
+    """The oracle optimises through the open-loop path (the pedal's share of the ego acceleration
+    taken for all steps at once): its gradient must be that of the env's step function."""
+    actions = torch.rand(scenario.lead_noise.shape, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2
+    actions[:, ::7] = 0.0  # where the pedal switches from brake to throttle limit
+    fast_actions, closed_actions = actions.clone().requires_grad_(True), actions.clone().requires_grad_(True)
+    simulate(scenario, fast_actions).returns.sum().backward()
+    step = iter(range(scenario.horizon))
+    simulate(scenario, policy=lambda obs: closed_actions[:, next(step)]).returns.sum().backward()
+    assert (fast_actions.grad[actions.abs() > 1] == 0).all()  # clipped actions get no gradient
+    assert fast_actions.grad.abs().max() > 1
+    torch.testing.assert_close(fast_actions.grad, closed_actions.grad, rtol=1e-4, atol=1e-3)
+
+
 def test_simulation_matches_the_env_on_the_same_episodes():
     cfg = ACCConfig()
     scenario = sample_scenarios(cfg, num_episodes=4, seed=3)

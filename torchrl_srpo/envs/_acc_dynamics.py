@@ -394,10 +394,22 @@ def ego_acceleration(action: torch.Tensor, speed: torch.Tensor, params: ACCParam
     rolling resistance and aerodynamic drag are then subtracted. At standstill the speed
     clamp in :func:`step_dynamics` keeps resistance from pushing the car backwards.
     """
+    return pedal_acceleration(action, params.drive_limit, params.brake_limit) - driving_resistance(speed, params)
+
+
+def pedal_acceleration(action: torch.Tensor, drive_limit: torch.Tensor, brake_limit: torch.Tensor) -> torch.Tensor:
+    """The pedal's share of :func:`ego_acceleration`: ``action`` (clipped to [-1, 1]) times its limit.
+
+    It does not depend on the speed, so the oracle evaluates it for all steps of an action
+    sequence ``[N, T]`` at once (limits ``[N, 1]``); the values are those of the step-by-step call.
+    """
     action = action.clamp(-1.0, 1.0)
-    pedal_gain = torch.where(action >= 0, params.drive_limit, params.brake_limit)
-    resistance = torch.addcmul(params.rolling_deceleration, params.drag_coefficient, speed * speed)
-    return action * pedal_gain - resistance
+    return action * torch.where(action >= 0, drive_limit, brake_limit)
+
+
+def driving_resistance(speed: torch.Tensor, params: ACCParameters) -> torch.Tensor:
+    """Rolling resistance plus aerodynamic drag at ``speed``, as a deceleration (m/s^2)."""
+    return torch.addcmul(params.rolling_deceleration, params.drag_coefficient, speed * speed)
 
 
 def lead_acceleration(

@@ -37,9 +37,10 @@ from torchrl_srpo.envs._acc_dynamics import (
     ACCConfig,
     ACCParameters,
     ParameterOverride,
-    ego_acceleration,
+    driving_resistance,
     lead_acceleration,
     observe,
+    pedal_acceleration,
     sample_initial_state,
     step_dynamics,
 )
@@ -190,21 +191,24 @@ def _open_loop_rewards(
     """Per-step rewards and collisions ``[N, T]`` of open-loop ``actions``.
 
     The same equations as :func:`step_dynamics`, reorganised for the optimiser: only the ego
-    speed recursion runs step by step; the lead is precomputed and the gap, reward and
-    collision are evaluated for all steps at once (the gap by a cumulative sum).
+    speed recursion runs step by step, and of the ego's acceleration only its speed-dependent
+    resistance (the pedal's share is evaluated for all steps at once: half the ops per step,
+    forward and backward); the lead is precomputed and the gap, reward and collision are
+    evaluated for all steps at once (the gap by a cumulative sum).
     """
     params = scenario.params
     lead_speeds, _ = lead
+    column = lambda x: x.unsqueeze(-1)  # noqa: E731 -- broadcast [N] parameters over time
     actions = actions.clamp(-1.0, 1.0)
+    pedal = pedal_acceleration(actions, column(params.drive_limit), column(params.brake_limit))
     speed = scenario.initial_states[:, 1]
     speeds = [speed]
     for t in range(scenario.horizon):
-        speed = torch.addcmul(speed, ego_acceleration(actions[:, t], speed, params), params.dt).clamp_min(0.0)
+        speed = torch.addcmul(speed, pedal[:, t] - driving_resistance(speed, params), params.dt).clamp_min(0.0)
         speeds.append(speed)
     speeds = torch.stack(speeds, -1)
     closing = (lead_speeds[:, :-1] + lead_speeds[:, 1:]) - (speeds[:, :-1] + speeds[:, 1:])
     gaps = scenario.initial_states[:, :1] + torch.cumsum(closing * params.half_dt.unsqueeze(-1), -1)
-    column = lambda x: x.unsqueeze(-1)  # noqa: E731 -- broadcast [N] parameters over time
     safety = (gaps - column(params.safe_distance)).clamp_max(0.0)
     efficiency = -(torch.clamp(speeds[:, 1:], min=column(params.min_speed), max=column(params.max_speed)) - speeds[:, 1:]).abs()
     comfort = -actions.abs()
