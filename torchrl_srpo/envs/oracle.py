@@ -192,8 +192,8 @@ def _open_loop_rewards(
 
     The same equations as :func:`step_dynamics`, reorganised for the optimiser: only the ego
     speed recursion runs step by step, and of the ego's acceleration only its speed-dependent
-    resistance (the pedal's share is evaluated for all steps at once: half the ops per step,
-    forward and backward); the lead is precomputed and the gap, reward and collision are
+    resistance (the pedal's share is evaluated for all steps at once: 6 ops per step instead
+    of 10, forward and backward); the lead is precomputed and the gap, reward and collision are
     evaluated for all steps at once (the gap by a cumulative sum).
     """
     params = scenario.params
