@@ -19,6 +19,10 @@
 
 #include "highway_frame_kernel_constants.h"
 
+#ifndef HIGHWAY_SIMD_LANES
+#define HIGHWAY_SIMD_LANES 1
+#endif
+
 namespace {
 
 // ------------------------------------------------------------------------------ math
@@ -83,6 +87,88 @@ T lane_centre(int64_t lane) {
     return T(lane) * T(LANE_WIDTH);
 }
 
+// ------------------------------------------------------------------------ collisions
+// The corners [4, 2] of a vehicle's rectangle (`polygon`).
+template <typename T>
+void rectangle_corners(T x, T y, T cos_heading, T sin_heading, T* c) {
+    const T half_length = T(VEHICLE_LENGTH / 2), half_width = T(VEHICLE_WIDTH / 2);
+    const T local_x[4] = {-half_length, -half_length, half_length, half_length};
+    const T local_y[4] = {-half_width, half_width, half_width, -half_width};
+    for (int p = 0; p < 4; ++p) {
+        c[2 * p] = cos_heading * local_x[p] + -sin_heading * local_y[p] + x;
+        c[2 * p + 1] = sin_heading * local_x[p] + cos_heading * local_y[p] + y;
+    }
+}
+
+template <typename T>
+struct Motion {
+    T speed, cos_heading, sin_heading;
+};
+
+template <typename T>
+T interval_distance(T min_a, T max_a, T min_b, T max_b) {
+    return min_a < min_b ? min_b - max_a : min_a - max_b;
+}
+
+// `polygons_intersecting` (highway_env.utils.are_polygons_intersecting) of two vehicles'
+// rectangles `ca`, `cb` ([4, 2] corners) moving by speed (cos, sin) dt.
+template <typename T>
+void polygons_intersecting(const T* ca, const T* cb, const Motion<T>& a, const Motion<T>& b, T step,
+                           bool* intersecting, bool* will_intersect, T translation[2]) {
+    T normal_x[8], normal_y[8], min_a[8], max_a[8], min_b[8], max_b[8];
+    bool separated = false;
+    for (int e = 0; e < 8; ++e) {
+        const T* c = e < 4 ? ca : cb;
+        const int p = e % 4, q = (p + 1) % 4;
+        T nx = -c[2 * q + 1] + c[2 * p + 1];
+        T ny = c[2 * q] - c[2 * p];
+        const T norm = std::sqrt(nx * nx + ny * ny);
+        nx = nx / norm;
+        ny = ny / norm;
+        normal_x[e] = nx;
+        normal_y[e] = ny;
+        for (int side = 0; side < 2; ++side) {
+            const T* corner = side == 0 ? ca : cb;
+            T low = corner[0] * nx + corner[1] * ny, high = low;
+            for (int k = 1; k < 4; ++k) {
+                const T projected = corner[2 * k] * nx + corner[2 * k + 1] * ny;
+                low = std::min(low, projected);
+                high = std::max(high, projected);
+            }
+            (side == 0 ? min_a : min_b)[e] = low;
+            (side == 0 ? max_a : max_b)[e] = high;
+        }
+        separated = separated || interval_distance(min_a[e], max_a[e], min_b[e], max_b[e]) > T(0);
+    }
+    *intersecting = !separated;
+    const T relative_x = a.speed * a.cos_heading * step - b.speed * b.cos_heading * step;
+    const T relative_y = a.speed * a.sin_heading * step - b.speed * b.sin_heading * step;
+    bool will_separate = false;
+    int best = 0;
+    T best_distance = T(0);
+    for (int e = 0; e < 8; ++e) {
+        const T velocity_projection = normal_x[e] * relative_x + normal_y[e] * relative_y;
+        const T low = velocity_projection < T(0) ? min_a[e] + velocity_projection : min_a[e];
+        const T high = velocity_projection < T(0) ? max_a[e] : max_a[e] + velocity_projection;
+        const T distance = interval_distance(low, high, min_b[e], max_b[e]);
+        will_separate = will_separate || distance > T(0);
+        if (e == 0 || std::abs(distance) < best_distance) {
+            best = e;
+            best_distance = std::abs(distance);
+        }
+    }
+    *will_intersect = !will_separate;
+    T axis_x = normal_x[best], axis_y = normal_y[best];
+    const T centre_dx = (ca[0] + ca[2] + ca[4] + ca[6]) / T(4) - (cb[0] + cb[2] + cb[4] + cb[6]) / T(4);
+    const T centre_dy = (ca[1] + ca[3] + ca[5] + ca[7]) / T(4) - (cb[1] + cb[3] + cb[5] + cb[7]) / T(4);
+    if (!(centre_dx * axis_x + centre_dy * axis_y > T(0))) {
+        axis_x = -axis_x;
+        axis_y = -axis_y;
+    }
+    translation[0] = best_distance * axis_x;
+    translation[1] = best_distance * axis_y;
+}
+
 // The state of all scenes: [B, V] arrays (impact and noise [B, V, 2], the ego's command [B]).
 template <typename T>
 struct State {
@@ -102,6 +188,26 @@ struct State {
     T* ego_acceleration;
     T* ego_steering;
 };
+
+// The state from the FIELD_COUNT pointers in the generated order.
+template <typename T>
+State<T> state_of(void* const* fields) {
+    return State<T>{static_cast<T*>(fields[FIELD_X]),
+                    static_cast<T*>(fields[FIELD_Y]),
+                    static_cast<T*>(fields[FIELD_HEADING]),
+                    static_cast<T*>(fields[FIELD_SPEED]),
+                    static_cast<int64_t*>(fields[FIELD_LANE]),
+                    static_cast<int64_t*>(fields[FIELD_TARGET_LANE]),
+                    static_cast<T*>(fields[FIELD_TARGET_SPEED]),
+                    static_cast<T*>(fields[FIELD_DELTA]),
+                    static_cast<double*>(fields[FIELD_TIMER]),
+                    static_cast<bool*>(fields[FIELD_CRASHED]),
+                    static_cast<T*>(fields[FIELD_IMPACT]),
+                    static_cast<bool*>(fields[FIELD_HAS_IMPACT]),
+                    static_cast<T*>(fields[FIELD_NOISE]),
+                    static_cast<T*>(fields[FIELD_EGO_ACCELERATION]),
+                    static_cast<T*>(fields[FIELD_EGO_STEERING])};
+}
 
 // One scene's arrays (pointers offset to the scene) and per-frame scratch.
 template <typename T>
@@ -469,80 +575,17 @@ class Scene {
     const T* corners_of(int64_t v) {
         T* c = corners.data() + 8 * v;
         if (!has_corners[v]) {
-            const T half_length = T(VEHICLE_LENGTH / 2), half_width = T(VEHICLE_WIDTH / 2);
-            const T local_x[4] = {-half_length, -half_length, half_length, half_length};
-            const T local_y[4] = {-half_width, half_width, half_width, -half_width};
-            const T cs = cos_heading[v], sn = sin_heading[v];
-            for (int p = 0; p < 4; ++p) {
-                c[2 * p] = cs * local_x[p] + -sn * local_y[p] + x[v];
-                c[2 * p + 1] = sn * local_x[p] + cs * local_y[p] + y[v];
-            }
+            rectangle_corners(x[v], y[v], cos_heading[v], sin_heading[v], c);
             has_corners[v] = 1;
         }
         return c;
     }
 
-    static T interval_distance(T min_a, T max_a, T min_b, T max_b) {
-        return min_a < min_b ? min_b - max_a : min_a - max_b;
-    }
-
-    // `polygons_intersecting` (highway_env.utils.are_polygons_intersecting) of vehicles a, b.
     void polygons_intersecting(int64_t a, int64_t b, bool* intersecting, bool* will_intersect, T translation[2]) {
-        const T* ca = corners_of(a);
-        const T* cb = corners_of(b);
-        T normal_x[8], normal_y[8], min_a[8], max_a[8], min_b[8], max_b[8];
-        bool separated = false;
-        for (int e = 0; e < 8; ++e) {
-            const T* c = e < 4 ? ca : cb;
-            const int p = e % 4, q = (p + 1) % 4;
-            T nx = -c[2 * q + 1] + c[2 * p + 1];
-            T ny = c[2 * q] - c[2 * p];
-            const T norm = std::sqrt(nx * nx + ny * ny);
-            nx = nx / norm;
-            ny = ny / norm;
-            normal_x[e] = nx;
-            normal_y[e] = ny;
-            for (int side = 0; side < 2; ++side) {
-                const T* corner = side == 0 ? ca : cb;
-                T low = corner[0] * nx + corner[1] * ny, high = low;
-                for (int k = 1; k < 4; ++k) {
-                    const T projected = corner[2 * k] * nx + corner[2 * k + 1] * ny;
-                    low = std::min(low, projected);
-                    high = std::max(high, projected);
-                }
-                (side == 0 ? min_a : min_b)[e] = low;
-                (side == 0 ? max_a : max_b)[e] = high;
-            }
-            separated = separated || interval_distance(min_a[e], max_a[e], min_b[e], max_b[e]) > T(0);
-        }
-        *intersecting = !separated;
-        const T step = T(dt);
-        const T relative_x = speed[a] * cos_heading[a] * step - speed[b] * cos_heading[b] * step;
-        const T relative_y = speed[a] * sin_heading[a] * step - speed[b] * sin_heading[b] * step;
-        bool will_separate = false;
-        int best = 0;
-        T best_distance = T(0);
-        for (int e = 0; e < 8; ++e) {
-            const T velocity_projection = normal_x[e] * relative_x + normal_y[e] * relative_y;
-            const T low = velocity_projection < T(0) ? min_a[e] + velocity_projection : min_a[e];
-            const T high = velocity_projection < T(0) ? max_a[e] : max_a[e] + velocity_projection;
-            const T distance = interval_distance(low, high, min_b[e], max_b[e]);
-            will_separate = will_separate || distance > T(0);
-            if (e == 0 || std::abs(distance) < best_distance) {
-                best = e;
-                best_distance = std::abs(distance);
-            }
-        }
-        *will_intersect = !will_separate;
-        T axis_x = normal_x[best], axis_y = normal_y[best];
-        const T centre_dx = (ca[0] + ca[2] + ca[4] + ca[6]) / T(4) - (cb[0] + cb[2] + cb[4] + cb[6]) / T(4);
-        const T centre_dy = (ca[1] + ca[3] + ca[5] + ca[7]) / T(4) - (cb[1] + cb[3] + cb[5] + cb[7]) / T(4);
-        if (!(centre_dx * axis_x + centre_dy * axis_y > T(0))) {
-            axis_x = -axis_x;
-            axis_y = -axis_y;
-        }
-        translation[0] = best_distance * axis_x;
-        translation[1] = best_distance * axis_y;
+        const Motion<T> motion_a{speed[a], cos_heading[a], sin_heading[a]};
+        const Motion<T> motion_b{speed[b], cos_heading[b], sin_heading[b]};
+        ::polygons_intersecting(corners_of(a), corners_of(b), motion_a, motion_b, T(dt), intersecting, will_intersect,
+                                translation);
     }
 
     // A sufficient condition for `polygons_intersecting` to report neither flag (so that it
@@ -600,21 +643,7 @@ int simulate(void* const* fields, const T* noise_draws, int64_t batch, int64_t n
              int64_t frames, double dt, int adversarial, int resample_every_frame, int64_t scene_begin,
              int64_t scene_end) {
     if (num_vehicles < 1 || lanes_count < 1 || frames < 0 || scene_begin < 0 || scene_end > batch) return 1;
-    State<T> state{static_cast<T*>(fields[FIELD_X]),
-                   static_cast<T*>(fields[FIELD_Y]),
-                   static_cast<T*>(fields[FIELD_HEADING]),
-                   static_cast<T*>(fields[FIELD_SPEED]),
-                   static_cast<int64_t*>(fields[FIELD_LANE]),
-                   static_cast<int64_t*>(fields[FIELD_TARGET_LANE]),
-                   static_cast<T*>(fields[FIELD_TARGET_SPEED]),
-                   static_cast<T*>(fields[FIELD_DELTA]),
-                   static_cast<double*>(fields[FIELD_TIMER]),
-                   static_cast<bool*>(fields[FIELD_CRASHED]),
-                   static_cast<T*>(fields[FIELD_IMPACT]),
-                   static_cast<bool*>(fields[FIELD_HAS_IMPACT]),
-                   static_cast<T*>(fields[FIELD_NOISE]),
-                   static_cast<T*>(fields[FIELD_EGO_ACCELERATION]),
-                   static_cast<T*>(fields[FIELD_EGO_STEERING])};
+    const State<T> state = state_of<T>(fields);
     Scene<T> scene(num_vehicles, lanes_count, dt);
     const int64_t draw_stride = batch * num_vehicles * 2;  // one frame of noise_draws [draws, B, V, 2]
     for (int64_t b = scene_begin; b < scene_end; ++b) {
@@ -629,12 +658,553 @@ int simulate(void* const* fields, const T* noise_draws, int64_t batch, int64_t n
     return 0;
 }
 
+#if HIGHWAY_SIMD_LANES > 1
+// ------------------------------------------------------------------ SIMD across scenes
+// The float64 frame of W scenes at once: vector lanes are scenes, each array a [V] row of
+// W-lane vectors (a block of W scenes, transposed in and out once per call). Every lane does
+// the scalar Scene's operations in its order; branches become masks and, where a branch is
+// rare (MOBIL when a timer fires, the lane-change abort, a close pair's polygon test, a heading
+// outside [-pi, pi)), are skipped when no lane takes them or done lane by lane with the scalar
+// functions. Differences from the scalar path: the vector transcendental functions (glibc's
+// libmvec, <= 4 ulp) and the neighbour search (a scan over all vehicles instead of the sorted
+// order; the same vehicle is found, ties included).
+namespace simd {
+
+constexpr int W = HIGHWAY_SIMD_LANES;
+typedef double Real __attribute__((vector_size(W * sizeof(double))));
+typedef int64_t Mask __attribute__((vector_size(W * sizeof(int64_t))));  // 0 / -1 per lane; also lane indices
+
+#if HIGHWAY_SIMD_LANES == 8
+#define HIGHWAY_VECTOR_MATH(name) _ZGVeN8v_##name
+#define HIGHWAY_VECTOR_POW _ZGVeN8vv_pow
+#elif HIGHWAY_SIMD_LANES == 4
+#define HIGHWAY_VECTOR_MATH(name) _ZGVdN4v_##name
+#define HIGHWAY_VECTOR_POW _ZGVdN4vv_pow
+#else
+#error "HIGHWAY_SIMD_LANES must be 1, 4 (AVX2) or 8 (AVX-512)"
+#endif
+extern "C" {
+Real HIGHWAY_VECTOR_MATH(sin)(Real);
+Real HIGHWAY_VECTOR_MATH(cos)(Real);
+Real HIGHWAY_VECTOR_MATH(tan)(Real);
+Real HIGHWAY_VECTOR_MATH(atan)(Real);
+Real HIGHWAY_VECTOR_MATH(asin)(Real);
+Real HIGHWAY_VECTOR_POW(Real, Real);
+}
+
+// value in every lane (a broadcast; x - 0 is x for every x, -0 included)
+inline Real splat(double value) { return value - Real{}; }
+inline Mask splat_mask(int64_t value) { return value - Mask{}; }
+
+inline bool any(Mask m) {
+    int64_t folded = 0;
+    for (int l = 0; l < W; ++l) folded |= m[l];
+    return folded != 0;
+}
+
+inline bool all(Mask m) {
+    int64_t folded = -1;
+    for (int l = 0; l < W; ++l) folded &= m[l];
+    return folded == -1;
+}
+
+inline Real abs(Real value) { return (Real)((Mask)value & splat_mask(std::numeric_limits<int64_t>::max())); }
+inline Real sqrt(Real value) {
+    for (int l = 0; l < W; ++l) value[l] = std::sqrt(value[l]);
+    return value;
+}
+inline Real min(Real a, Real b) { return b < a ? b : a; }  // std::min
+inline Real max(Real a, Real b) { return a < b ? b : a; }  // std::max
+inline Real clamp(Real value, double low, double high) {
+    return value < splat(low) ? splat(low) : (value > splat(high) ? splat(high) : value);
+}
+inline Real real(Mask integers) { return __builtin_convertvector(integers, Real); }
+
+// function(values) with scalar_math's exact zeros (a row of straight-driving, lane-centred
+// vehicles needs no call)
+inline Real apply(Math function, Real values) {
+    const Mask zero = values == splat(0.0);
+    const Real at_zero = function == Math::cos ? splat(1.0) : values;
+    if (all(zero)) return at_zero;
+    Real out;
+    switch (function) {
+        case Math::sin: out = HIGHWAY_VECTOR_MATH(sin)(values); break;
+        case Math::cos: out = HIGHWAY_VECTOR_MATH(cos)(values); break;
+        case Math::tan: out = HIGHWAY_VECTOR_MATH(tan)(values); break;
+        case Math::atan: out = HIGHWAY_VECTOR_MATH(atan)(values); break;
+        case Math::asin: out = HIGHWAY_VECTOR_MATH(asin)(values); break;
+    }
+    return zero ? at_zero : out;
+}
+
+inline Real not_zero(Real value) {
+    const Real eps = splat(NOT_ZERO_EPS);
+    const Real replacement = (value >= splat(0.0) ? splat(1.0) : splat(0.0)) * splat(2 * NOT_ZERO_EPS) - eps;
+    return abs(value) > eps ? value : replacement;
+}
+
+inline Real wrap_to_pi(Real value) {
+    const Real shifted = value + splat(PI);
+    Real out = shifted - splat(PI);
+    const Mask inside = (shifted >= splat(0.0)) & (shifted < splat(2 * PI));
+    if (!all(inside))
+        for (int l = 0; l < W; ++l)
+            if (!inside[l]) out[l] = ::wrap_to_pi(value[l]);
+    return out;
+}
+
+inline Real lane_centre(Mask lane) { return real(lane) * splat(LANE_WIDTH); }
+
+// A vehicle as IDM sees it (gathered per lane from the rows of `index`); absent: index -1.
+struct Body {
+    Real x, speed, clipped_target_speed, cos_heading, sin_heading;
+    Mask present;
+};
+
+inline Real desired_gap(const Body& e, const Body& f) {
+    const Real dv = (e.speed * e.cos_heading - f.speed * f.cos_heading) * e.cos_heading +
+                    (e.speed * e.sin_heading - f.speed * f.sin_heading) * e.sin_heading;
+    return splat(DISTANCE_WANTED) + e.speed * splat(TIME_WANTED) + e.speed * dv / splat(_TWO_SQRT_AB);
+}
+
+// Scene::idm in two parts: the free-road term of e with the evaluator's exponent (the only
+// transcendental one, shared by the calls with the same e and exponent), then the interaction
+// with f.
+inline Real free_road_acceleration(Real evaluator_delta, const Body& e) {
+    const Real ratio = max(e.speed, splat(0.0)) / abs(not_zero(e.clipped_target_speed));
+    // an absent e's term is unused: 1 keeps libmvec's pow off its slow path for a zero base
+    const Real base = e.present ? ratio : splat(1.0);
+    return splat(COMFORT_ACC_MAX) * (splat(1.0) - HIGHWAY_VECTOR_POW(base, evaluator_delta));
+}
+
+inline Real idm(Real free_road, const Body& e, const Body& f) {
+    const Real gap_ratio = desired_gap(e, f) / not_zero(f.x - e.x);
+    const Real interaction = splat(COMFORT_ACC_MAX) * (gap_ratio * gap_ratio);
+    const Real acceleration = f.present ? free_road - interaction : free_road;
+    return e.present ? acceleration : splat(0.0);
+}
+
+// Scene::front_of and rear_of in one scan over the vehicles: the member j != k of the lane
+// with the smallest x_j >= x_k (the largest index on ties), and the one with the largest
+// x_j < x_k (the smallest index on ties); -1: none, or the lane off the road.
+struct Neighbours {
+    Mask front, rear;
+};
+
+// W scenes' state, [V] rows of lanes, and per-frame scratch.
+class Block {
+   public:
+    Block(int64_t num_vehicles, int64_t lanes_count, double dt)
+        : V(num_vehicles), L(lanes_count), dt(dt), rows(static_cast<size_t>(num_vehicles)) {
+        for (std::vector<Real>* row : {&x, &y, &heading, &speed, &target_speed, &delta, &timer, &impact_x, &impact_y,
+                                       &noise_acceleration, &noise_yaw_rate, &cos_heading, &sin_heading,
+                                       &clipped_target_speed, &acceleration, &steering, &own_free_road})
+            row->assign(rows, splat(0.0));
+        for (std::vector<Mask>* row :
+             {&lane, &target_lane, &crashed, &has_impact, &acting, &changing, &previous_target, &within_road})
+            row->assign(rows, splat_mask(0));
+        own_lane_neighbours.assign(rows, Neighbours{splat_mask(-1), splat_mask(-1)});
+    }
+
+    // Scenes [first, first + count) into the lanes (count <= W; spare lanes repeat the last scene).
+    void load(const State<double>& state, int64_t first, int64_t count) {
+        for (int l = 0; l < W; ++l) {
+            const int64_t scene = first + std::min<int64_t>(l, count - 1);
+            scenes[l] = scene;
+            for (int64_t v = 0; v < V; ++v) {
+                const int64_t i = scene * V + v;
+                x[v][l] = state.x[i];
+                y[v][l] = state.y[i];
+                heading[v][l] = state.heading[i];
+                speed[v][l] = state.speed[i];
+                lane[v][l] = state.lane[i];
+                target_lane[v][l] = state.target_lane[i];
+                target_speed[v][l] = state.target_speed[i];
+                delta[v][l] = state.delta[i];
+                timer[v][l] = state.timer[i];
+                crashed[v][l] = state.crashed[i] ? -1 : 0;
+                impact_x[v][l] = state.impact[2 * i];
+                impact_y[v][l] = state.impact[2 * i + 1];
+                has_impact[v][l] = state.has_impact[i] ? -1 : 0;
+                noise_acceleration[v][l] = state.noise[2 * i];
+                noise_yaw_rate[v][l] = state.noise[2 * i + 1];
+            }
+            ego_acceleration[l] = state.ego_acceleration[scene];
+            ego_steering[l] = state.ego_steering[scene];
+        }
+        count_loaded = count;
+        cache_trigonometry();
+    }
+
+    void store(const State<double>& state) const {
+        for (int l = 0; l < count_loaded; ++l) {
+            const int64_t scene = scenes[l];
+            for (int64_t v = 0; v < V; ++v) {
+                const int64_t i = scene * V + v;
+                state.x[i] = x[v][l];
+                state.y[i] = y[v][l];
+                state.heading[i] = heading[v][l];
+                state.speed[i] = speed[v][l];
+                state.lane[i] = lane[v][l];
+                state.target_lane[i] = target_lane[v][l];
+                state.timer[i] = timer[v][l];
+                state.crashed[i] = crashed[v][l] != 0;
+                state.impact[2 * i] = impact_x[v][l];
+                state.impact[2 * i + 1] = impact_y[v][l];
+                state.has_impact[i] = has_impact[v][l] != 0;
+                state.noise[2 * i] = noise_acceleration[v][l];
+                state.noise[2 * i + 1] = noise_yaw_rate[v][l];
+            }
+            state.ego_acceleration[scene] = ego_acceleration[l];
+            state.ego_steering[scene] = ego_steering[l];
+        }
+    }
+
+    // Scene::resample_noise; draws: one frame of the [B, V, 2] draws.
+    void resample_noise(const double* draws, bool skip_crashed) {
+        for (int64_t v = 1; v < V; ++v) {
+            for (int l = 0; l < W; ++l) {
+                if (skip_crashed && crashed[v][l]) continue;
+                const int64_t i = scenes[l] * V + v;
+                noise_acceleration[v][l] = draws[2 * i];
+                noise_yaw_rate[v][l] = draws[2 * i + 1];
+            }
+        }
+    }
+
+    void frame(bool adversarial) {
+        traffic_control(adversarial);
+        step_vehicles();
+        handle_collisions();
+    }
+
+   private:
+    const int64_t V, L;
+    const double dt;
+    const size_t rows;
+    int64_t scenes[W];
+    int count_loaded = 0;
+    std::vector<Real> x, y, heading, speed, target_speed, delta, timer, impact_x, impact_y, noise_acceleration,
+        noise_yaw_rate;
+    std::vector<Mask> lane, target_lane, crashed, has_impact;
+    Real ego_acceleration, ego_steering;
+    // scratch
+    std::vector<Real> cos_heading, sin_heading, clipped_target_speed, acceleration, steering;
+    std::vector<Mask> acting, changing, previous_target;
+    std::vector<Mask> within_road;  // -LANE_VEHICLE_LENGTH <= x < ROAD_LENGTH + LANE_VEHICLE_LENGTH (`on_lane`)
+    std::vector<Neighbours> own_lane_neighbours;
+    std::vector<Real> own_free_road;  // free-road IDM term with the vehicle's own exponent
+
+    void cache_trigonometry() {
+        for (int64_t v = 0; v < V; ++v) {
+            sin_heading[v] = apply(Math::sin, heading[v]);
+            cos_heading[v] = apply(Math::cos, heading[v]);
+        }
+    }
+
+    Body body(int64_t row) const {
+        return {x[row], speed[row], clipped_target_speed[row], cos_heading[row], sin_heading[row], splat_mask(-1)};
+    }
+
+    Body body(Mask index) const {
+        Body out{splat(0.0), splat(0.0), splat(0.0), splat(0.0), splat(0.0), index >= splat_mask(0)};
+        for (int l = 0; l < W; ++l) {
+            const int64_t row = index[l];
+            if (row < 0) continue;
+            out.x[l] = x[row][l];
+            out.speed[l] = speed[row][l];
+            out.clipped_target_speed[l] = clipped_target_speed[row][l];
+            out.cos_heading[l] = cos_heading[row][l];
+            out.sin_heading[l] = sin_heading[row][l];
+        }
+        return out;
+    }
+
+    Neighbours neighbours(int64_t k, Mask lane_index) const {
+        const Real centre = lane_centre(lane_index);
+        Mask front = splat_mask(-1), rear = splat_mask(-1);
+        Real front_x = splat(0.0), rear_x = splat(0.0);
+        for (int64_t j = 0; j < V; ++j) {
+            if (j == k) continue;
+            const Mask member = (abs(y[j] - centre) <= splat(LANE_WIDTH / 2 + 1.0)) & within_road[j];
+            const Mask ahead = x[j] >= x[k];
+            const Mask closer_front = member & ahead & ((front < splat_mask(0)) | (x[j] <= front_x));
+            const Mask closer_rear = member & ~ahead & ((rear < splat_mask(0)) | (x[j] > rear_x));
+            front = closer_front ? splat_mask(j) : front;
+            front_x = closer_front ? x[j] : front_x;
+            rear = closer_rear ? splat_mask(j) : rear;
+            rear_x = closer_rear ? x[j] : rear_x;
+        }
+        const Mask on_road = (lane_index >= splat_mask(0)) & (lane_index < splat_mask(L));
+        return {on_road ? front : splat_mask(-1), on_road ? rear : splat_mask(-1)};
+    }
+
+    // Scene::mobil of vehicle `me` for the candidate `lane_index`; old_following_free_road:
+    // the free-road term of the old follower with me's exponent.
+    Mask mobil(int64_t me, Mask lane_index, Real old_following_free_road) const {
+        const Neighbours candidate = neighbours(me, lane_index);
+        const Body new_preceding = body(candidate.front), new_following = body(candidate.rear);
+        const Body old_preceding = body(own_lane_neighbours[me].front), old_following = body(own_lane_neighbours[me].rear);
+        const Body self = body(me);
+        const Real new_following_free_road = free_road_acceleration(delta[me], new_following);
+        const Real new_following_a = idm(new_following_free_road, new_following, new_preceding);
+        const Real new_following_pred_a = idm(new_following_free_road, new_following, self);
+        const Real self_pred_a = idm(own_free_road[me], self, new_preceding);
+        const Real self_a = idm(own_free_road[me], self, old_preceding);
+        const Real old_following_a = idm(old_following_free_road, old_following, self);
+        const Real old_following_pred_a = idm(old_following_free_road, old_following, old_preceding);
+        const Real jerk = self_pred_a - self_a + splat(POLITENESS) * (new_following_pred_a - new_following_a +
+                                                                      old_following_pred_a - old_following_a);
+        const Mask unsafe = new_following_pred_a < splat(-LANE_CHANGE_MAX_BRAKING_IMPOSED);
+        return ~unsafe & ~(jerk < splat(LANE_CHANGE_MIN_ACC_GAIN));
+    }
+
+    // Scene::lane_change_policy.
+    void lane_change_policy() {
+        for (int64_t v = 0; v < V; ++v) {
+            changing[v] = lane[v] != target_lane[v];
+            previous_target[v] = target_lane[v];
+        }
+        for (int64_t v = 1; v < V; ++v) {
+            Mask fire = acting[v] & ~changing[v] & (timer[v] > splat(LANE_CHANGE_DELAY));
+            if (!any(fire)) continue;
+            timer[v] = fire ? splat(0.0) : timer[v];
+            fire &= abs(speed[v]) >= splat(1.0);
+            if (!any(fire)) continue;
+            const Mask own_lane = lane[v];
+            const Real old_following_free_road = free_road_acceleration(delta[v], body(own_lane_neighbours[v].rear));
+            Mask chosen = previous_target[v];
+            for (int64_t side = -1; side <= 1; side += 2) {
+                const Mask candidate = own_lane + splat_mask(side);
+                const Real lateral = y[v] - lane_centre(candidate);
+                const Mask ok = fire & (candidate >= splat_mask(0)) & (candidate < splat_mask(L)) &
+                                (abs(lateral) <= splat(2 * LANE_WIDTH)) & (splat(0.0) <= x[v]) &
+                                (x[v] < splat(ROAD_LENGTH + LANE_VEHICLE_LENGTH));
+                if (any(ok)) chosen = (ok & mobil(v, candidate, old_following_free_road)) ? candidate : chosen;
+            }
+            target_lane[v] = fire ? chosen : target_lane[v];
+        }
+        for (int64_t k = 1; k < V; ++k) {
+            const Mask deciding = acting[k] & changing[k];
+            if (!any(deciding)) continue;
+            const Mask own_target = previous_target[k];
+            const Body self = body(k);
+            Mask abort = splat_mask(0);
+            for (int64_t j = 1; j < V; ++j) {
+                if (j == k) continue;
+                const Real d = x[j] - x[k];
+                const Mask ahead = (lane[j] != own_target) & (splat(0.0) < d) & (d < desired_gap(self, body(j)));
+                const Mask seen = j < k ? target_lane[j] : previous_target[j];
+                abort |= ahead & (seen == own_target);
+            }
+            target_lane[k] = deciding ? (abort ? lane[k] : own_target) : target_lane[k];
+        }
+    }
+
+    // Scene::steering_control.
+    void steering_control() {
+        for (int64_t v = 0; v < V; ++v) {
+            const Real nonzero_speed = not_zero(speed[v]);
+            const Real lateral = y[v] - lane_centre(target_lane[v]);
+            const Real lateral_speed_command = splat(-KP_LATERAL) * lateral;
+            const Real heading_command = apply(Math::asin, clamp(lateral_speed_command / nonzero_speed, -1, 1));
+            const Real heading_ref = splat(0.0) + clamp(heading_command, -PI / 4, PI / 4);
+            const Real heading_rate_command = splat(KP_HEADING) * wrap_to_pi(heading_ref - heading[v]);
+            const Real slip_angle = apply(
+                Math::asin, clamp(splat(VEHICLE_LENGTH / 2) / nonzero_speed * heading_rate_command, -1, 1));
+            const Real wheel = apply(Math::atan, splat(2.0) * apply(Math::tan, slip_angle));
+            steering[v] = clamp(wheel, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE);
+        }
+    }
+
+    // Scene::perturb_steering.
+    void perturb_steering() {
+        for (int64_t v = 0; v < V; ++v) {
+            const Real slip = apply(Math::atan, splat(0.5) * apply(Math::tan, steering[v]));
+            const Real nominal_yaw_rate = speed[v] * apply(Math::sin, slip) / splat(VEHICLE_LENGTH / 2.0);
+            const Real ratio = clamp((nominal_yaw_rate + noise_yaw_rate[v]) * splat(VEHICLE_LENGTH / 2.0) /
+                                         not_zero(speed[v]),
+                                     -1, 1);
+            const Real wheel = apply(Math::atan, splat(2.0) * apply(Math::tan, apply(Math::asin, ratio)));
+            steering[v] = clamp(wheel, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE);
+        }
+    }
+
+    // Scene::traffic_control.
+    void traffic_control(bool adversarial) {
+        for (int64_t v = 0; v < V; ++v) {
+            acting[v] = v > 0 ? ~crashed[v] : splat_mask(0);
+            clipped_target_speed[v] = clamp(target_speed[v], 0, SPEED_LIMIT);
+            within_road[v] = (splat(-LANE_VEHICLE_LENGTH) <= x[v]) & (x[v] < splat(ROAD_LENGTH + LANE_VEHICLE_LENGTH));
+        }
+        for (int64_t v = 1; v < V; ++v) {
+            if (!any(acting[v])) continue;
+            own_lane_neighbours[v] = neighbours(v, lane[v]);
+            own_free_road[v] = free_road_acceleration(delta[v], body(v));
+        }
+        lane_change_policy();
+        steering_control();
+        for (int64_t v = 1; v < V; ++v) {
+            if (!any(acting[v])) continue;
+            const Body self = body(v);
+            Real command = idm(own_free_road[v], self, body(own_lane_neighbours[v].front));
+            const Mask changing_lane = acting[v] & (lane[v] != target_lane[v]);
+            if (any(changing_lane)) {
+                const Real in_target = idm(own_free_road[v], self, body(neighbours(v, target_lane[v]).front));
+                command = changing_lane ? min(command, in_target) : command;
+            }
+            acceleration[v] = acting[v] ? clamp(command, -ACC_MAX, ACC_MAX) : acceleration[v];
+        }
+        if (adversarial) {
+            perturb_steering();
+            for (int64_t v = 1; v < V; ++v) acceleration[v] = acceleration[v] + noise_acceleration[v];
+        }
+    }
+
+    // Scene::closest_lane.
+    Mask closest_lane(Real px, Real py, Real vehicle_heading) const {
+        const Real angle = abs(wrap_to_pi(vehicle_heading));
+        const Real beyond_end = max(px - splat(ROAD_LENGTH), splat(0.0));
+        const Real before_start = max(splat(0.0) - px, splat(0.0));
+        Mask best = splat_mask(0);
+        Real best_distance = splat(std::numeric_limits<double>::infinity());
+        for (int64_t l = 0; l < L; ++l) {
+            const Real distance = abs(py - splat(::lane_centre<double>(l))) + beyond_end + before_start +
+                                  splat(1.0) * angle;
+            const Mask closer = splat_mask(l == 0 ? -1 : 0) | (distance < best_distance);
+            best = closer ? splat_mask(l) : best;
+            best_distance = closer ? distance : best_distance;
+        }
+        return best;
+    }
+
+    // Scene::step_vehicles.
+    void step_vehicles() {
+        const Real step = splat(dt);
+        for (int64_t v = 0; v < V; ++v) {
+            Real command = v == 0 ? ego_acceleration : acceleration[v];
+            Real wheel = v == 0 ? ego_steering : steering[v];
+            const Real v0 = speed[v];
+            command = crashed[v] ? splat(-1.0) * v0 : command;
+            wheel = crashed[v] ? splat(0.0) : wheel;
+            command = v0 > splat(MAX_SPEED)   ? min(command, splat(1.0) * (splat(MAX_SPEED) - v0))
+                      : v0 < splat(MIN_SPEED) ? max(command, splat(1.0) * (splat(MIN_SPEED) - v0))
+                                              : command;
+            acceleration[v] = command;
+            steering[v] = wheel;
+            const Real beta = apply(Math::atan, splat(0.5) * apply(Math::tan, wheel));
+            const Real course = heading[v] + beta;
+            const Real sin_course = apply(Math::sin, course), cos_course = apply(Math::cos, course);
+            const Real sin_beta = apply(Math::sin, beta);
+            Real nx = x[v] + v0 * cos_course * step;
+            Real ny = y[v] + v0 * sin_course * step;
+            nx = has_impact[v] ? nx + impact_x[v] : nx;
+            ny = has_impact[v] ? ny + impact_y[v] : ny;
+            crashed[v] |= has_impact[v];
+            const Real nh = heading[v] + v0 * sin_beta / splat(VEHICLE_LENGTH / 2) * step;
+            x[v] = nx;
+            y[v] = ny;
+            heading[v] = nh;
+            speed[v] = v0 + command * step;
+            if (v > 0) timer[v] = timer[v] + splat(dt);
+            lane[v] = closest_lane(nx, ny, nh);
+            impact_x[v] = splat(0.0);
+            impact_y[v] = splat(0.0);
+            has_impact[v] = splat_mask(0);
+        }
+        target_lane[0] = lane[0];
+        ego_acceleration = acceleration[0];
+        ego_steering = steering[0];
+        cache_trigonometry();
+    }
+
+    // Scene::clearly_apart, lane-wise.
+    Mask clearly_apart(int64_t i, int64_t j) const {
+        const Real normal_x = -sin_heading[i], normal_y = cos_heading[i];
+        const Real centre_gap = abs((x[j] - x[i]) * normal_x + (y[j] - y[i]) * normal_y);
+        const Real sin_relative = abs(sin_heading[j] * cos_heading[i] - cos_heading[j] * sin_heading[i]);
+        const Real cos_relative = abs(cos_heading[j] * cos_heading[i] + sin_heading[j] * sin_heading[i]);
+        const Real half_extents = splat(VEHICLE_WIDTH / 2) + splat(VEHICLE_LENGTH / 2) * sin_relative +
+                                  splat(VEHICLE_WIDTH / 2) * cos_relative;
+        const Real step = splat(dt);
+        const Real relative_x = speed[i] * cos_heading[i] * step - speed[j] * cos_heading[j] * step;
+        const Real relative_y = speed[i] * sin_heading[i] * step - speed[j] * sin_heading[j] * step;
+        const Real displacement = abs(relative_x * normal_x + relative_y * normal_y);
+        const Real margin = splat(1024 * std::numeric_limits<double>::epsilon()) *
+                            (abs(x[i]) + abs(y[i]) + abs(x[j]) + abs(y[j]) + splat(100.0));
+        return centre_gap - half_extents - displacement > margin;
+    }
+
+    // Scene::handle_collisions: the pre-checks lane-wise, the polygon test lane by lane.
+    void handle_collisions() {
+        const double reach_base = (VEHICLE_DIAGONAL + VEHICLE_DIAGONAL) / 2;
+        for (int64_t i = 0; i < V; ++i) {
+            const Real reach = splat(reach_base) + speed[i] * splat(dt);
+            for (int64_t j = i + 1; j < V; ++j) {
+                const Real dx = x[j] - x[i], dy = y[j] - y[i];
+                Mask close = ~(abs(dx) > abs(reach) * splat(1.0001));
+                if (!any(close)) continue;
+                close &= ~(sqrt(dx * dx + dy * dy) > reach);
+                if (!any(close)) continue;
+                close &= ~clearly_apart(i, j);
+                if (!any(close)) continue;
+                for (int l = 0; l < W; ++l)
+                    if (close[l]) collide(i, j, l);
+            }
+        }
+    }
+
+    void collide(int64_t i, int64_t j, int l) {
+        double corners_i[8], corners_j[8], translation[2];
+        rectangle_corners(x[i][l], y[i][l], cos_heading[i][l], sin_heading[i][l], corners_i);
+        rectangle_corners(x[j][l], y[j][l], cos_heading[j][l], sin_heading[j][l], corners_j);
+        const Motion<double> motion_i{speed[i][l], cos_heading[i][l], sin_heading[i][l]};
+        const Motion<double> motion_j{speed[j][l], cos_heading[j][l], sin_heading[j][l]};
+        bool intersecting, will_intersect;
+        polygons_intersecting(corners_i, corners_j, motion_i, motion_j, dt, &intersecting, &will_intersect,
+                              translation);
+        if (intersecting) crashed[i][l] = crashed[j][l] = -1;
+        if (will_intersect) {
+            impact_x[i][l] = translation[0] * 0.5;
+            impact_y[i][l] = translation[1] * 0.5;
+            impact_x[j][l] = translation[0] * -0.5;
+            impact_y[j][l] = translation[1] * -0.5;
+            has_impact[i][l] = has_impact[j][l] = -1;
+        }
+    }
+};
+
+int simulate(void* const* fields, const double* noise_draws, int64_t batch, int64_t num_vehicles,
+             int64_t lanes_count, int64_t frames, double dt, int adversarial, int resample_every_frame,
+             int64_t scene_begin, int64_t scene_end) {
+    if (num_vehicles < 1 || lanes_count < 1 || frames < 0 || scene_begin < 0 || scene_end > batch) return 1;
+    const State<double> state = state_of<double>(fields);
+    Block block(num_vehicles, lanes_count, dt);
+    const int64_t draw_stride = batch * num_vehicles * 2;  // one frame of noise_draws [draws, B, V, 2]
+    for (int64_t first = scene_begin; first < scene_end; first += W) {
+        block.load(state, first, std::min<int64_t>(W, scene_end - first));
+        if (adversarial && !resample_every_frame) block.resample_noise(noise_draws, false);
+        for (int64_t f = 0; f < frames; ++f) {
+            if (adversarial && resample_every_frame) block.resample_noise(noise_draws + f * draw_stride, true);
+            block.frame(adversarial != 0);
+        }
+        block.store(state);
+    }
+    return 0;
+}
+
+}  // namespace simd
+#endif  // HIGHWAY_SIMD_LANES > 1
+
 }  // namespace
 
 extern "C" {
 
 // ABI version of this file's entry points, checked by the loader.
 int highway_kernel_abi_version() { return HIGHWAY_KERNEL_ABI_VERSION; }
+
+// Scenes per vector of the float64 SIMD entry point (highway_simulate_float64_simd); 1: built without it.
+int highway_simd_lanes() { return HIGHWAY_SIMD_LANES; }
 
 // Advance scenes [scene_begin, scene_end) of the batch by `frames` physics frames, in place.
 // `fields`: FIELD_COUNT pointers in the generated order; `noise_draws`: [draws, B, V, 2]
@@ -646,6 +1216,16 @@ int highway_simulate_float64(void* const* fields, const double* noise_draws, int
     return simulate<double>(fields, noise_draws, batch, num_vehicles, lanes_count, frames, dt, adversarial,
                             resample_every_frame, scene_begin, scene_end);
 }
+
+#if HIGHWAY_SIMD_LANES > 1
+// highway_simulate_float64 with W scenes per vector (see namespace simd).
+int highway_simulate_float64_simd(void* const* fields, const double* noise_draws, int64_t batch, int64_t num_vehicles,
+                                  int64_t lanes_count, int64_t frames, double dt, int adversarial,
+                                  int resample_every_frame, int64_t scene_begin, int64_t scene_end) {
+    return simd::simulate(fields, noise_draws, batch, num_vehicles, lanes_count, frames, dt, adversarial,
+                          resample_every_frame, scene_begin, scene_end);
+}
+#endif
 
 int highway_simulate_float32(void* const* fields, const float* noise_draws, int64_t batch, int64_t num_vehicles,
                              int64_t lanes_count, int64_t frames, double dt, int adversarial,

@@ -24,9 +24,11 @@ import functools
 import hashlib
 import math
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
+import warnings
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -41,9 +43,18 @@ HEADER_NAME = "highway_frame_kernel_constants.h"
 ABI_VERSION = 1
 # -ffp-contract=off: no fused multiply-adds, so every product and sum is rounded as torch's
 # separate ops round it; no -ffast-math (it would reorder and approximate); -fno-math-errno
-# only lets sqrt compile to the instruction (same result). -march=native is not used: the
-# time is in the transcendental functions, and it would tie the cached library to one CPU.
+# only lets sqrt compile to the instruction (same result).
 COMPILE_FLAGS = ("-std=c++17", "-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
+# The float64 SIMD path (scenes as vector lanes, glibc's libmvec for the transcendental
+# functions): 8 lanes with AVX-512, 4 with AVX2, chosen from the CPU's flags (which thereby
+# enter the cache key, so a library is never loaded on a CPU it was not built for).
+SIMD_FLAGS = {
+    8: ("-mavx512f", "-mavx512dq", "-DHIGHWAY_SIMD_LANES=8"),
+    4: ("-mavx2", "-DHIGHWAY_SIMD_LANES=4"),
+}
+SIMD_CPU_FLAGS = {8: {"avx512f", "avx512dq"}, 4: {"avx2"}}
+LINK_FLAGS = ("-lmvec", "-lm")
+SIMD_ENV = "TORCHRL_SRPO_HIGHWAY_SIMD"  # "0": build the scalar kernel only
 
 # The kernel's state pointers, in this order (the header's FIELD_* enum is generated from it).
 KERNEL_FIELDS = (
@@ -93,26 +104,63 @@ def _cache_dir() -> Path:
     return Path(base) / "torchrl_srpo"
 
 
-def kernel_library_path() -> tuple[Path, str]:
-    """``(library path, compiler)``: where the library for this source, the flags and compiler lives."""
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``; empty where that file does not exist)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.partition(":")[2].split())
+    return frozenset()
+
+
+def simd_lanes(flags: frozenset[str]) -> int:
+    """Scenes per vector of the SIMD path for a CPU with these feature flags (1: scalar only).
+
+    ``$TORCHRL_SRPO_HIGHWAY_SIMD=0`` forces 1; any other value than ``0``/``1`` is refused.
+    """
+    setting = os.environ.get(SIMD_ENV, "1")
+    if setting not in ("0", "1"):
+        raise ValueError(f"${SIMD_ENV} must be 0 or 1, got {setting!r}")
+    if setting == "0" or platform.machine() not in ("x86_64", "AMD64"):
+        return 1
+    return next((lanes for lanes, needed in SIMD_CPU_FLAGS.items() if needed <= flags), 1)
+
+
+def build_flags(lanes: int) -> tuple[str, ...]:
+    """The compiler flags of the kernel with ``lanes`` scenes per vector (1: no SIMD path)."""
+    return COMPILE_FLAGS + SIMD_FLAGS.get(lanes, ())
+
+
+def kernel_library_path(lanes: int | None = None) -> tuple[Path, str, tuple[str, ...]]:
+    """``(library path, compiler, flags)`` of the library for this source, CPU, flags and compiler.
+
+    Args:
+        lanes: scenes per vector of the SIMD path (default: the best this CPU has).
+    """
+    lanes = simd_lanes(cpu_flags()) if lanes is None else lanes
+    flags = build_flags(lanes)
     compiler = _compiler()
     try:
         version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60, check=True).stdout
     except (OSError, subprocess.SubprocessError) as error:
         raise KernelUnavailable(f"C++ compiler {compiler} does not run: {error}") from error
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), constants_header().encode(), " ".join(COMPILE_FLAGS).encode(), version.encode()):
+    for part in (SOURCE.read_bytes(), constants_header().encode(), " ".join(flags + LINK_FLAGS).encode(),
+                 version.encode()):
         digest.update(part)
         digest.update(b"\0")
-    return _cache_dir() / f"highway_frame_kernel_{digest.hexdigest()[:20]}.so", compiler
+    return _cache_dir() / f"highway_frame_kernel_{digest.hexdigest()[:20]}.so", compiler, flags
 
 
-def _build(library: Path, compiler: str) -> None:
+def _build(library: Path, compiler: str, flags: tuple[str, ...]) -> None:
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent, prefix=".build-") as build_dir:
         Path(build_dir, HEADER_NAME).write_text(constants_header())
         partial = Path(build_dir, library.name)
-        command = [compiler, *COMPILE_FLAGS, f"-I{build_dir}", str(SOURCE), "-o", str(partial)]
+        command = [compiler, *flags, f"-I{build_dir}", str(SOURCE), "-o", str(partial), *LINK_FLAGS]
         try:
             result = subprocess.run(command, capture_output=True, text=True, timeout=300)
         except (OSError, subprocess.SubprocessError) as error:
@@ -129,6 +177,7 @@ def _load(library: Path) -> ctypes.CDLL:
         raise KernelUnavailable(f"loading {library} failed: {error}") from error
     try:
         version = kernel.highway_kernel_abi_version()
+        kernel.highway_simd_lanes()
         functions = [kernel.highway_simulate_float64, kernel.highway_simulate_float32]
     except AttributeError as error:
         raise KernelUnavailable(f"{library} lacks the kernel's entry points: {error}") from error
@@ -136,6 +185,8 @@ def _load(library: Path) -> ctypes.CDLL:
         raise KernelUnavailable(f"{library} has ABI {version}, expected {ABI_VERSION}")
     arguments = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4 + [ctypes.c_double, ctypes.c_int, ctypes.c_int]
     arguments += [ctypes.c_int64] * 2
+    if kernel.highway_simd_lanes() > 1:
+        functions.append(kernel.highway_simulate_float64_simd)
     for function in functions:
         function.argtypes = arguments
         function.restype = ctypes.c_int
@@ -143,16 +194,26 @@ def _load(library: Path) -> ctypes.CDLL:
 
 
 @functools.lru_cache(maxsize=None)
-def load_kernel() -> ctypes.CDLL:
-    """The loaded kernel library, built first if needed (once per process).
+def load_kernel(lanes: int | None = None) -> ctypes.CDLL:
+    """The loaded kernel library, built first if needed (once per process and ``lanes``).
+
+    Args:
+        lanes: scenes per vector of its float64 SIMD path: 8 (AVX-512), 4 (AVX2) or 1 (none);
+            default: the best this CPU has (:func:`simd_lanes`). If the SIMD build fails
+            (e.g. no glibc libmvec), the scalar one is used, with a warning.
 
     Raises:
         KernelUnavailable: no compiler, a failed compile, or a library that does not load.
     """
-    library, compiler = kernel_library_path()
+    library, compiler, flags = kernel_library_path(lanes)
     if not library.exists():
         try:
-            _build(library, compiler)
+            _build(library, compiler, flags)
+        except KernelUnavailable as error:
+            if flags == COMPILE_FLAGS:
+                raise
+            warnings.warn(f"the SIMD frame kernel does not build here, using the scalar one: {error}", stacklevel=2)
+            return load_kernel(1)
         except OSError as error:  # e.g. an unwritable cache directory
             raise KernelUnavailable(f"cannot build the frame kernel in {library.parent}: {error}") from error
     return _load(library)
@@ -184,12 +245,16 @@ def simulate_cpp(
     noise_draws: torch.Tensor | None = None,
     resample_every_frame: bool = True,
     threads: int = 1,
+    simd: bool = True,
 ) -> sim.HighwayScenes:
     """:func:`~torchrl_srpo.envs._highway_batched_sim.simulate` in one C++ call (same arguments).
 
     The input scenes are left untouched; the result is a new :class:`HighwayScenes`.
     ``threads > 1`` splits the scenes into that many contiguous chunks stepped by parallel
     calls (ctypes releases the GIL); scenes are independent, so the result is the same.
+    ``simd``: float64 scenes go through the SIMD path where the library has one (several
+    scenes per vector; agrees with the scalar path to a few ulps of the vector libm);
+    ``False``: the scalar path (float32 always uses it).
 
     Raises:
         ValueError: tensors not on the CPU, or of the wrong dtype/shape.
@@ -222,7 +287,12 @@ def simulate_cpp(
             raise ValueError(f"simulate_cpp: noise_draws must be a CPU tensor, got one on {noise_draws.device}")
         noise_draws = noise_draws.contiguous()
     pointers = (ctypes.c_void_p * len(KERNEL_FIELDS))(*(out[name].data_ptr() for name in KERNEL_FIELDS))
-    function = kernel.highway_simulate_float64 if dtype == torch.float64 else kernel.highway_simulate_float32
+    if dtype == torch.float32:
+        function = kernel.highway_simulate_float32
+    elif simd and kernel.highway_simd_lanes() > 1:
+        function = kernel.highway_simulate_float64_simd
+    else:
+        function = kernel.highway_simulate_float64
     arguments = (pointers, noise_draws.data_ptr() if adversarial else None, batch, num_vehicles, lanes_count,
                  frames, float(dt), int(adversarial), int(resample_every_frame))
     chunks = min(max(int(threads), 1), batch)
