@@ -2,12 +2,16 @@
 
 Each comparison starts both kernels from the same state (the torch result of the previous
 step), so a difference cannot accumulate; float64 must agree to ~1e-12 relative and in
-every discrete field (lanes, targets, crashes, pending impacts).
+every discrete field (lanes, targets, crashes, pending impacts). Both C++ paths are checked:
+the scalar one and, for float64 on a CPU with AVX2/AVX-512, the SIMD one (scenes as vector
+lanes, glibc's libmvec: <= 4 ulp per transcendental call instead of libm's < 1, which leaves
+the 1e-12 tolerance with two orders of magnitude to spare).
 """
 from __future__ import annotations
 
 import math
 import os
+import platform
 import subprocess
 import sys
 from dataclasses import fields, replace
@@ -42,9 +46,13 @@ def _compare(reference: sim.HighwayScenes, ours: sim.HighwayScenes, rtol: float,
 
 
 def _both(scenes, acceleration, steering, **kwargs):
-    return sim.simulate(scenes, acceleration, steering, **kwargs), frame_kernel.simulate_cpp(
-        scenes, acceleration, steering, **kwargs
-    )
+    """The torch reference and the C++ kernel's default path (SIMD for float64 where the CPU has
+    it); the scalar path is checked against the reference on the way, to the same tolerance."""
+    reference = sim.simulate(scenes, acceleration, steering, **kwargs)
+    if scenes.x.dtype == torch.float64:
+        _compare(reference, frame_kernel.simulate_cpp(scenes, acceleration, steering, simd=False, **kwargs),
+                 rtol=1e-12, atol=1e-12)
+    return reference, frame_kernel.simulate_cpp(scenes, acceleration, steering, **kwargs)
 
 
 def _noise(generator, draws, scenes, scale=(1.0, 0.2)):
@@ -233,6 +241,69 @@ def test_cpp_kernel_refuses_a_non_cpu_device(device):
     with pytest.raises(ValueError, match="CPU tensors only"):
         frame_kernel.simulate_cpp(scenes, scenes.ego_acceleration, scenes.ego_steering, frames=1, dt=DT,
                                   lanes_count=LANES, adversarial=False)
+
+
+def _lanes_available() -> list[int]:
+    flags = frame_kernel.cpu_flags()
+    return [lanes for lanes, needed in frame_kernel.SIMD_CPU_FLAGS.items() if needed <= flags]
+
+
+@pytest.fixture
+def fresh_kernel_cache():
+    frame_kernel.load_kernel.cache_clear()
+    yield
+    frame_kernel.load_kernel.cache_clear()
+
+
+@pytest.mark.parametrize("lanes", _lanes_available() or [pytest.param(8, marks=pytest.mark.skip("no AVX2/AVX-512"))])
+@pytest.mark.parametrize("adversarial", [False, True])
+def test_every_simd_width_matches_the_scalar_path_and_torch(lanes, adversarial, monkeypatch, fresh_kernel_cache):
+    """AVX-512 (8 scenes per vector) and AVX2 (4) where the CPU has them, with a batch that
+    leaves a partial block; the discrete fields agree exactly, the floats to a few ulps."""
+    monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset(frame_kernel.SIMD_CPU_FLAGS[lanes]))
+    assert frame_kernel.load_kernel().highway_simd_lanes() == lanes
+    generator = torch.Generator().manual_seed(lanes + adversarial)
+    scenes = sim.spawn_scenes(37, lanes_count=LANES, vehicles_count=20, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=generator, dtype=torch.float64)
+    for _ in range(6):
+        steering = (torch.rand(37, generator=generator, dtype=torch.float64) * 2 - 1) * 0.1
+        acceleration = torch.rand(37, generator=generator, dtype=torch.float64) * 10 - 5
+        kwargs = dict(frames=FRAMES, dt=DT, lanes_count=LANES, adversarial=adversarial,
+                      noise_draws=_noise(generator, FRAMES, scenes) if adversarial else None)
+        reference, ours = _both(scenes, acceleration, steering, **kwargs)
+        _compare(reference, ours, rtol=1e-12, atol=1e-12)
+        scalar = frame_kernel.simulate_cpp(scenes, acceleration, steering, simd=False, **kwargs)
+        _compare(scalar, ours, rtol=1e-12, atol=1e-12)
+        scenes = reference
+
+
+def test_simd_width_follows_the_cpu_flags_and_the_switch(monkeypatch):
+    x86 = platform.machine() in ("x86_64", "AMD64")
+    assert frame_kernel.simd_lanes(frozenset({"avx2", "avx512f", "avx512dq"})) == (8 if x86 else 1)
+    assert frame_kernel.simd_lanes(frozenset({"avx2", "avx512f"})) == (4 if x86 else 1)
+    assert frame_kernel.simd_lanes(frozenset({"sse4_2"})) == 1
+    monkeypatch.setenv(frame_kernel.SIMD_ENV, "0")
+    assert frame_kernel.simd_lanes(frozenset({"avx2", "avx512f", "avx512dq"})) == 1
+    monkeypatch.setenv(frame_kernel.SIMD_ENV, "yes")
+    with pytest.raises(ValueError, match="'yes'"):
+        frame_kernel.simd_lanes(frozenset())
+    paths = {frame_kernel.kernel_library_path(lanes)[0] for lanes in (1, 4, 8)}
+    assert len(paths) == 3  # the width is in the cache key
+
+
+def test_a_cpu_without_simd_gets_the_scalar_kernel(monkeypatch, fresh_kernel_cache):
+    monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset({"sse2"}))
+    assert frame_kernel.load_kernel().highway_simd_lanes() == 1
+    generator = torch.Generator().manual_seed(11)
+    scenes = sim.spawn_scenes(9, lanes_count=LANES, vehicles_count=8, vehicles_density=1.0, ego_spacing=2.0,
+                              generator=generator, dtype=torch.float64)
+    zero = torch.zeros(9, dtype=torch.float64)
+    kwargs = dict(frames=FRAMES, dt=DT, lanes_count=LANES, adversarial=False)
+    scalar_only = frame_kernel.simulate_cpp(scenes, zero, zero, **kwargs)  # simd=True, but there is none
+    _compare(sim.simulate(scenes, zero, zero, **kwargs), scalar_only, rtol=1e-12, atol=1e-12)
+    frame_kernel.load_kernel.cache_clear()
+    monkeypatch.undo()
+    _compare(frame_kernel.simulate_cpp(scenes, zero, zero, simd=False, **kwargs), scalar_only, rtol=0.0, atol=0.0)
 
 
 @pytest.fixture
