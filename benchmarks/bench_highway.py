@@ -18,7 +18,7 @@ Finally one episode of the TorchRL env is profiled with cProfile.
 With ``--batched`` it instead compares, interleaved and at the paper's setting (1 Hz
 decisions, 15 frames per step), policy steps per second (wall clock and process CPU) of
 :class:`BatchedHighwayEnv` with its C++ and its torch frame kernel at batch 1, 64, 1024 and
-4096 against our highway-env TorchRL env and EnvPool's C++ ``highway-v0`` (5 discrete
+4096 (and the C++ kernel's scalar path at 1024, beside its default SIMD path) against our highway-env TorchRL env and EnvPool's C++ ``highway-v0`` (5 discrete
 meta-actions only; ``pip install envpool``, optional), with 8 and 20 vehicles; then splits a
 batch-1024 step's CPU time by layer (kernel, observation, reward, TorchRL) and profiles it.
 
@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import datetime
+import functools
 import io
 import json
 import os
@@ -159,6 +160,17 @@ def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -
     return rates
 
 
+def scalar_path_env(config: HighwayConfig, batch: int, seed: int):
+    """A C++-kernel env that keeps to the kernel's scalar path (``simulate_cpp(simd=False)``),
+    to set it beside the default (SIMD for float64 where the CPU has it)."""
+    from torchrl_srpo.envs._highway_frame_kernel import simulate_cpp
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    env = BatchedHighwayEnv(config, batch_size=batch, seed=seed, kernel="cpp")
+    env._simulate = functools.partial(simulate_cpp, simd=False)
+    return env
+
+
 def batched_steps_per_second(env, steps: int) -> tuple[float, float]:
     """(wall, process-CPU) steps per second of ``env.rollout`` (done scenes reset alone)."""
     start_td = env.reset()
@@ -201,6 +213,9 @@ def step_breakdown(vehicles: int, batch: int, steps: int) -> dict[str, float]:
     action = TensorDict({"action": torch.zeros(batch, 2)}, [batch])
     times = {
         "C++ frame kernel (simulate_cpp)": per_step(lambda: simulate_cpp(scenes, zeros, zeros, **simulate)),
+        "C++ frame kernel, scalar path (simd=False)": per_step(
+            lambda: simulate_cpp(scenes, zeros, zeros, simd=False, **simulate)
+        ),
         "torch frame kernel (simulate)": per_step(lambda: sim.simulate(scenes, zeros, zeros, **simulate)),
         "observation (observe, torch)": per_step(lambda: env._observation(scenes)),
         "reward terms (torch)": per_step(
@@ -240,6 +255,7 @@ def _ratio_line(label: str, ours: tuple[float, float], theirs: tuple[float, floa
 
 
 def batched_benchmark(args) -> None:
+    from torchrl_srpo.envs._highway_frame_kernel import load_kernel
     from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
 
     batches = (1, 64, 1024, 4096)
@@ -248,7 +264,8 @@ def batched_benchmark(args) -> None:
     print(
         f"# bench_highway --batched  {datetime.datetime.now().isoformat(timespec='minutes')}  "
         f"{platform.processor() or platform.machine()}  cpus={os.cpu_count()}  1 torch thread  "
-        f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}"
+        f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}  "
+        f"C++ kernel: {load_kernel().highway_simd_lanes()} float64 scenes per vector"
     )
     print(f"{'vehicles':>8s} {'variant':34s} {'wall st/s':>10s} {'cpu st/s':>10s}   wall runs")
     for vehicles in (8, 20):
@@ -259,6 +276,7 @@ def batched_benchmark(args) -> None:
             for b in batches
             for label, kernel in kernels.items()
         }
+        envs["C++ kernel, scalar path, batch 1024"] = (1024, scalar_path_env(config, 1024, args.seed))
         runs: dict[str, list[tuple[float, float]]] = defaultdict(list)
         for repeat in range(args.repeats):
             runs["highway-env (torchrl env)"].append(torchrl_steps_per_second(reference, args.steps, args.seed + repeat))
@@ -276,6 +294,8 @@ def batched_benchmark(args) -> None:
         if "EnvPool highway-v0, 1024" in median:
             print(_ratio_line("C++ batch 1024 / EnvPool 1024", ours, median["EnvPool highway-v0, 1024"], 10))
         print(_ratio_line("C++ / torch kernel, batch 1024", ours, median["torch kernel, batch 1024"], 1))
+        print(_ratio_line("C++ SIMD / scalar path, batch 1024", ours,
+                          median["C++ kernel, scalar path, batch 1024"], 1))
         print(f"{'':8s} state per scene: {scene_bytes(envs['C++ kernel, batch 1024'][1]):.0f} bytes")
         results[f"{vehicles} vehicles"] = {
             "runs_wall_cpu": runs, "median_wall_cpu": median,
@@ -374,7 +394,8 @@ def main() -> None:
     print(
         f"# bench_highway  {datetime.datetime.now().isoformat(timespec='minutes')}  "
         f"{platform.processor() or platform.machine()}  cpus={os.cpu_count()}  "
-        f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}"
+        f"load_avg={'/'.join(f'{x:.1f}' for x in os.getloadavg())}  "
+        f"C++ kernel: {load_kernel().highway_simd_lanes()} float64 scenes per vector"
     )
     print(f"# steps={args.steps} repeats={args.repeats} vehicles={args.vehicles} adversarial={args.adversarial}")
     print(f"{'variant':22s} {'wall steps/s':>12s} {'cpu steps/s':>12s}   wall runs")
