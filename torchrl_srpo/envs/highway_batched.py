@@ -134,7 +134,9 @@ class BatchedHighwayEnv(EnvBase):
             "frame"``; draw ``f`` is used at frame ``f`` by the non-crashed traffic) or 1
             (``"policy_step"``); for replaying another simulator's draws.
         kernel: the simulator of a step's physics frames. ``"cpp"``: the fused C++ frame
-            kernel (CPU only; compiled with the system C++ compiler on first use, cached);
+            kernel (CPU only; compiled with the system C++ compiler on first use, cached;
+            float64 takes its SIMD path, scenes as vector lanes, where the CPU has AVX2 or
+            AVX-512);
             ``"torch"``: the torch reference (any device); ``"auto"`` (default): ``"cpp"`` on
             CPU when it builds and loads (else a one-line warning and ``"torch"``), ``"torch"``
             on other devices. Both give the same results for the same seed (to the last ulps
