@@ -289,6 +289,17 @@ def test_simd_width_follows_the_cpu_flags_and_the_switch(monkeypatch):
         frame_kernel.simd_lanes(frozenset())
     paths = {frame_kernel.kernel_library_path(lanes)[0] for lanes in (1, 4, 8)}
     assert len(paths) == 3  # the width is in the cache key
+    with pytest.raises(ValueError, match="got 16"):
+        frame_kernel.build_flags(16)
+
+
+def test_a_failing_simd_build_falls_back_to_the_scalar_kernel(monkeypatch, tmp_path, fresh_kernel_cache):
+    monkeypatch.setenv("TORCHRL_SRPO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset({"avx2"}))
+    monkeypatch.setattr(frame_kernel, "SIMD_LINK_FLAGS", ("-lno-such-vector-libm",))
+    with pytest.warns(UserWarning, match="SIMD frame kernel does not build here"):
+        kernel = frame_kernel.load_kernel()
+    assert kernel.highway_simd_lanes() == 1
 
 
 def test_a_cpu_without_simd_gets_the_scalar_kernel(monkeypatch, fresh_kernel_cache):

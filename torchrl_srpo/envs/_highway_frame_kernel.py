@@ -53,7 +53,7 @@ SIMD_FLAGS = {
     4: ("-mavx2", "-DHIGHWAY_SIMD_LANES=4"),
 }
 SIMD_CPU_FLAGS = {8: {"avx512f", "avx512dq"}, 4: {"avx2"}}
-LINK_FLAGS = ("-lmvec", "-lm")
+SIMD_LINK_FLAGS = ("-lmvec", "-lm")
 SIMD_ENV = "TORCHRL_SRPO_HIGHWAY_SIMD"  # "0": build the scalar kernel only
 
 # The kernel's state pointers, in this order (the header's FIELD_* enum is generated from it).
@@ -129,38 +129,47 @@ def simd_lanes(flags: frozenset[str]) -> int:
     return next((lanes for lanes, needed in SIMD_CPU_FLAGS.items() if needed <= flags), 1)
 
 
-def build_flags(lanes: int) -> tuple[str, ...]:
-    """The compiler flags of the kernel with ``lanes`` scenes per vector (1: no SIMD path)."""
-    return COMPILE_FLAGS + SIMD_FLAGS.get(lanes, ())
+def build_flags(lanes: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(compile flags, link flags)`` of the kernel with ``lanes`` scenes per vector (1: no SIMD path).
+
+    Raises:
+        ValueError: a width other than 1, 4 or 8.
+    """
+    if lanes == 1:
+        return COMPILE_FLAGS, ()
+    if lanes not in SIMD_FLAGS:
+        raise ValueError(f"SIMD lanes must be 1 or one of {sorted(SIMD_FLAGS)}, got {lanes!r}")
+    return COMPILE_FLAGS + SIMD_FLAGS[lanes], SIMD_LINK_FLAGS
 
 
-def kernel_library_path(lanes: int | None = None) -> tuple[Path, str, tuple[str, ...]]:
-    """``(library path, compiler, flags)`` of the library for this source, CPU, flags and compiler.
+def kernel_library_path(lanes: int | None = None) -> tuple[Path, str, int]:
+    """``(library path, compiler, lanes)`` of the library for this source, CPU, flags and compiler.
 
     Args:
         lanes: scenes per vector of the SIMD path (default: the best this CPU has).
     """
     lanes = simd_lanes(cpu_flags()) if lanes is None else lanes
-    flags = build_flags(lanes)
+    flags, links = build_flags(lanes)
     compiler = _compiler()
     try:
         version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60, check=True).stdout
     except (OSError, subprocess.SubprocessError) as error:
         raise KernelUnavailable(f"C++ compiler {compiler} does not run: {error}") from error
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), constants_header().encode(), " ".join(flags + LINK_FLAGS).encode(),
+    for part in (SOURCE.read_bytes(), constants_header().encode(), " ".join(flags + links).encode(),
                  version.encode()):
         digest.update(part)
         digest.update(b"\0")
-    return _cache_dir() / f"highway_frame_kernel_{digest.hexdigest()[:20]}.so", compiler, flags
+    return _cache_dir() / f"highway_frame_kernel_{digest.hexdigest()[:20]}.so", compiler, lanes
 
 
-def _build(library: Path, compiler: str, flags: tuple[str, ...]) -> None:
+def _build(library: Path, compiler: str, lanes: int) -> None:
+    flags, links = build_flags(lanes)
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent, prefix=".build-") as build_dir:
         Path(build_dir, HEADER_NAME).write_text(constants_header())
         partial = Path(build_dir, library.name)
-        command = [compiler, *flags, f"-I{build_dir}", str(SOURCE), "-o", str(partial), *LINK_FLAGS]
+        command = [compiler, *flags, f"-I{build_dir}", str(SOURCE), "-o", str(partial), *links]
         try:
             result = subprocess.run(command, capture_output=True, text=True, timeout=300)
         except (OSError, subprocess.SubprocessError) as error:
@@ -205,12 +214,12 @@ def load_kernel(lanes: int | None = None) -> ctypes.CDLL:
     Raises:
         KernelUnavailable: no compiler, a failed compile, or a library that does not load.
     """
-    library, compiler, flags = kernel_library_path(lanes)
+    library, compiler, lanes = kernel_library_path(lanes)
     if not library.exists():
         try:
-            _build(library, compiler, flags)
+            _build(library, compiler, lanes)
         except KernelUnavailable as error:
-            if flags == COMPILE_FLAGS:
+            if lanes == 1:
                 raise
             warnings.warn(f"the SIMD frame kernel does not build here, using the scalar one: {error}", stacklevel=2)
             return load_kernel(1)
