@@ -3,15 +3,18 @@
 :func:`simulate_cpp` is a drop-in for :func:`torchrl_srpo.envs._highway_batched_sim.simulate`
 on CPU tensors: one C++ call advances all ``B`` scenes through the ``frames`` physics frames
 of a policy step (noise resampling, lane-change policy, IDM, steering, kinematics,
-collisions), looping over scenes and vehicles in C++. The torch ``simulate`` stays the
-reference (and the path for other devices); the two agree to the last ulps of their
-transcendental functions (tests/test_highway_frame_kernel.py).
+collisions), in C++. The torch ``simulate`` stays the reference (and the path for other
+devices); the two agree to the last ulps of their transcendental functions
+(tests/test_highway_frame_kernel.py). float64 scenes take the kernel's SIMD path where the CPU
+has AVX-512 (8 scenes per vector) or AVX2 (4), with glibc's libmvec (<= 4 ulp); elsewhere,
+for float32 and with ``simd=False`` the scalar path, scene by scene, with libm.
 
 Build: ``_highway_frame_kernel.cpp`` (plain C++17, no torch headers, ~1-2 s to compile) plus
 a header generated here from the Python module's constants and the kernel's state-field
 order, compiled on first use with the system C++ compiler (``$CXX``, else ``g++``/``c++``)
 into ``$TORCHRL_SRPO_CACHE`` (default ``$XDG_CACHE_HOME/torchrl_srpo`` or
-``~/.cache/torchrl_srpo``), named by a hash of the sources, flags and compiler version. The
+``~/.cache/torchrl_srpo``), named by a hash of the sources, flags (the SIMD width, from the
+CPU's flags, among them) and compiler version. The
 library is written under a unique temporary name and renamed into place, so processes that
 build at once never load a half-written file. It is loaded with :mod:`ctypes` and called
 with the tensors' ``data_ptr()``.
