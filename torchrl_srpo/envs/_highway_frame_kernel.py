@@ -189,7 +189,7 @@ def _load(library: Path) -> ctypes.CDLL:
         raise KernelUnavailable(f"loading {library} failed: {error}") from error
     try:
         version = kernel.highway_kernel_abi_version()
-        kernel.highway_simd_lanes()
+        lanes = kernel.highway_simd_lanes()
         functions = [kernel.highway_simulate_float64, kernel.highway_simulate_float32]
     except AttributeError as error:
         raise KernelUnavailable(f"{library} lacks the kernel's entry points: {error}") from error
@@ -197,7 +197,7 @@ def _load(library: Path) -> ctypes.CDLL:
         raise KernelUnavailable(f"{library} has ABI {version}, expected {ABI_VERSION}")
     arguments = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4 + [ctypes.c_double, ctypes.c_int, ctypes.c_int]
     arguments += [ctypes.c_int64] * 2
-    if kernel.highway_simd_lanes() > 1:
+    if lanes > 1:
         functions.append(kernel.highway_simulate_float64_simd)
     for function in functions:
         function.argtypes = arguments

@@ -711,12 +711,12 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     study_dir = Path(study_dir)
     rows = _read_eval(study_dir)
     if seeds is not None:
-        present = {int(r[SEED]) for r in rows}
-        missing = sorted(set(seeds) - present)
+        wanted, present = set(seeds), {int(r[SEED]) for r in rows}
+        missing = sorted(wanted - present)
         if missing:
             raise ConfigError(f"seeds = {list(seeds)}: no runs of seed(s) {missing} in {study_dir / EVAL_FILE} "
                               f"(it has {sorted(present)})")
-        rows = [r for r in rows if int(r[SEED]) in set(seeds)]
+        rows = [r for r in rows if int(r[SEED]) in wanted]
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
