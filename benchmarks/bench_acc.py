@@ -2,7 +2,7 @@
 
 Measures env steps per second (random policy) of
 
-- :class:`~torchrl_srpo.envs.acc.ACCEnv` at batch 1, 64, 1024, 4096, through ``env.rollout``
+- :class:`~torchrl_srpo.envs.acc.env.ACCEnv` at batch 1, 64, 1024, 4096, through ``env.rollout``
   and through a bare ``step_and_maybe_reset`` loop, and through ``env.rollout`` without its
   per-step action check (shape + one ``isfinite().all()``: the check's cost is the gap);
 - a trivial 4-state ``EnvBase`` (TorchRL's own per-step floor) through ``env.rollout``;
@@ -33,7 +33,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-import torchrl_srpo.envs.acc as acc_module
+import torchrl_srpo.envs.acc.env as acc_module
 from torchrl_srpo.envs import ACC_GYM_ID, ACCConfig, ACCEnv
 
 GOAL_STEPS_PER_SECOND = 5e6

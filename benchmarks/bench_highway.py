@@ -163,8 +163,8 @@ def envpool_steps_per_second(vehicles: int, batch: int, steps: int, seed: int) -
 def scalar_path_env(config: HighwayConfig, batch: int, seed: int):
     """A C++-kernel env that keeps to the kernel's scalar path (``simulate_cpp(simd=False)``),
     to set it beside the default (SIMD for float64 where the CPU has it)."""
-    from torchrl_srpo.envs._highway_frame_kernel import simulate_cpp
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway.frame_kernel import simulate_cpp
+    from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
     env = BatchedHighwayEnv(config, batch_size=batch, seed=seed, kernel="cpp")
     env._simulate = functools.partial(simulate_cpp, simd=False)
@@ -193,9 +193,9 @@ def step_breakdown(vehicles: int, batch: int, steps: int) -> dict[str, float]:
     TorchRL's ``env.step`` and ``env.rollout`` (with the partial resets of done scenes)."""
     from tensordict import TensorDict
 
-    from torchrl_srpo.envs import _highway_batched_sim as sim
-    from torchrl_srpo.envs._highway_frame_kernel import simulate_cpp
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway import simulator as sim
+    from torchrl_srpo.envs.highway.frame_kernel import simulate_cpp
+    from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
     env = BatchedHighwayEnv(HighwayConfig(vehicles_count=vehicles), batch_size=batch, seed=0, kernel="cpp")
     zeros = torch.zeros(batch, dtype=env.sim_dtype)
@@ -232,7 +232,7 @@ def step_breakdown(vehicles: int, batch: int, steps: int) -> dict[str, float]:
 
 
 def profile_batched_step(vehicles: int, batch: int, top: int) -> str:
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
     env = BatchedHighwayEnv(HighwayConfig(vehicles_count=vehicles), batch_size=batch, seed=0)
     env.rollout(1, straight_action)
@@ -255,8 +255,8 @@ def _ratio_line(label: str, ours: tuple[float, float], theirs: tuple[float, floa
 
 
 def batched_benchmark(args) -> None:
-    from torchrl_srpo.envs._highway_frame_kernel import load_kernel
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway.frame_kernel import load_kernel
+    from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
     batches = (1, 64, 1024, 4096)
     kernels = {"C++": "cpp", "torch": "torch"}

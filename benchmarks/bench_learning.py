@@ -5,7 +5,7 @@ fixed evaluation set, and records the frames (env steps) and the wall time it to
 
 **Target ("95 % of the oracle's return").** ACC rewards are <= 0, so "95 % of the oracle's
 return" is taken on the normalised scale ``score = (R - R_random) / (R_oracle - R_random)``
-(0 = uniform random policy, 1 = the oracle of :mod:`torchrl_srpo.envs.oracle`), with ``R`` the
+(0 = uniform random policy, 1 = the oracle of :mod:`torchrl_srpo.envs.acc.oracle`), with ``R`` the
 mean undiscounted return of the *deterministic* policy on a fixed set of evaluation scenarios
 of the nominal task (``--eval-episodes`` initial states + noise, drawn once from
 ``--eval-seed``; the oracle and the random policy are scored on the same set). A method
@@ -64,7 +64,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "recipes" / "configs"
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig  # noqa: E402
+from torchrl_srpo.envs.acc.dynamics import ACCConfig  # noqa: E402
 from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
 from torchrl_srpo.training import builders  # noqa: E402
 from torchrl_srpo.training.config import (  # noqa: E402
@@ -134,7 +134,7 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     for data in collector:
         if shaping is not None:
             data = shaping(data)
-        builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
+        updates.ppo_update(train_loss, optimizer, data, cfg.ppo)
         if reference is not None:
             reference.step()
         iteration += 1
@@ -191,7 +191,7 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
             probed += probes(actor, iteration).numel()
         replay_buffer.extend(data.reshape(-1))
         steps = round(cfg.sac.utd_ratio * data.numel()) if len(replay_buffer) >= cfg.sac.warmup_frames else 0
-        builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
+        updates.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
         if probes is not None and probes.due_after(iteration, iterations):
             probed += probes(actor, iteration + 1).numel()
         if reference is not None:

@@ -1,7 +1,7 @@
 """Milliseconds per gradient step: our PPO and SAC updates against plain-torch updates.
 
 For each algorithm, one process builds the networks and a batch exactly as the recipe does
-(``recipes/configs/ppo_srpo.yaml``, ``recipes/configs/sac.yaml``), then times, interleaved and
+(``torchrl_srpo/training/configs/ppo_srpo.yaml``, ``torchrl_srpo/training/configs/sac.yaml``), then times, interleaved and
 repeated (median):
 
 - **ours**: :func:`~torchrl_srpo.training.builders.ppo_update` with the stock ``ClipPPOLoss``
@@ -50,10 +50,11 @@ import torch.nn.functional as F
 from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import PPOTrainConfig, SACTrainConfig, load_config
+from torchrl_srpo.training.registry import CONFIGS_DIR
 
-CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+CONFIGS = CONFIGS_DIR
 GOAL_RATIO = 1.3  # our step <= 1.3x the plain-torch step, eager
 EPS = torch.finfo(torch.float32).resolution  # torchrl's safe atanh clamp
 LOG_2PI = math.log(2 * math.pi)
@@ -144,7 +145,7 @@ def before_ppo_update(loss, optimizer, data, ppo_cfg) -> int:
             total.backward()
             torch.nn.utils.clip_grad_norm_(params, ppo_cfg.max_grad_norm)
             optimizer.step()
-            for key in builders.PPO_LOGGED_TERMS:
+            for key in updates.PPO_LOGGED_TERMS:
                 totals[key] = totals.get(key, 0.0) + float(terms[key].detach().mean())
             count += 1
     return count
@@ -169,7 +170,7 @@ def ppo_variants(args) -> dict[str, Callable[[], int]]:
         steps = cfg.ppo.epochs * (batch.numel() // cfg.ppo.minibatch_size)
 
         def update() -> int:
-            builders.ppo_update(train_loss, optimizer, batch, cfg.ppo)
+            updates.ppo_update(train_loss, optimizer, batch, cfg.ppo)
             return steps
 
         return update
@@ -300,7 +301,7 @@ def sac_variants(args) -> dict[str, Callable[[], int]]:
         train_loss = builders.maybe_compile(loss, compile)
 
         def update() -> int:
-            builders.sac_update(train_loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
+            updates.sac_update(train_loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
             return steps
 
         return update

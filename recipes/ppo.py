@@ -2,12 +2,12 @@
 
     python recipes/ppo.py [key=value ...]      # = python recipes/ppo_srpo.py recipe=ppo [key=value ...]
 
-Its defaults are ``recipes/configs/ppo.yaml``; the recipe registry
+Its defaults are ``torchrl_srpo/training/configs/ppo.yaml``; the recipe registry
 (``torchrl_srpo/training/recipes.py``) maps ``ppo`` to the script that trains it.
 """
 from __future__ import annotations
 
-from torchrl_srpo.training.recipes import exec_recipe
+from torchrl_srpo.training.registry import exec_recipe
 
 if __name__ == "__main__":
     exec_recipe("ppo")

@@ -24,7 +24,7 @@ import time
 import torch
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
 from torchrl_srpo.training.run import run_cli
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             t0 = time.perf_counter()
             if shaping is not None:
                 data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-            losses = builders.ppo_update(train_loss, optimizer, data, cfg.ppo)
+            losses = updates.ppo_update(train_loss, optimizer, data, cfg.ppo)
             if shaping is not None:
                 shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
             if reference is not None:

@@ -26,7 +26,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
 from torchrl_srpo.training.run import run_cli
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             player = builders.rarl_player(state.iteration, cfg.rarl)
             if player == "protagonist" and shaping is not None:
                 data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-            losses = builders.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
+            losses = updates.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
             if player == "protagonist" and shaping is not None:
                 shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
             if player == "protagonist" and reference is not None:

@@ -2,12 +2,12 @@
 
     python recipes/sac.py [key=value ...]      # = python recipes/sac_srpo.py recipe=sac [key=value ...]
 
-Its defaults are ``recipes/configs/sac.yaml``; the recipe registry
+Its defaults are ``torchrl_srpo/training/configs/sac.yaml``; the recipe registry
 (``torchrl_srpo/training/recipes.py``) maps ``sac`` to the script that trains it.
 """
 from __future__ import annotations
 
-from torchrl_srpo.training.recipes import exec_recipe
+from torchrl_srpo.training.registry import exec_recipe
 
 if __name__ == "__main__":
     exec_recipe("sac")

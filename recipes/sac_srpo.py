@@ -41,7 +41,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.probes import OnPolicyProbes
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             stored = replay_buffer[replay_buffer.extend(data.reshape(-1))]
             warm = len(replay_buffer) >= cfg.sac.warmup_frames
             gradient_steps = round(cfg.sac.utd_ratio * data.numel()) if warm else 0
-            losses = builders.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
+            losses = updates.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
             if probes is not None and probes.due_after(iteration, iterations):  # pi vs pi_ref, before pi_ref moves
                 probed.append(probes(actor, iteration + 1))
             probe_frames = sum(probe.numel() for probe in probed)

@@ -10,7 +10,7 @@
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
 ``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
-defaults (``recipes/configs/``), as its own process (the script the recipe registry names, so
+defaults (``torchrl_srpo/training/configs/``), as its own process (the script the recipe registry names, so
 its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study (each resume gets the command's overrides again: a larger ``collector.total_frames``
@@ -28,7 +28,7 @@ rewrites it from the results). Each invocation's command and machine are appende
 
 The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare PPO with PPO+SRPO at
 ``lambda`` = 0.1, 1, 10 in reward units and in ``sigma_J`` units and with each rank proxy
-(``srpo-lam0.1sigma``, ``srpo-advantage``, ...; see ``torchrl_srpo/training/studies.py``).
+(``srpo-lam0.1sigma``, ``srpo-advantage``, ...; see ``torchrl_srpo/studies/definitions.py``).
 
 Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
@@ -37,7 +37,7 @@ Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``me
 dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
 method's config).
 
-Where the runs train (:mod:`torchrl_srpo.training.study_backends`): ``backend=inprocess`` (the
+Where the runs train (:mod:`torchrl_srpo.studies.backends`): ``backend=inprocess`` (the
 default: one after another), ``pool`` (``workers`` at once on this machine, default its CPU
 count) or ``ray`` (one Ray task per run, ``pip install 'torchrl-srpo[ray]'``). Ray options:
 ``ray.address`` (``local``, the default: a Ray started for the study, with room for ``workers``
@@ -55,14 +55,14 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-import evaluate
-from torchrl_srpo.eval.statistics import DEFAULT_REPS
-from torchrl_srpo.training.study_report import record_invocation, write_study_report
+from torchrl_srpo.studies import evaluation as evaluate
+from torchrl_srpo.studies.statistics import DEFAULT_REPS
+from torchrl_srpo.studies.report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.training.studies import STUDIES, plan_runs
-from torchrl_srpo.training.study_backends import (
+from torchrl_srpo.studies.definitions import STUDIES, plan_runs
+from torchrl_srpo.studies.backends import (
     BACKEND_OPTIONS,
     grid_cells,
     make_backend,

@@ -6,7 +6,7 @@
 The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval.csv`` (from
 ``recipes/evaluate.py``), the run directories ``<method>-seed<k>/`` with their ``metrics.csv``
 (for the training curves) and ``study.json`` (the study's commands and machine). The report
-(``report.md``, ``stats_<table>.csv``, PNGs; see :mod:`torchrl_srpo.training.study_report`) has, per
+(``report.md``, ``stats_<table>.csv``, PNGs; see :mod:`torchrl_srpo.studies.report`) has, per
 table of the paper, the mean and IQM of every method with 95 % stratified-bootstrap intervals,
 SRPO's probability of improvement over each baseline, Welch's and the permutation test, and the
 smallest difference these seeds can detect at 80 % power.
@@ -23,8 +23,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from torchrl_srpo.eval.statistics import DEFAULT_REPS
-from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, write_study_report
+from torchrl_srpo.studies.statistics import DEFAULT_REPS
+from torchrl_srpo.studies.report import REFERENCE_METHOD, REPORT_FILE, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 

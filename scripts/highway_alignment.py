@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 from scipy.stats import ks_2samp
 
-from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.envs.highway_alignment import POLICIES, align_episodes, spawn_samples
+from torchrl_srpo.envs.highway.config import HighwayConfig
+from torchrl_srpo.envs.highway.alignment import POLICIES, align_episodes, spawn_samples
 
 SETTINGS = [(8, False), (20, False), (8, True), (20, True)]
 

@@ -3,7 +3,7 @@
     python scripts/highway_transfer.py runs/<highway run> --episodes 100 --out docs/results/highway_transfer.json
     python scripts/highway_transfer.py lane_keeping --episodes 100     # a fixed controller instead
     python scripts/highway_transfer.py idm --episodes 100              # (lane_keeping, idm, road_exit:
-                                                                       #  torchrl_srpo/eval/highway_controllers.py)
+                                                                       #  torchrl_srpo/envs/highway/controllers.py)
 
 Evaluates the run's deterministic policy on the nominal and the adversarial test env of both
 simulators (``--episodes`` each, same seed), and for the return, the crash rate, the episode
@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from scipy import stats
 
-from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.eval.highway_controllers import REFERENCE_CONTROLLERS
-from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS, highway_episodes
+from torchrl_srpo.envs.highway.config import HighwayConfig
+from torchrl_srpo.envs.highway.controllers import REFERENCE_CONTROLLERS
+from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, highway_episodes
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import to_dataclass
 

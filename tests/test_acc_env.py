@@ -12,7 +12,7 @@ from torchrl.envs import GymEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_srpo.envs import ACC_GYM_ID, ACCConfig, ACCEnv, ACCGymEnv
-from torchrl_srpo.envs._acc_dynamics import GRAVITY, ACCParameters, reward_terms, step_dynamics
+from torchrl_srpo.envs.acc.dynamics import GRAVITY, ACCParameters, reward_terms, step_dynamics
 
 RAW = ACCConfig(normalize_observation=False)
 

@@ -12,7 +12,7 @@ from tensordict import TensorDict
 
 from torchrl_srpo import BoundsShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.envs import ACC_GYM_ID, ACCConfig, ACCEnv
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.eval.metrics import complete_episode_returns
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
 

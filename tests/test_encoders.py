@@ -5,12 +5,12 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+from torchrl_srpo.envs.highway.config import HighwayConfig
+from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 from torchrl_srpo.modules.encoders import EgoRelativeKinematics, make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, EnvConfig, PPOConfig, PPOTrainConfig, load_config
-from torchrl_srpo.training.recipes import get_recipe
+from torchrl_srpo.training.registry import get_recipe
 
 
 def test_features_are_relative_to_the_ego_and_zero_for_missing_rows():

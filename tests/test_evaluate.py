@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-import evaluate
 import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
+from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.eval.acc import ACCTestSuite
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders

@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_srpo.envs._highway_config import IDM_VEHICLE_PATH, NOISY_IDM_VEHICLE_PATH
-from torchrl_srpo.envs._highway_sim import (
+from torchrl_srpo.envs.highway.config import IDM_VEHICLE_PATH, NOISY_IDM_VEHICLE_PATH
+from torchrl_srpo.envs.highway.task import (
     steering_for_yaw_rate,
     time_headway,
     yaw_rate_for_steering,
@@ -35,7 +35,7 @@ from torchrl_srpo.envs.highway import (
     make_highway_env,
     make_highway_parallel_env,
 )
-from torchrl_srpo.eval.highway_metrics import (
+from torchrl_srpo.eval.highway import (
     HIGHWAY_METRIC_TERMS,
     evaluate_highway,
     highway_episode_violations,

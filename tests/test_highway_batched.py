@@ -14,10 +14,10 @@ from scipy.stats import ks_2samp
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_srpo.envs._highway_config import HighwayAdversaryConfig, HighwayConfig
+from torchrl_srpo.envs.highway.config import HighwayAdversaryConfig, HighwayConfig
 from torchrl_srpo.envs.highway import REWARD_TERM_NAMES, make_highway_env
-from torchrl_srpo.envs.highway_alignment import align_episodes, spawn_samples
-from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+from torchrl_srpo.envs.highway.alignment import align_episodes, spawn_samples
+from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
 
 def _step(env: BatchedHighwayEnv, action) -> TensorDict:
@@ -139,7 +139,7 @@ def test_alignment_exercises_lane_changes_and_detects_a_divergence():
     report = align_episodes(scenes=4, vehicles_count=20, adversarial=True, policy="lane_keeping", seed=2)
     assert report.events["lane_change_starts"] > 0
     # a perturbed copy must be caught: shift one vehicle's IDM exponent
-    import torchrl_srpo.envs.highway_alignment as alignment
+    import torchrl_srpo.envs.highway.alignment as alignment
 
     original = alignment.scenes_from_highway_envs
 
@@ -174,7 +174,7 @@ def test_spawn_statistics_match_highway_env():
 
 
 def test_batched_evaluation_agrees_with_highway_env_on_a_fixed_policy():
-    from torchrl_srpo.eval.highway_metrics import highway_episodes
+    from torchrl_srpo.eval.highway import highway_episodes
 
     def keep_lane(td):
         observation = td["observation"].reshape(*td.batch_size, -1, 4)[..., 0, :]

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from torchrl_srpo.envs._highway_config import HighwayConfig
-from torchrl_srpo.eval.highway_controllers import REFERENCE_CONTROLLERS
-from torchrl_srpo.eval.highway_metrics import highway_episodes
+from torchrl_srpo.envs.highway.config import HighwayConfig
+from torchrl_srpo.envs.highway.controllers import REFERENCE_CONTROLLERS
+from torchrl_srpo.eval.highway import highway_episodes
 
 
 @pytest.fixture(scope="module")

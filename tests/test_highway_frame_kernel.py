@@ -21,10 +21,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from torchrl_srpo.envs import _highway_batched_sim as sim
-from torchrl_srpo.envs import _highway_frame_kernel as frame_kernel
-from torchrl_srpo.envs._highway_config import HighwayAdversaryConfig, HighwayConfig
-from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv, _resolve_kernel
+from torchrl_srpo.envs.highway import simulator as sim
+from torchrl_srpo.envs.highway import frame_kernel
+from torchrl_srpo.envs.highway.config import HighwayAdversaryConfig, HighwayConfig
+from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv, _resolve_kernel
 
 FRAMES, DT, LANES = 15, 1 / 15, 4
 
@@ -339,7 +339,7 @@ def test_concurrent_builds_are_atomic(tmp_path):
     """Several processes building into an empty cache at once all load a whole library."""
     cache = tmp_path / "cache"
     code = (
-        "from torchrl_srpo.envs import _highway_frame_kernel as k; "
+        "from torchrl_srpo.envs.highway import frame_kernel as k; "
         "lib = k.load_kernel(); print(lib.highway_kernel_abi_version())"
     )
     environment = {**os.environ, "TORCHRL_SRPO_CACHE": str(cache)}

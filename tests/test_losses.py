@@ -17,7 +17,7 @@ from torchrl.modules import MLP, TanhModule, ValueOperator
 from torchrl.objectives import A2CLoss, SoftUpdate, TD3Loss
 
 from torchrl_srpo import ACCEnv, RankCreditAssignment, ReferencePolicy, SelfReflectionScore
-from torchrl_srpo.envs._acc_dynamics import ACCConfig
+from torchrl_srpo.envs.acc.dynamics import ACCConfig
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import PPOConfig, SACConfig
 

@@ -11,7 +11,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 import rarl
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config
 from torchrl_srpo.training.reporting import evaluate_against_adversary
 from torchrl_srpo.training.run import read_checkpoint
@@ -54,7 +54,7 @@ def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeyp
 
     capture("ppo", builders.make_ppo_actor_critic)
     capture("adversary", builders.make_adversary_actor_critic)
-    real_update = builders.ppo_update
+    real_update = updates.ppo_update
     turns = []
 
     def recording_update(loss, optimizer, data, ppo_cfg):
@@ -65,7 +65,7 @@ def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeyp
         turns.append((trained, changed))
         return stats
 
-    monkeypatch.setattr(builders, "ppo_update", recording_update)
+    monkeypatch.setattr(updates, "ppo_update", recording_update)
     rarl.main(TINY + ["rarl.protagonist_iterations=2", "rarl.adversary_iterations=1", "collector.total_frames=800",
                       f"run.root={tmp_path}", "run.name=alternation"])
     assert [trained for trained, _ in turns] == ["ppo", "ppo", "adversary", "ppo"]

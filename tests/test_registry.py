@@ -10,8 +10,8 @@ from omegaconf import OmegaConf
 from recipe_helpers import ROOT
 
 from torchrl_srpo.training.config import load_config
-from torchrl_srpo.training.recipes import RECIPES, RECIPES_DIR, method_label
-from torchrl_srpo.training.studies import METHODS
+from torchrl_srpo.training.registry import RECIPES, RECIPES_DIR, method_label
+from torchrl_srpo.studies.definitions import METHODS
 
 
 def imported_modules(path) -> set[str]:

@@ -9,15 +9,15 @@ import pytest
 import torch
 from PIL import Image
 
-import evaluate
 import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig
+from torchrl_srpo.studies import evaluation as evaluate
+from torchrl_srpo.envs.acc.dynamics import ACCConfig
 from torchrl_srpo.envs.highway import HighwayConfig, SRPOHighwayEnv
-from torchrl_srpo.envs.oracle import oracle_return, policy_return, sample_scenarios
+from torchrl_srpo.envs.acc.oracle import oracle_return, policy_return, sample_scenarios
 from torchrl_srpo.eval.episode_plots import PANELS, plot_acc_episodes, scenario_episodes, write_acc_episode_figure
-from torchrl_srpo.eval.highway_metrics import evaluate_highway
+from torchrl_srpo.eval.highway import evaluate_highway
 from torchrl_srpo.eval.render import (
     HighwayFrameRecorder,
     check_video_writer,

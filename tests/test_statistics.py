@@ -11,10 +11,10 @@ import study_report
 from rliable import metrics
 from statsmodels.stats.power import TTestIndPower
 
-from torchrl_srpo.eval import statistics as st
+from torchrl_srpo.studies import statistics as st
 from torchrl_srpo.eval.acc import ACC_CONDITIONS
-from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS
-from torchrl_srpo.training.study_report import STATS_COLUMNS, write_study_report
+from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.studies.report import STATS_COLUMNS, write_study_report
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import run_cli
 

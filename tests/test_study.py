@@ -89,8 +89,8 @@ def test_study_errors_before_training(tmp_path, argv, match):
 
 def test_sensitivity_study_plans_distinct_settings_with_distinct_labels(tmp_path):
     from torchrl_srpo.training.config import load_config
-    from torchrl_srpo.training.recipes import RECIPES, method_label
-    from torchrl_srpo.training.studies import STUDIES, plan_runs
+    from torchrl_srpo.training.registry import RECIPES, method_label
+    from torchrl_srpo.studies.definitions import STUDIES, plan_runs
 
     grid = STUDIES["acc_sensitivity"]
     plans = plan_runs(grid, tmp_path, [0, 1], list(grid.methods))

@@ -14,11 +14,11 @@ import time
 import pytest
 import study
 
-from torchrl_srpo.training import cell_process
-from torchrl_srpo.training.cell_process import GridCell
+from torchrl_srpo.studies import cell_process
+from torchrl_srpo.studies.cell_process import GridCell
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import RunFiles, RunInterrupted, read_checkpoint
-from torchrl_srpo.training.study_backends import BackendOptions, make_backend, run_grid
+from torchrl_srpo.studies.backends import BackendOptions, make_backend, run_grid
 
 # 2 methods x 1 seed, 20 iterations of 200 frames (long enough for a Ctrl-C to land mid-run); no oracle
 GRID = [
@@ -201,7 +201,7 @@ def test_a_killed_ray_worker_stops_its_recipe_process(tmp_path):
     stopped, pid_file = tmp_path / "stopped", tmp_path / "pid"
     cell = GridCell("c", "c", [sys.executable, str(recipe), str(stopped), str(pid_file)], [], cwd=str(tmp_path))
     worker = subprocess.Popen([sys.executable, "-c", (
-        "import pickle, sys; from torchrl_srpo.training.cell_process import run_cell_task; "
+        "import pickle, sys; from torchrl_srpo.studies.cell_process import run_cell_task; "
         "run_cell_task(pickle.loads(bytes.fromhex(sys.argv[1])))"), pickle.dumps(cell).hex()])
     deadline = time.monotonic() + 60
     while not pid_file.is_file() and time.monotonic() < deadline:

@@ -10,7 +10,7 @@ from torchrl.envs import ExplorationType, InitTracker, TransformedEnv, set_explo
 from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo import ACCEnv
-from torchrl_srpo.training import builders
+from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import ConfigError, PPOConfig, PPOTrainConfig, SACConfig, SACTrainConfig, load_config
 
 PPO_CFG = PPOConfig(epochs=3, minibatch_size=32)
@@ -37,7 +37,7 @@ def _reference_ppo_update(loss, optimizer, data, cfg) -> dict[str, float]:
             (terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]).backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
-            for key in builders.PPO_LOGGED_TERMS:
+            for key in updates.PPO_LOGGED_TERMS:
                 totals[key] = totals.get(key, 0.0) + float(terms[key].detach())
             count += 1
     return {key: value / count for key, value in totals.items()}
@@ -168,8 +168,10 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
     """
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("bench_updates", builders.__file__.replace(
-        "torchrl_srpo/training/builders.py", "benchmarks/bench_updates.py"))
+    from pathlib import Path
+
+    bench_path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_updates.py"
+    spec = importlib.util.spec_from_file_location("bench_updates", bench_path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
 
@@ -180,7 +182,7 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
         data = env.rollout(25, actor, break_when_any_done=False)
         actor.module[0].module.loc_net[-1].bias.add_(0.3)  # a policy that moved since: ratios != 1, some clipped
     loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
-    builders._estimate_advantage(loss, data)
+    updates._estimate_advantage(loss, data)
     minibatch = data.reshape(-1)[:64]
     plain = bench.PlainPPO(actor, critic, data, PPO_CFG)
 
@@ -194,7 +196,7 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
     plain_grads = torch.autograd.grad(plain_total, [*plain.policy.parameters(), *plain.value.parameters()])
 
     assert 0 < float(terms["clip_fraction"]) < 1  # the clipped branch is exercised
-    for key, value in zip(builders.PPO_LOGGED_TERMS, plain_terms):
+    for key, value in zip(updates.PPO_LOGGED_TERMS, plain_terms):
         torch.testing.assert_close(value, terms[key].detach().reshape(()), rtol=1e-4, atol=1e-6, msg=key)
     torch.testing.assert_close(plain_total, ours_total, rtol=1e-4, atol=1e-6)
     for a, b in zip(ours_grads, plain_grads):

@@ -1,7 +1,7 @@
 """torchrl-srpo: Self-Reflection Policy Optimization (SRPO) as TorchRL components.
 
 The SRPO pieces (transforms and the reference policy) and the ACC simulator are importable
-from here; highway-env lives in :mod:`torchrl_srpo.envs.highway` (it imports pygame), the
+from here; highway-env lives in :mod:`torchrl_srpo.envs.highway.env` (it imports pygame), the
 recipes' builders in :mod:`torchrl_srpo.training`, evaluation in :mod:`torchrl_srpo.eval`.
 """
 from __future__ import annotations

@@ -1,12 +1,17 @@
-"""Environments: the ACC simulator (TorchRL + gymnasium twin, oracle) and highway-env."""
+"""Environments: the ACC task (:mod:`~torchrl_srpo.envs.acc`) and the highway task (:mod:`~torchrl_srpo.envs.highway`).
+
+The bottom layer of the package: nothing here imports the rest of torchrl_srpo.
+"""
 from __future__ import annotations
 
 import gymnasium as _gym
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig, ACCParameters
-from torchrl_srpo.envs.acc import ACCEnv
-from torchrl_srpo.envs.acc_gym import ACC_GYM_ID, ACCGymEnv
-from torchrl_srpo.envs.oracle import (
+from torchrl_srpo.envs.acc import (
+    ACC_GYM_ID,
+    ACCConfig,
+    ACCEnv,
+    ACCGymEnv,
+    ACCParameters,
     ACCScenario,
     EpisodeReturns,
     OracleResult,
@@ -19,9 +24,9 @@ from torchrl_srpo.envs.oracle import (
     sample_scenarios,
     simulate,
 )
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs.highway import BatchedHighwayEnv, HighwayConfig
 
-# highway-env (and pygame) load only when a highway builder is first used.
+# highway-env (and pygame) load only when a highway-env builder is first used.
 _HIGHWAY_NAMES = ("HighwayEnvFactory", "make_highway_env", "make_highway_parallel_env")
 
 
@@ -34,7 +39,7 @@ def __getattr__(name: str):
 
 
 if ACC_GYM_ID not in _gym.registry:
-    _gym.register(id=ACC_GYM_ID, entry_point="torchrl_srpo.envs.acc_gym:ACCGymEnv")
+    _gym.register(id=ACC_GYM_ID, entry_point="torchrl_srpo.envs.acc.gym_env:ACCGymEnv")
 
 __all__ = [
     "ACC_GYM_ID",
@@ -43,6 +48,7 @@ __all__ = [
     "ACCGymEnv",
     "ACCParameters",
     "ACCScenario",
+    "BatchedHighwayEnv",
     "EpisodeReturns",
     "HighwayConfig",
     "HighwayEnvFactory",

@@ -12,14 +12,15 @@ from torchrl_srpo.eval.acc import (
     evaluate_acc,
 )
 from torchrl_srpo.eval.episode_plots import plot_acc_episodes, trace_acc_episode, write_acc_episode_figure
-from torchrl_srpo.eval.highway_metrics import (
+from torchrl_srpo.eval.highway import (
     HIGHWAY_METRIC_TERMS,
     evaluate_highway,
     highway_episode_violations,
     highway_violation_metrics,
 )
 from torchrl_srpo.eval.metrics import complete_episode_returns
-from torchrl_srpo.eval.render import highway_road, record_highway_episodes, render_highway_scene
+from torchrl_srpo.envs.highway.drawing import highway_road, render_highway_scene
+from torchrl_srpo.eval.render import record_highway_episodes
 
 __all__ = [
     "ACC_CONDITIONS",

@@ -1,7 +1,7 @@
 """Evaluation of ACC policies on the paper's test conditions, against the random policy and the oracle.
 
 Every policy is scored on the same scenarios (initial states and noise drawn up front by
-:func:`~torchrl_srpo.envs.oracle.sample_scenarios`), so differences between policies, the
+:func:`~torchrl_srpo.envs.acc.oracle.sample_scenarios`), so differences between policies, the
 random baseline and the oracle are not sampling noise. :class:`ACCTestSuite` draws each
 condition's scenarios and solves the random baseline and the oracle once, then scores any
 number of policies on exactly those scenarios (``recipes/evaluate.py`` compares checkpoints,
@@ -26,8 +26,8 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig
-from torchrl_srpo.envs.oracle import (
+from torchrl_srpo.envs.acc.dynamics import ACCConfig
+from torchrl_srpo.envs.acc.oracle import (
     ACCScenario,
     normalized_return,
     oracle_ratio,

@@ -2,9 +2,9 @@
 
 An ACC engineer judges a controller by its traces: does it hold the gap above ``d_safe``,
 keep the speed in ``[v_min, v_max]``, brake smoothly? :func:`trace_acc_episode` replays one
-scenario (initial state and noise fixed up front, :func:`~torchrl_srpo.envs.oracle.sample_scenarios`)
+scenario (initial state and noise fixed up front, :func:`~torchrl_srpo.envs.acc.oracle.sample_scenarios`)
 with a closed-loop policy or an open-loop action sequence through the same
-:func:`~torchrl_srpo.envs._acc_dynamics.step_dynamics` the env uses, and records every step;
+:func:`~torchrl_srpo.envs.acc.dynamics.step_dynamics` the env uses, and records every step;
 :func:`plot_acc_episodes` draws traces side by side, one column each (gap with ``d_safe``, ego
 and lead speed with the ``[v_min, v_max]`` band, the commanded acceleration, the three
 weighted reward terms), and :func:`write_acc_episode_figure` does it for a policy and the
@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig, measure, observe, step_dynamics
-from torchrl_srpo.envs.oracle import ACCScenario, oracle_return
+from torchrl_srpo.envs.acc.dynamics import ACCConfig, measure, observe, step_dynamics
+from torchrl_srpo.envs.acc.oracle import ACCScenario, oracle_return
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -94,7 +94,7 @@ def scenario_episodes(scenario: ACCScenario, indices: Sequence[int]) -> ACCScena
     """The episodes ``indices`` of ``scenario``, as a scenario of their own (e.g. one episode to trace).
 
     Examples:
-        >>> from torchrl_srpo.envs.oracle import sample_scenarios
+        >>> from torchrl_srpo.envs.acc.oracle import sample_scenarios
         >>> scenario = sample_scenarios(num_episodes=4, seed=0)
         >>> one = scenario_episodes(scenario, [2])
         >>> bool((one.initial_states[0] == scenario.initial_states[2]).all())
@@ -119,7 +119,7 @@ def trace_acc_episode(
 ) -> ACCEpisodeTrace:
     """Replays the one episode of ``scenario`` with a closed-loop ``policy`` or open-loop ``actions``.
 
-    The steps are those of :func:`~torchrl_srpo.envs.oracle.simulate` (the env's equations,
+    The steps are those of :func:`~torchrl_srpo.envs.acc.oracle.simulate` (the env's equations,
     the same noise), so the trace's return is the episode's return in the evaluation.
 
     Args:
@@ -128,7 +128,7 @@ def trace_acc_episode(
         actions: an open-loop sequence ``[1, T]`` (e.g. the oracle's).
 
     Examples:
-        >>> from torchrl_srpo.envs.oracle import sample_scenarios, policy_return
+        >>> from torchrl_srpo.envs.acc.oracle import sample_scenarios, policy_return
         >>> scenario = sample_scenarios(num_episodes=1, seed=0)
         >>> coast = lambda obs: torch.zeros(obs.shape[0])
         >>> trace = trace_acc_episode(scenario, policy=coast)
@@ -213,7 +213,7 @@ def plot_acc_episodes(
         title: the figure's title.
 
     Examples:
-        >>> from torchrl_srpo.envs.oracle import sample_scenarios
+        >>> from torchrl_srpo.envs.acc.oracle import sample_scenarios
         >>> trace = trace_acc_episode(sample_scenarios(num_episodes=1, seed=0), policy=lambda o: o[:, :1])
         >>> len(plot_acc_episodes([trace, trace], ["a", "b"]).axes)  # 4 panels x 2 columns
         8
@@ -306,11 +306,11 @@ def write_acc_episode_figure(
         title: the figure's title.
         oracle_iterations: Adam steps of the oracle.
         oracle_actions: the oracle's actions ``[1, T]`` on ``scenario``
-            (:func:`~torchrl_srpo.envs.oracle.oracle_return`), if already solved.
+            (:func:`~torchrl_srpo.envs.acc.oracle.oracle_return`), if already solved.
 
     Examples:
         >>> import tempfile
-        >>> from torchrl_srpo.envs.oracle import sample_scenarios
+        >>> from torchrl_srpo.envs.acc.oracle import sample_scenarios
         >>> scenario = sample_scenarios(num_episodes=1, seed=0)
         >>> figure = write_acc_episode_figure(lambda o: -o[:, :1], scenario, Path(tempfile.mkdtemp()) / "ep.png",
         ...                                   oracle_iterations=5)

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, segment_batch
+from torchrl_srpo.transforms.segments import flagged_starts, read_step_tensor, segment_batch
 
 __all__ = ["complete_episode_returns"]
 

@@ -8,7 +8,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
-from torchrl_srpo.transforms._segments import read_step_tensor, segment_batch
+from torchrl_srpo.transforms.segments import read_step_tensor, segment_batch
 
 __all__ = ["ReferencePolicy"]
 

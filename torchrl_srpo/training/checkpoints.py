@@ -1,7 +1,7 @@
 """Loading a trained policy back from a run directory (``config.yaml`` + ``checkpoint.pt``).
 
 The actor is rebuilt by the builder of the recipe that trained it (the saved config's
-``recipe`` field, looked up in :data:`~torchrl_srpo.training.recipes.RECIPES`), from the saved
+``recipe`` field, looked up in :data:`~torchrl_srpo.training.registry.RECIPES`), from the saved
 config, and its weights are loaded from the checkpoint's ``state``. Every problem (missing
 folder or file, unknown recipe, a damaged checkpoint, one without the actor's weights) raises
 :class:`~torchrl_srpo.training.config.ConfigError` naming the file, so a batch evaluation can
@@ -17,7 +17,7 @@ from torch import nn
 
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError
-from torchrl_srpo.training.recipes import RECIPES, method_label, read_run_config
+from torchrl_srpo.training.registry import RECIPES, method_label, read_run_config
 from torchrl_srpo.training.run import RunFiles, read_checkpoint
 from torchrl_srpo.training.state import RunState
 
@@ -32,7 +32,7 @@ class LoadedRun:
         path: the run directory.
         cfg: its resolved config (typed by the recipe's schema).
         actor: the policy, weights loaded, in eval mode, on the CPU.
-        method: :func:`~torchrl_srpo.training.recipes.method_label` of the config.
+        method: :func:`~torchrl_srpo.training.registry.method_label` of the config.
         state: the checkpoint's :class:`~torchrl_srpo.training.state.RunState`.
     """
 

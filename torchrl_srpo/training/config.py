@@ -1,7 +1,7 @@
 """Structured OmegaConf configs of the recipes, their loading from YAML + dot-list, and validation.
 
 Each recipe has a dataclass config (the schema, with types and defaults), a YAML file of
-defaults under ``recipes/configs/`` and dot-list overrides from the command line::
+defaults under ``torchrl_srpo/training/configs/`` and dot-list overrides from the command line::
 
     python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
     python recipes/ppo_srpo.py print_config=true      # print the resolved config and exit
@@ -22,8 +22,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 import torch
 
-from torchrl_srpo.envs._acc_dynamics import ACCConfig
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs.acc.dynamics import ACCConfig
+from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
 from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES

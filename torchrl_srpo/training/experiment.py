@@ -34,7 +34,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from torchrl_srpo.training.config import ConfigError, load_config, to_container
-from torchrl_srpo.training.recipes import Recipe, get_recipe, read_run_config
+from torchrl_srpo.training.registry import Recipe, get_recipe, read_run_config
 from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
 from torchrl_srpo.training.state import RunState
 

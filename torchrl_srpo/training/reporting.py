@@ -13,7 +13,7 @@ from torchrl_srpo.eval.acc import evaluate_acc
 from torchrl_srpo.eval.metrics import complete_episode_returns
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import to_container as config_dict, to_dataclass
-from torchrl_srpo.training.recipes import method_label
+from torchrl_srpo.training.registry import method_label
 
 if TYPE_CHECKING:
     from torchrl_srpo.training.experiment import Experiment
@@ -61,7 +61,7 @@ def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
             oracle_iterations=cfg.eval.oracle_iterations,
             device=cfg.device,
         )["nominal"]
-    from torchrl_srpo.eval.highway_metrics import evaluate_highway  # imports highway-env (pygame): lazily
+    from torchrl_srpo.eval.highway import evaluate_highway  # imports highway-env (pygame): lazily
 
     # highway-v0 steps ~25-70 times a second: a sixteenth of the ACC episode count.
     episodes = 2 if quick else max(1, cfg.eval.episodes // 16)

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import TrajectorySegments, segment_batch
+from torchrl_srpo.transforms.segments import TrajectorySegments, segment_batch
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 from torchrl_srpo.transforms.advantage import AdvantageEstimate
 from torchrl_srpo.transforms.bounds import BoundsShaping

@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
-from torchrl_srpo.transforms._segments import TrajectorySegments, segment_batch
+from torchrl_srpo.transforms.segments import TrajectorySegments, segment_batch
 
 __all__ = ["TrajectoryBatchTransform"]
 

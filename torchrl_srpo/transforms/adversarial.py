@@ -28,7 +28,7 @@ class AdversarialPerturbation(Transform):
 
     - ``mode="lead"`` (ACC): ``bound * u`` m/s^2 is added to the lead vehicle's acceleration,
       through the base env's ``lead_disturbance_key`` (see
-      :class:`~torchrl_srpo.envs.acc.ACCEnv`); ``u`` has shape ``[*B, 1]``.
+      :class:`~torchrl_srpo.envs.acc.env.ACCEnv`); ``u`` has shape ``[*B, 1]``.
     - ``mode="action"`` (any env): ``bound * u`` is added to the protagonist's action, and the
       sum is clipped to the action spec's bounds when it has any; ``u`` has the action's shape.
 

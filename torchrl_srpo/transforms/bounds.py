@@ -8,7 +8,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import read_step_tensor, write_step_tensor
+from torchrl_srpo.transforms.segments import read_step_tensor, write_step_tensor
 from torchrl_srpo.transforms.self_reflection import ReturnReference
 
 __all__ = ["BoundsShaping"]

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms._segments import flagged_starts, read_step_tensor, write_step_tensor
+from torchrl_srpo.transforms.segments import flagged_starts, read_step_tensor, write_step_tensor
 from torchrl_srpo.transforms.rank_credit import CreditShapingTransform, credit_weights, scaled_shaping
 
 __all__ = ["ProbeScoreShaping"]

@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.value.functional import reward2go
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import (
+from torchrl_srpo.transforms.segments import (
     TrajectorySegments,
     read_step_tensor,
     write_step_tensor,
@@ -92,7 +92,7 @@ def average_ranks(values: torch.Tensor, segments: TrajectorySegments) -> torch.T
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_srpo.transforms._segments import segment_batch
+        >>> from torchrl_srpo.transforms.segments import segment_batch
         >>> td = TensorDict({("next", "done"): torch.tensor([0, 0, 1, 0, 1]).bool()}, [5])
         >>> average_ranks(torch.tensor([3.0, 1.0, 3.0, 5.0, 2.0]), segment_batch(td))
         tensor([2.5000, 1.0000, 2.5000, 2.0000, 1.0000])

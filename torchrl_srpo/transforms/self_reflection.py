@@ -8,7 +8,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
-from torchrl_srpo.transforms._segments import (
+from torchrl_srpo.transforms.segments import (
     TrajectorySegments,
     flagged_starts,
     read_step_tensor,

@@ -1,8 +1,8 @@
-"""The gymnasium twin of :class:`~torchrl_srpo.envs.acc.ACCEnv`: one env, numpy in/out.
+"""The gymnasium twin of :class:`~torchrl_srpo.envs.acc.env.ACCEnv`: one env, numpy in/out.
 
 Registered as ``"torchrl_srpo/ACC-v0"`` when :mod:`torchrl_srpo.envs` is imported, so SB3 /
 CleanRL users train on exactly our task and ``GymEnv("torchrl_srpo/ACC-v0")`` works in
-TorchRL. It runs the very same functions of :mod:`torchrl_srpo.envs._acc_dynamics` as the
+TorchRL. It runs the very same functions of :mod:`torchrl_srpo.envs.acc.dynamics` as the
 batched env (at batch size 1), so the two cannot drift apart.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from torchrl_srpo.envs._acc_dynamics import (
+from torchrl_srpo.envs.acc.dynamics import (
     CONFIG_FIELDS,
     STATE_SIZE,
     ACCConfig,

@@ -1,7 +1,7 @@
 """Adaptive cruise control (ACC): a batched, differentiable TorchRL environment.
 
 Our stand-in for the CARLA ACC study of the SRPO paper (Section VI-B). ``N`` sub-envs are
-stepped in one tensor operation; all equations live in :mod:`torchrl_srpo.envs._acc_dynamics`
+stepped in one tensor operation; all equations live in :mod:`torchrl_srpo.envs.acc.dynamics`
 and are shared with the gymnasium twin and the oracle.
 
 **State** ``s = [d, v, v_lead, a_lead]``: gap to the lead (m), ego speed (m/s), lead speed
@@ -55,7 +55,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_srpo.envs._acc_dynamics import (
+from torchrl_srpo.envs.acc.dynamics import (
     STATE_SIZE,
     ACCConfig,
     ACCParameters,
@@ -65,7 +65,7 @@ from torchrl_srpo.envs._acc_dynamics import (
     sample_initial_state,
     step_dynamics,
 )
-from torchrl_srpo.envs._action_checks import check_batched_action
+from torchrl_srpo.envs.action_checks import check_batched_action
 
 __all__ = ["ACCConfig", "ACCEnv"]
 

@@ -13,8 +13,8 @@ from collections.abc import Callable
 import torch
 from tensordict import NestedKey, TensorDictBase
 
-from torchrl_srpo.envs._highway_batched_sim import LANE_WIDTH, VEHICLE_LENGTH
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs.highway.simulator import LANE_WIDTH, VEHICLE_LENGTH
+from torchrl_srpo.envs.highway.config import HighwayConfig
 
 __all__ = ["REFERENCE_CONTROLLERS", "idm_policy", "lane_keeping_policy", "road_exit_policy"]
 

@@ -1,13 +1,13 @@
 """The recipe registry: every recipe once, read by training, checkpoints, evaluation, studies and reports.
 
 A recipe is a named training setup: its config schema, its YAML defaults
-(``recipes/configs/<name>.yaml``), the script under ``recipes/`` that trains it, the base
+(``torchrl_srpo/training/configs/<name>.yaml``), the script under ``recipes/`` that trains it, the base
 algorithm it is reported as, and how its policy is rebuilt from a run directory. Adding a
 recipe touches :data:`RECIPES`, its config dataclass and its YAML file (and a script, for a
 new algorithm)::
 
     python recipes/ppo_srpo.py                # recipe ppo_srpo
-    python recipes/ppo_srpo.py recipe=ppo     # recipe ppo: same script, recipes/configs/ppo.yaml
+    python recipes/ppo_srpo.py recipe=ppo     # recipe ppo: same script, torchrl_srpo/training/configs/ppo.yaml
     python recipes/ppo.py                     # the same, as its own command
 
 =============  ====================  ===============  =========  =====================================
@@ -42,10 +42,13 @@ from torchrl_srpo.training.config import (
     load_config,
 )
 
-__all__ = ["RECIPES", "RECIPES_DIR", "Recipe", "exec_recipe", "get_recipe", "method_label", "read_run_config"]
+__all__ = ["CONFIGS_DIR", "RECIPES", "RECIPES_DIR", "Recipe", "exec_recipe", "get_recipe", "method_label", "read_run_config"]
 
 RECIPES_DIR = Path(__file__).resolve().parents[2] / "recipes"
-"""The recipe scripts (``recipes/*.py``) and their YAML defaults (``recipes/configs/``)."""
+"""The recipe scripts (``recipes/*.py`` of a source checkout)."""
+
+CONFIGS_DIR = Path(__file__).resolve().with_name("configs")
+"""The recipes' YAML defaults, shipped inside the package (``torchrl_srpo/training/configs/``)."""
 
 
 def _ppo_actor(env: Any, cfg: Any) -> nn.Module:
@@ -78,8 +81,8 @@ class Recipe:
 
     @property
     def defaults(self) -> Path:
-        """Its YAML defaults, ``recipes/configs/<name>.yaml``."""
-        return RECIPES_DIR / "configs" / f"{self.name}.yaml"
+        """Its YAML defaults, ``torchrl_srpo/training/configs/<name>.yaml``."""
+        return CONFIGS_DIR / f"{self.name}.yaml"
 
     @property
     def script_path(self) -> Path:

@@ -1,13 +1,13 @@
 """The ACC model: config, per-sub-env parameters and the pure-torch equations.
 
 This module is the single implementation of the adaptive-cruise-control task. The batched
-:class:`~torchrl_srpo.envs.acc.ACCEnv`, the gymnasium twin
-:class:`~torchrl_srpo.envs.acc_gym.ACCGymEnv` and the differentiable oracle
-(:mod:`torchrl_srpo.envs.oracle`) all call the functions below, so the three agree by
+:class:`~torchrl_srpo.envs.acc.env.ACCEnv`, the gymnasium twin
+:class:`~torchrl_srpo.envs.acc.gym_env.ACCGymEnv` and the differentiable oracle
+(:mod:`torchrl_srpo.envs.acc.oracle`) all call the functions below, so the three agree by
 construction. Every function works on plain tensors with a leading batch dimension ``[N]``,
 is differentiable in the action, and has no Python loop over environments.
 
-The physical model is documented in :mod:`torchrl_srpo.envs.acc` (and ``docs/acc.md``).
+The physical model is documented in :mod:`torchrl_srpo.envs.acc.env` (and ``docs/acc.md``).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ class ACCConfig:
 
     Defaults reproduce the paper's nominal training condition (Section VI-B): friction
     ``E1 = 0.5``, perception ``E2 = 1.0``, no lead noise, the paper's reward coefficients.
-    Per-sub-env variation is given to :class:`~torchrl_srpo.envs.acc.ACCEnv` as
+    Per-sub-env variation is given to :class:`~torchrl_srpo.envs.acc.env.ACCEnv` as
     ``overrides`` (one value per sub-env for any float/int field).
 
     Attributes:

@@ -28,14 +28,14 @@ from torchrl.envs import EnvBase, ParallelEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.envs.libs.gym import GymWrapper
 
-from torchrl_srpo.envs._action_checks import check_batched_action
-from torchrl_srpo.envs._highway_config import (
+from torchrl_srpo.envs.action_checks import check_batched_action
+from torchrl_srpo.envs.highway.config import (
     HighwayAdversaryConfig,
     HighwayConfig,
     HighwayRewardConfig,
     highway_env_config,
 )
-from torchrl_srpo.envs._highway_sim import (
+from torchrl_srpo.envs.highway.task import (
     REWARD_TERM_NAMES,
     NoisyIDMVehicle,
     SRPOHighwayEnv,

@@ -1,7 +1,7 @@
 """Where a study's grid of runs trains: one after another, on a local process pool, or on Ray.
 
 ``recipes/study.py`` trains one run per (method, seed), a cell of the study's grid
-(:class:`~torchrl_srpo.training.cell_process.GridCell`). Every backend runs a cell as the
+(:class:`~torchrl_srpo.studies.cell_process.GridCell`). Every backend runs a cell as the
 recipe's script in its own process, so its env workers and torch threads end with it, an
 interrupted cell resumes from its checkpoint as a run started by hand does, and the run
 directories are the same whichever backend trained them:
@@ -39,7 +39,7 @@ from typing import Any, Hashable, Mapping, Optional, Sequence
 
 from tqdm import tqdm
 
-from torchrl_srpo.training.cell_process import STOPPED_BEFORE_START, CellProcess, GridCell
+from torchrl_srpo.studies.cell_process import STOPPED_BEFORE_START, CellProcess, GridCell
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import RunInterrupted
 
@@ -294,7 +294,7 @@ class RayBackend(GridBackend):
         import ray
         from ray import cloudpickle
 
-        from torchrl_srpo.training import cell_process
+        from torchrl_srpo.studies import cell_process
 
         if not ray.is_initialized():
             address = self.options.ray_address
@@ -383,13 +383,13 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
     uses (:func:`run_resources`) unless ``ray.num_cpus`` / ``ray.num_gpus`` say otherwise.
 
     Args:
-        study: the :class:`~torchrl_srpo.training.studies.Study` (its methods name the recipes).
-        plans: its :class:`~torchrl_srpo.training.studies.RunPlan` s (those to skip are left out).
+        study: the :class:`~torchrl_srpo.studies.definitions.Study` (its methods name the recipes).
+        plans: its :class:`~torchrl_srpo.studies.definitions.RunPlan` s (those to skip are left out).
         options: the backend options.
     """
     from torchrl_srpo.training.config import load_config
-    from torchrl_srpo.training.recipes import RECIPES
-    from torchrl_srpo.training.studies import resume_argv
+    from torchrl_srpo.training.registry import RECIPES
+    from torchrl_srpo.studies.definitions import resume_argv
 
     cells = []
     for plan in plans:

@@ -3,7 +3,7 @@
 The oracle is clairvoyant: for a batch of *scenarios* (initial state + the whole lead-noise
 realisation, drawn up front and then fixed) it optimises the open-loop action sequence of
 every episode with projected Adam on the exact episode return, computed by the same
-dynamics functions the envs use (:mod:`torchrl_srpo.envs._acc_dynamics`). It sees the true
+dynamics functions the envs use (:mod:`torchrl_srpo.envs.acc.dynamics`). It sees the true
 state, so perception noise does not affect it. Its return upper-bounds (up to optimisation
 error) what any policy can achieve on those scenarios: our "physical limit" for learning.
 
@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import torch
 
-from torchrl_srpo.envs._acc_dynamics import (
+from torchrl_srpo.envs.acc.dynamics import (
     STATE_SIZE,
     ACCConfig,
     ACCParameters,
@@ -124,7 +124,7 @@ def sample_scenarios(
     Args:
         config: Task parameters; defaults to the nominal :class:`ACCConfig`.
         num_episodes: Number of episodes ``N`` (ignored if ``initial_states`` is given).
-        overrides: Per-episode parameter values, as for :class:`~torchrl_srpo.envs.acc.ACCEnv`.
+        overrides: Per-episode parameter values, as for :class:`~torchrl_srpo.envs.acc.env.ACCEnv`.
         initial_states: Optional fixed initial states ``[N, 4]`` instead of sampled ones.
         seed: Seed of the generator that draws states and noise.
         device: Device of the tensors.

@@ -1,7 +1,7 @@
 """One cell of a study's grid as its own process: started, its output relayed, stopped at its safe point.
 
 A study trains one run per (method, seed), a *cell* of its grid, always as the recipe's script
-in its own process, whichever backend starts it (:mod:`~torchrl_srpo.training.study_backends`).
+in its own process, whichever backend starts it (:mod:`~torchrl_srpo.studies.backends`).
 The command is chosen when the cell starts: a run that finished meanwhile is not run again,
 and one that saved a checkpoint since it was planned is resumed (a Ray task retried after a
 lost worker continues the run instead of refusing its folder).

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from torchrl_srpo.training.cell_process import run_action
+from torchrl_srpo.studies.cell_process import run_action
 from torchrl_srpo.training.config import ConfigError
-from torchrl_srpo.training.recipes import get_recipe
+from torchrl_srpo.training.registry import get_recipe
 
 __all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
            "resume_argv", "sensitivity_methods"]
@@ -24,7 +24,7 @@ class MethodSpec:
     """One compared method: the recipe that trains it and its config overrides.
 
     Attributes:
-        recipe: a name in :data:`~torchrl_srpo.training.recipes.RECIPES` (its script and defaults).
+        recipe: a name in :data:`~torchrl_srpo.training.registry.RECIPES` (its script and defaults).
         overrides: ``key=value`` changes on top of the recipe's defaults.
     """
 

@@ -18,7 +18,7 @@ plus ``sample_efficiency.png`` (IQM of the training return over seeds against fr
 bands: Figs. 3 and 5) and ``report.md``, which puts the tables, the paper's numbers, one plain
 sentence per comparison and the figures together, each table with its seeds, machine and command.
 
-The statistics are those of :mod:`torchrl_srpo.eval.statistics` (rliable and ``scipy.stats``).
+The statistics are those of :mod:`torchrl_srpo.studies.statistics` (rliable and ``scipy.stats``).
 A comparison is *resolved* when both Welch's t-test and the permutation test reject equal
 means at two-sided 0.05; *Welch only* when Welch's test alone does (it assumes roughly normal
 scores, which a handful of seeds cannot check); otherwise *not resolved*.
@@ -39,8 +39,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
-from torchrl_srpo.eval.highway_metrics import HIGHWAY_METRIC_TERMS
-from torchrl_srpo.eval.statistics import (
+from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.studies.statistics import (
     ALPHA,
     CONFIDENCE,
     DEFAULT_REPS,

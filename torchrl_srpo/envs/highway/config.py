@@ -12,8 +12,20 @@ from dataclasses import asdict, dataclass, field
 HIGHWAY_BACKENDS: tuple[str, ...] = ("batched", "highway_env")
 """Simulators of the highway task: our batched torch re-implementation, or highway-env itself."""
 
-NOISY_IDM_VEHICLE_PATH = "torchrl_srpo.envs._highway_sim.NoisyIDMVehicle"
+NOISY_IDM_VEHICLE_PATH = "torchrl_srpo.envs.highway.task.NoisyIDMVehicle"
 IDM_VEHICLE_PATH = "highway_env.vehicle.behavior.IDMVehicle"
+
+REWARD_TERM_NAMES: tuple[str, ...] = (
+    "velocity",
+    "headway",
+    "impulsivity",
+    "risk",
+    "lane",
+    "crash",
+)
+"""Names of the six reward terms, in the paper's order (R_vel ... R_crash)."""
+
+NOISE_RESAMPLING_MODES: tuple[str, ...] = ("frame", "policy_step")
 
 
 @dataclass
@@ -121,7 +133,7 @@ class HighwayConfig:
         reward: the reward coefficients.
         adversary: the perturbed test environment.
         backend: the simulator the recipes *train* on: ``"batched"``
-            (:class:`~torchrl_srpo.envs.highway_batched.BatchedHighwayEnv`, ``env.num_envs``
+            (:class:`~torchrl_srpo.envs.highway.batched.BatchedHighwayEnv`, ``env.num_envs``
             scenes in one process) or ``"highway_env"`` (highway-env itself, one
             ``ParallelEnv`` worker per env). Evaluation always runs on highway-env.
 

@@ -4,7 +4,7 @@ This private module holds what has to live *inside* highway-env: the paper's
 six-term reward computed from the simulator state, the Gaussian control noise
 of the adversarial test's IDM/MOBIL vehicles, and the ``highway-v0`` subclass
 tying both together. The public, TorchRL-facing API is in
-:mod:`torchrl_srpo.envs.highway`.
+:mod:`torchrl_srpo.envs.highway.env`.
 """
 from __future__ import annotations
 
@@ -24,25 +24,14 @@ from highway_env.road.road import Road  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
-from torchrl_srpo.envs._highway_config import (  # noqa: E402
+from torchrl_srpo.envs.highway.config import (  # noqa: E402
+    NOISE_RESAMPLING_MODES,
     NOISY_IDM_VEHICLE_PATH,
+    REWARD_TERM_NAMES,
     HighwayConfig,
     HighwayRewardConfig,
     highway_env_config,
 )
-
-REWARD_TERM_NAMES: tuple[str, ...] = (
-    "velocity",
-    "headway",
-    "impulsivity",
-    "risk",
-    "lane",
-    "crash",
-)
-"""Names of the six reward terms, in the paper's order (R_vel ... R_crash)."""
-
-NOISE_RESAMPLING_MODES: tuple[str, ...] = ("frame", "policy_step")
-
 
 def forward_speed(vehicle: Vehicle) -> float:
     """Speed of ``vehicle`` projected on the direction of its lane [m/s].

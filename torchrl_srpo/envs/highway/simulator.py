@@ -7,7 +7,7 @@ agree with highway-env to rounding. No Python loop runs over scenes or vehicles;
 data-dependent loop is the fixed-point solve of the lane-change abort rule (see
 :func:`_lane_change_policy`), which ends after one pass in almost every frame.
 
-The public, TorchRL-facing env is :class:`torchrl_srpo.envs.highway_batched.BatchedHighwayEnv`.
+The public, TorchRL-facing env is :class:`torchrl_srpo.envs.highway.batched.BatchedHighwayEnv`.
 Differences from highway-env that cannot be removed are listed in docs/highway_batched.md.
 """
 from __future__ import annotations
@@ -718,7 +718,7 @@ def simulate(
     """``AbstractEnv._simulate``: hold the ego's command for ``frames`` physics frames.
 
     The reference implementation in torch ops (any device);
-    :func:`torchrl_srpo.envs._highway_frame_kernel.simulate_cpp` is the fused CPU kernel
+    :func:`torchrl_srpo.envs.highway.frame_kernel.simulate_cpp` is the fused CPU kernel
     with the same arguments and results.
 
     Args:

@@ -1,0 +1,343 @@
+"""Scoring trained run directories on the paper's test conditions, one column per method.
+
+The library behind ``recipes/evaluate.py`` (its docstring lists the options) and the studies'
+evaluation step: :func:`main` loads every run directory first (a bad one is refused before any
+work), evaluates ACC runs on the noise and OOD conditions against the oracle
+(:func:`evaluate_acc_runs`) and highway runs on the nominal and adversarial test envs with the
+Table I metrics (:func:`evaluate_highway_runs`), writes the per-run rows and the summary table,
+and draws the first episodes of each run when asked (:func:`render_runs`).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import statistics
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from tqdm import tqdm
+
+from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
+from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
+from torchrl_srpo.training.checkpoints import LoadedRun, load_run
+from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
+
+OPTIONS: dict[str, Any] = {
+    "episodes": 64,
+    "oracle_episodes": 16,
+    "oracle_iterations": 200,
+    "highway_episodes": 10,
+    "seed": 10_000,
+    "conditions": "all",
+    "out": "eval.csv",
+    "progress": True,
+    "render_episodes": 0,
+    "video_format": "mp4",
+}
+CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
+HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
+
+
+def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
+    """Splits the command line into run directories and ``key=value`` options (typed, checked).
+
+    Raises:
+        ConfigError: no run directory, an unknown option or a bad value, naming it.
+
+    Examples:
+        >>> parse_arguments(["runs/a", "episodes=8"])[1]["episodes"]
+        8
+    """
+    words, options = parse_options(argv, OPTIONS)
+    run_dirs = [Path(word) for word in words]
+    if not run_dirs:
+        raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
+    for key in ("episodes", "highway_episodes"):
+        if options[key] < 1:
+            raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
+    for key in ("oracle_episodes", "oracle_iterations", "render_episodes"):
+        if options[key] < 0:
+            raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
+    if options["conditions"] not in CONDITION_SETS:
+        raise ConfigError(f"option 'conditions' = {options['conditions']!r}: must be one of {list(CONDITION_SETS)}")
+    if options["render_episodes"] > options["episodes"]:
+        raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
+                          f"so at most 'episodes' = {options['episodes']}")
+    if options["video_format"] not in VIDEO_FORMATS:
+        raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
+    return run_dirs, options
+
+
+# ---------------------------------------------------------------------------------------- evaluation
+def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
+    """Rows ``{run, method, seed, env, condition, <ACC metrics>}`` of every ACC run on every condition."""
+    from torchrl_srpo.eval.acc import ACCTestSuite
+
+    conditions = CONDITION_SETS[options["conditions"]]
+    suites: dict[tuple, ACCTestSuite] = {}  # one per distinct base task: the oracle is solved once
+    suite_keys = []
+    for run in runs:
+        base = to_dataclass(run.cfg.env.acc)
+        key = dataclasses.astuple(base)
+        suite_keys.append(key)
+        if key not in suites:
+            with tqdm(total=len(conditions), desc="ACC: scenarios + oracle", unit="condition",
+                      disable=not progress, dynamic_ncols=True) as bar:
+                suites[key] = ACCTestSuite(
+                    base, conditions, episodes=options["episodes"], seed=options["seed"],
+                    oracle_episodes=options["oracle_episodes"], oracle_iterations=options["oracle_iterations"],
+                    progress=lambda name: bar.update(1),
+                )
+    rows = []
+    for run, key in tqdm(list(zip(runs, suite_keys)), desc="ACC: evaluating runs", unit="run", disable=not progress,
+                         dynamic_ncols=True):
+        for condition, metrics in suites[key].score(run.actor).items():
+            rows.append({**_run_columns(run), "condition": condition, **metrics})
+    return rows
+
+
+def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
+    """Rows of every highway run on the nominal and the adversarial test env (Table I metrics)."""
+    from torchrl_srpo.eval.highway import evaluate_highway
+
+    rows = []
+    jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
+    for run, adversarial in tqdm(jobs, desc="highway: evaluating runs", unit="env", disable=not progress,
+                                 dynamic_ncols=True):
+        metrics = evaluate_highway(run.actor, to_dataclass(run.cfg.env.highway), episodes=options["highway_episodes"],
+                                   adversarial=adversarial, seed=options["seed"])
+        rows.append({**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **metrics})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- rendering
+def check_encoder(video_format: str) -> None:
+    """Raises a one-line :class:`ConfigError` naming the package if ``video_format`` cannot be written."""
+    try:
+        check_video_writer(video_format)
+    except ImportError as err:
+        raise ConfigError(f"option 'video_format' = {video_format!r}: {err}") from None
+
+
+def render_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = None,
+                conditions: Sequence[str] | None = None) -> list[Path]:
+    """Draws the first ``render_episodes`` evaluation episodes of every run; returns the files written.
+
+    Args:
+        runs: the runs.
+        options: the evaluation options (``render_episodes``, ``video_format``, ``seed``, ...).
+        out_dir: where the files go: default ``<run dir>/episodes/``; given, all go there, each
+            name starting with its run directory's name (so methods sit side by side).
+        conditions: the ACC conditions and highway envs (``nominal``, ``adversarial``) to draw;
+            default all that are evaluated.
+    """
+    if options["render_episodes"] < 1:
+        return []
+    written = []
+    acc_runs = [run for run in runs if run.env_name == "acc"]
+    if acc_runs:
+        written += render_acc_runs(acc_runs, options, out_dir, conditions)
+    for run in runs:
+        if run.env_name == "highway":
+            written += render_highway_run(run, options, out_dir, conditions)
+    return written
+
+
+def _episode_folder(run: LoadedRun, out_dir: Path | None) -> tuple[Path, str]:
+    return (run.path / "episodes", "") if out_dir is None else (Path(out_dir), f"{run.path.name}-")
+
+
+def render_acc_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = None,
+                    conditions: Sequence[str] | None = None) -> list[Path]:
+    """One PNG per run, condition and rendered episode: the policy beside the oracle on the same scenario.
+
+    The scenarios are those of the evaluation (same seed, same episode count), and the oracle
+    is solved once per condition for all runs that share a base task.
+    """
+    from torchrl_srpo.envs.acc.oracle import oracle_return, sample_scenarios
+    from torchrl_srpo.eval.acc import actor_as_policy
+    from torchrl_srpo.eval.episode_plots import scenario_episodes, write_acc_episode_figure
+
+    count, seed = options["render_episodes"], options["seed"]
+    evaluated = CONDITION_SETS[options["conditions"]]
+    names = list(evaluated) if conditions is None else [name for name in conditions if name in evaluated]
+    solved: dict[tuple, tuple] = {}  # (base task, condition) -> (config, scenarios, oracle actions)
+    written = []
+    jobs = [(run, name) for run in runs for name in names]
+    for run, name in tqdm(jobs, desc="ACC: drawing episodes", unit="figure", disable=not options["progress"],
+                          dynamic_ncols=True):
+        base = to_dataclass(run.cfg.env.acc)
+        key = (dataclasses.astuple(base), name)
+        if key not in solved:
+            config = base.replace(**evaluated[name])
+            scenario = sample_scenarios(config, options["episodes"], seed=seed)  # the evaluation's scenarios
+            drawn = scenario_episodes(scenario, range(count))
+            actions = oracle_return(drawn, iterations=options["oracle_iterations"]).actions
+            episodes = [scenario_episodes(drawn, [k]) for k in range(count)]
+            solved[key] = (config, episodes, actions)
+        config, episodes, actions = solved[key]
+        folder, prefix = _episode_folder(run, out_dir)
+        policy = actor_as_policy(run.actor)
+        for k, episode in enumerate(episodes):
+            figure = write_acc_episode_figure(
+                policy, episode, folder / f"{prefix}acc-{name}-episode{k}.png", config=config,
+                label=f"{run.method} seed {run.seed}", oracle_actions=actions[k:k + 1],
+                title=f"ACC {name}: evaluation episode {k} (scenario seed {seed})",
+            )
+            written.append(figure.path)
+    return written
+
+
+def render_highway_run(run: LoadedRun, options: dict, out_dir: Path | None = None,
+                       conditions: Sequence[str] | None = None) -> list[Path]:
+    """One top-down clip per env (nominal, adversarial) and rendered episode of a highway run."""
+    from torchrl_srpo.eval.render import record_highway_episodes
+
+    folder, prefix = _episode_folder(run, out_dir)
+    written = []
+    for condition in ("nominal", "adversarial"):
+        if conditions is not None and condition not in conditions:
+            continue
+        videos = record_highway_episodes(
+            run.actor, to_dataclass(run.cfg.env.highway), episodes=options["render_episodes"],
+            adversarial=condition == "adversarial", seed=options["seed"], out_dir=folder, prefix=prefix,
+            video_format=options["video_format"],
+        )
+        written += [video.path for video in videos]
+    return written
+
+
+def _run_columns(run: LoadedRun) -> dict:
+    return {"run": str(run.path), "method": run.method, "seed": run.seed, "env": run.env_name,
+            "frames": run.state.frames}
+
+
+# ---------------------------------------------------------------------------------------- tables
+def _cell(rows: list[dict], mean_key: str, std_key: str | None, digits: int) -> str:
+    values = [row[mean_key] for row in rows if mean_key in row and not _is_nan(row[mean_key])]
+    if not values:
+        return "-"
+    if len(values) > 1:  # several runs: spread over runs
+        return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+    if std_key is not None and std_key in rows[0]:  # one run: spread over episodes
+        return f"{values[0]:.{digits}f} ± {rows[0][std_key]:.{digits}f}"
+    return f"{values[0]:.{digits}f}"
+
+
+def _is_nan(value: Any) -> bool:
+    return isinstance(value, float) and math.isnan(value)
+
+
+def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """``[(title, header, body rows)]``: one ACC return table, one normalised-score table, one highway table."""
+    methods = list(dict.fromkeys(row["method"] for row in rows))
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["env"], row["condition"], row["method"]), []).append(row)
+    runs_per_method = {m: len({r["run"] for r in rows if r["method"] == m}) for m in methods}
+    header_of = lambda env: ["condition"] + [  # noqa: E731
+        f"{m} ({runs_per_method[m]} runs)" if runs_per_method[m] > 1 else m
+        for m in methods if any(r["method"] == m and r["env"] == env for r in rows)
+    ]
+    tables = []
+    acc_conditions = list(dict.fromkeys(r["condition"] for r in rows if r["env"] == "acc"))
+    if acc_conditions:
+        acc_methods = [m for m in methods if any(r["method"] == m and r["env"] == "acc" for r in rows)]
+        body = [[c] + [_cell(groups.get(("acc", c, m), []), "return_mean", "return_std", 2) for m in acc_methods]
+                for c in acc_conditions]
+        tables.append(("ACC: episode return, deterministic policy (mean ± std over runs; one run: over episodes)",
+                       header_of("acc"), body))
+        if any("normalized" in r for r in rows if r["env"] == "acc"):
+            body = [[c] + [_cell(groups.get(("acc", c, m), []), "normalized", None, 3) for m in acc_methods]
+                    for c in acc_conditions]
+            tables.append(("ACC: fraction of the oracle's return, (R - R_random) / (R_oracle - R_random) "
+                           "(0 = random, 1 = oracle; mean ± std over runs)", header_of("acc"), body))
+    highway_conditions = [c for c in ("nominal", "adversarial") if any(
+        r["env"] == "highway" and r["condition"] == c for r in rows)]
+    if highway_conditions:
+        hw_methods = [m for m in methods if any(r["method"] == m and r["env"] == "highway" for r in rows)]
+        body = []
+        for metric in HIGHWAY_METRICS + ("crash_rate",):
+            std_key = None if metric == "crash_rate" else f"{metric}_std"
+            mean_key = metric if metric == "crash_rate" else f"{metric}_mean"
+            for c in highway_conditions:
+                body.append([f"{metric} ({c})"] + [_cell(groups.get(("highway", c, m), []), mean_key, std_key, 3)
+                                                   for m in hw_methods])
+        tables.append(("highway: Table I per-step violation metrics, lower is better (mean ± std over episodes; "
+                       "several runs: over runs)", ["metric (env)"] + header_of("highway")[1:], body))
+    return tables
+
+
+def format_table(title: str, header: list[str], body: list[list[str]]) -> str:
+    widths = [max(len(str(row[i])) for row in [header] + body) for i in range(len(header))]
+    line = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths))  # noqa: E731
+    return "\n".join([title, line(header), line(["-" * w for w in widths])] + [line(r) for r in body])
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_summary_csv(path: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        for title, header, body in tables:
+            writer.writerow([title])
+            writer.writerow(header)
+            writer.writerows(body)
+            writer.writerow([])
+
+
+# ---------------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Evaluates the run directories of ``argv``; returns the per-run, per-condition rows.
+
+    Raises:
+        ConfigError: a bad option, or a run directory that cannot be loaded (all are checked
+            before any evaluation).
+
+    Examples:
+        >>> main(["runs/none"])
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: run directory 'runs/none' does not exist
+    """
+    run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
+    runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
+    if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):
+        if options["render_episodes"] > options["highway_episodes"]:
+            raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
+                              f"so at most 'highway_episodes' = {options['highway_episodes']} on highway")
+        check_encoder(options["video_format"])
+    progress = bool(options["progress"])
+    acc_runs = [run for run in runs if run.env_name == "acc"]
+    highway_runs = [run for run in runs if run.env_name == "highway"]
+    rows = []
+    if acc_runs:
+        rows += evaluate_acc_runs(acc_runs, options, progress)
+    if highway_runs:
+        rows += evaluate_highway_runs(highway_runs, options, progress)
+    out = Path(options["out"])
+    write_csv(out, rows)
+    tables = summary_tables(rows)
+    summary_path = out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}")
+    write_summary_csv(summary_path, tables)
+    print(f"{len(runs)} run(s): " + ", ".join(f"{run.method} seed {run.seed}" for run in runs))
+    print(f"evaluation scenarios: seed {options['seed']}, {options['episodes']} episodes per ACC condition, "
+          f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes\n")
+    print("\n\n".join(format_table(*table) for table in tables))
+    print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
+    drawn = render_runs(runs, options)
+    for folder in dict.fromkeys(path.parent for path in drawn):
+        print(f"episodes drawn: {sum(path.parent == folder for path in drawn)} files in {folder}")
+    return rows
+
+
