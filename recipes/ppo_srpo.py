@@ -51,8 +51,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
             state.initial_eval = evaluate_policy(actor, cfg, quick=True)
-        collector = experiment.closing(
-            builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device, frames_done=state.frames))
+        collector = experiment.collector(env, actor)  # what is left of collector.total_frames
 
         for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
             t0 = time.perf_counter()

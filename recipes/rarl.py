@@ -63,8 +63,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         if state.initial_eval is None:
             state.initial_eval = evaluate_policy(actor, cfg, quick=True)
         both_players = TensorDictSequential(actor, adversary)
-        collector = experiment.closing(builders.make_collector(env, both_players, cfg.collector, cfg.env, cfg.device,
-                                                               frames_done=state.frames))
+        collector = experiment.collector(env, both_players)  # what is left of collector.total_frames
 
         for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
             t0 = time.perf_counter()

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import sys
 import time
-from types import SimpleNamespace
 
 import torch
 from torchrl.objectives import SoftUpdate
@@ -79,16 +78,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
             state.initial_eval = evaluate_policy(actor, cfg, quick=True)
-        if probes is None:
-            collector_cfg, frames_done = cfg.collector, state.frames
-        else:  # the probes' frames come out of the budget: fewer iterations are collected
-            frames_per_batch = (cfg.collector.rollout_steps or builders.episode_steps(cfg.env)) * cfg.env.num_envs
-            iterations = probes.planned_iterations(cfg.collector.total_frames, frames_per_batch)
-            collector_cfg = SimpleNamespace(total_frames=iterations * frames_per_batch,
-                                            rollout_steps=cfg.collector.rollout_steps)
-            frames_done = state.iteration * frames_per_batch
-        collector = experiment.closing(
-            builders.make_collector(env, actor, collector_cfg, cfg.env, cfg.device, frames_done=frames_done))
+        collector = experiment.collector(env, actor, probes=probes)  # probes' frames come out of the budget
 
         for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
             t0 = time.perf_counter()
@@ -100,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             warm = len(replay_buffer) >= cfg.sac.warmup_frames
             gradient_steps = round(cfg.sac.utd_ratio * data.numel()) if warm else 0
             losses = updates.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, gradient_steps)
-            if probes is not None and probes.due_after(iteration, iterations):  # pi vs pi_ref, before pi_ref moves
+            if probes is not None and probes.due_after(iteration, experiment.budget.iterations):  # pi vs pi_ref, before pi_ref moves
                 probed.append(probes(actor, iteration + 1))
             probe_frames = sum(probe.numel() for probe in probed)
             probe_row = {} if probes is None else {

@@ -33,6 +33,7 @@ from typing import Any, Iterator, Mapping, Sequence
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector
 from torchrl_srpo.training.config import ConfigError, load_config, to_container
 from torchrl_srpo.training.registry import Recipe, get_recipe, read_run_config
 from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
@@ -148,6 +149,7 @@ class Experiment:
         self._in_loop = False
         self._previous_handlers: dict[int, Any] = {}
         self.bar: tqdm | None = None
+        self.budget: FrameBudget | None = None
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -233,6 +235,18 @@ class Experiment:
         if resource is not None:
             self._resources.append(resource)
         return resource
+
+    def collector(self, env: Any, policy: Any, *, probes: Any = None) -> Any:
+        """The run's collector of what is left of its frame budget (``None`` when nothing is left).
+
+        The one place where ``collector.total_frames`` becomes iterations: :attr:`budget` (a
+        :class:`~torchrl_srpo.training.builders.FrameBudget`) holds them, a resumed run collects
+        the iterations after its checkpoint's, and ``probes`` (on-policy SRPO probes) take their
+        frames out of the budget. The collector is shut down when the experiment exits.
+        """
+        self.budget = FrameBudget.plan(self.cfg.collector, self.cfg.env, env.batch_size.numel(), probes)
+        return self.closing(make_collector(env, policy, self.cfg.collector, self.cfg.env, self.cfg.device,
+                                           iterations_done=self.state.iteration, budget=self.budget))
 
     def track(self, **objects: Any) -> None:
         """Registers the objects to checkpoint (``None`` is skipped); a resumed run loads their state.

@@ -9,7 +9,7 @@
 """
 from __future__ import annotations
 
-from torchrl_srpo.training.builders.collectors import make_collector, make_replay_buffer
+from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector, make_replay_buffer
 from torchrl_srpo.training.builders.envs import episode_steps, make_adversary_env, make_env
 from torchrl_srpo.training.builders.losses import make_ppo_loss, make_sac_loss
 from torchrl_srpo.training.builders.models import make_adversary_actor_critic, make_ppo_actor_critic, make_sac_actor_critic
@@ -20,6 +20,7 @@ from torchrl_srpo.training.updates import ppo_minibatch_keys, ppo_update, sac_up
 
 __all__ = [
     "ADVERSARY_KEYS",
+    "FrameBudget",
     "PlayerKeys",
     "SHAPED_REWARD_KEY",
     "episode_steps",

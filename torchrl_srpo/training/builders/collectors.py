@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 from torch import nn
@@ -11,30 +12,67 @@ from torchrl.envs import EnvBase, Transform
 
 from torchrl_srpo.training.builders.envs import episode_steps
 
-__all__ = ["make_collector", "make_replay_buffer"]
+__all__ = ["FrameBudget", "make_collector", "make_replay_buffer"]
+
+
+@dataclass(frozen=True)
+class FrameBudget:
+    """How a run collects its ``collector.total_frames``: ``iterations`` batches of ``frames_per_batch``.
+
+    A batch is ``rollout_steps`` (default: one full episode) steps of every env. With on-policy
+    probes (SAC+SRPO's ``srpo.probe_episodes``) the probes' frames come out of the budget too,
+    so fewer batches are collected.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> collector_cfg = SimpleNamespace(total_frames=1000, rollout_steps=30)
+        >>> FrameBudget.plan(collector_cfg, env_cfg=None, num_envs=4)
+        FrameBudget(frames_per_batch=120, iterations=9)
+    """
+
+    frames_per_batch: int
+    iterations: int
+
+    @classmethod
+    def plan(cls, collector_cfg: Any, env_cfg: Any, num_envs: int, probes: Any = None) -> FrameBudget:
+        """The budget of ``collector_cfg`` on ``num_envs`` envs of the ``env_cfg`` task (``probes``: an
+        :class:`~torchrl_srpo.training.probes.OnPolicyProbes` whose frames count too)."""
+        frames_per_batch = int(collector_cfg.rollout_steps or episode_steps(env_cfg)) * max(1, int(num_envs))
+        total = int(collector_cfg.total_frames)
+        if probes is None:
+            iterations = math.ceil(total / frames_per_batch)
+        else:
+            iterations = probes.planned_iterations(total, frames_per_batch)
+        return cls(frames_per_batch, iterations)
 
 
 def make_collector(
-    env: EnvBase, policy: nn.Module, collector_cfg: Any, env_cfg: Any, device, frames_done: int = 0
+    env: EnvBase,
+    policy: nn.Module,
+    collector_cfg: Any,
+    env_cfg: Any,
+    device,
+    *,
+    iterations_done: int = 0,
+    budget: FrameBudget | None = None,
 ) -> Collector | None:
     """A ``Collector`` whose every batch is ``[num_envs, rollout_steps]`` of freshly reset envs.
 
     Resetting at each batch makes every trajectory start inside its batch (SRPO scores whole
-    trajectories) and makes a run resumable from any iteration boundary. ``frames_done`` frames
-    (of a resumed run) are deducted from ``collector_cfg.total_frames``; ``None`` is returned
-    when none are left.
+    trajectories) and makes a run resumable from any iteration boundary. It collects the
+    batches of ``budget`` (default: :meth:`FrameBudget.plan` of the configs) that are left after
+    ``iterations_done`` (of a resumed run); ``None`` is returned when none are left.
     """
-    rollout_steps = collector_cfg.rollout_steps or episode_steps(env_cfg)
-    frames_per_batch = rollout_steps * max(1, env.batch_size.numel())
-    iterations = math.ceil(collector_cfg.total_frames / frames_per_batch) - frames_done // frames_per_batch
+    if budget is None:
+        budget = FrameBudget.plan(collector_cfg, env_cfg, env.batch_size.numel())
+    iterations = budget.iterations - int(iterations_done)
     if iterations < 1:
         return None  # a resumed run that has trained all its frames: nothing left to collect
-    total_frames = iterations * frames_per_batch
     return Collector(
         env,
         policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
+        frames_per_batch=budget.frames_per_batch,
+        total_frames=iterations * budget.frames_per_batch,
         reset_at_each_iter=True,
         device=device,
         auto_register_policy_transforms=False,
