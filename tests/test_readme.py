@@ -1,10 +1,12 @@
-"""The README's example runs as written."""
+"""The examples of the README and of docs/training.md run as written."""
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+TRAINING = ROOT / "docs" / "training.md"  # the SRPO options' examples
 
 
 def test_readme_ppo_example_runs():
@@ -19,7 +21,7 @@ def test_readme_ppo_example_runs():
 
 
 def _block_after(marker: str) -> str:
-    section = README.read_text().split(marker, 1)[1]
+    section = TRAINING.read_text().split(marker, 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
@@ -49,7 +51,7 @@ def test_readme_advantage_relative_clip_example_runs():
     namespace = _ppo_pieces()
     namespace["loss"] = namespace["builders"].make_ppo_loss(namespace["actor"], namespace["critic"],
                                                             PPOConfig(), shaped=True)
-    exec(compile(_block_after("**Advantage-relative clipping**"), "README.md", "exec"), namespace)
+    exec(compile(_block_after("**Advantage-relative clipping**"), "docs/training.md", "exec"), namespace)
     credit, data = namespace["credit"], namespace["data"]
     assert int(credit.advantage_scale_count) == 2 and "advantage" in data.keys()
     shaping = (data["next", "shaped_reward"] - data["next", "reward"]).abs()
@@ -67,7 +69,7 @@ def test_readme_probe_example_runs():
         rb=TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=32),
         K=1,
     )
-    exec(compile(_block_after("In a\nloop of one's own"), "README.md", "exec"), namespace)
+    exec(compile(_block_after("In a\nloop of one's own"), "docs/training.md", "exec"), namespace)
     shaping, rb = namespace["shaping"], namespace["rb"]
     assert namespace["probe_frames"] == 3 * 2 * 200  # the initial probe and one after each of 2 iterations
     assert int(shaping.num_probes) == 3 and namespace["reference"].initialized
