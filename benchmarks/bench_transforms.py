@@ -12,7 +12,7 @@ For each it times, in the same process and interleaved:
   * torchrl's GAE module with a 2x64 tanh MLP critic (the pass a PPO update makes anyway),
     and the GAE arithmetic alone on precomputed values (``vec_generalized_advantage_estimate``);
   * the naive loop: the same SRPO computation in torch, one trajectory at a time in Python.
-Goals (issue 2): SRPO <= 0.5x one GAE pass, and >= 20x faster than the naive loop.
+Goals: SRPO <= 0.5x one GAE pass, and >= 20x faster than the naive loop.
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ repeated (median):
   hyperparameters are read once as plain floats, as CleanRL's ``args``
   (``tests/test_updates.py`` checks that the plain PPO loss gives ``ClipPPOLoss``'s terms and
   gradients);
-- **before**: the update as it was before issue 11, for the record: PPO with a host sync of
+- **before**: the straightforward update, for the record: PPO with a host sync of
   every loss term at every step, TensorDict indexing of the whole batch per minibatch and a
   functional ``ClipPPOLoss``; SAC with ``vmap``'d twin critics; both with Adam and
   ``clip_grad_norm_`` without ``fused``/``foreach``.
@@ -128,7 +128,7 @@ class PlainPPO:
 
 
 def before_ppo_update(loss, optimizer, data, ppo_cfg) -> int:
-    """``builders.ppo_update`` as it was before issue 11 (with its functional ``ClipPPOLoss``)."""
+    """``builders.ppo_update`` in its straightforward form (with a functional ``ClipPPOLoss``)."""
     with torch.no_grad():
         loss.value_estimator(data, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
     flat = data.reshape(-1)
@@ -257,7 +257,7 @@ class PlainSAC:
 
 
 def before_sac_update(loss, optimizer, target_updater, replay_buffer, sac_cfg, num_steps) -> int:
-    """``builders.sac_update`` as it was before issue 11 (Adam and the clip without foreach/fused)."""
+    """``builders.sac_update`` in its straightforward form (Adam and the clip without foreach/fused)."""
     params = list(loss.parameters())
     history = []
     for _ in range(num_steps):

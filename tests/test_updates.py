@@ -1,4 +1,4 @@
-"""The fast PPO and SAC updates compute what the straightforward ones did (issue 11)."""
+"""The fast PPO and SAC updates compute what the straightforward ones do."""
 from __future__ import annotations
 
 import copy
@@ -23,7 +23,7 @@ def _batch(actor, num_envs: int = 4, steps: int = 25):
 
 
 def _reference_ppo_update(loss, optimizer, data, cfg) -> dict[str, float]:
-    """The update as written before issue 11: one TensorDict gather per minibatch, a host sync per term."""
+    """The straightforward update: one TensorDict gather per minibatch, a host sync per term."""
     with torch.no_grad():
         loss.value_estimator(data, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
     flat = data.reshape(-1)

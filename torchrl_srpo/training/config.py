@@ -253,16 +253,13 @@ class TrainConfig:
         seed: seed of torch, the envs and the evaluation scenarios.
         device: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``.
         num_threads: torch intra-op threads (``torch.set_num_threads``); ``null`` keeps torch's
-            default. The networks are tiny: on a shared CPU extra threads mostly spin against
-            each other (gradient steps measured up to ~20x slower with 2 threads than with 1 on
-            a loaded 2-core machine).
+            default. The networks are tiny: on a shared CPU extra threads mostly wait for a
+            core, so the default is 1 (docs/benchmarks.md, "The second core").
         compile: PPO recipes (``ppo_srpo``, ``ppo``, ``rarl``): ``torch.compile`` the loss's
             forward and backward (:func:`~torchrl_srpo.training.builders.maybe_compile`). The
-            first gradient step then compiles, 40-80 s on a loaded 2-core CPU with inductor's
-            on-disk cache cold (~25 s warm), counted in the run's wall time; a compiled step
-            costs 0.5-0.8x an eager one, which did not pay off in the main job, cold or warm
-            (README "Training speed"). SAC recipes reject it: ``SACLoss`` recompiles for many
-            steps and a compiled step is no faster (``benchmarks/bench_updates.py --compile``).
+            first gradient step then compiles (tens of seconds, counted in the run's wall time),
+            which does not pay off in the main job (docs/benchmarks.md). SAC recipes reject it:
+            ``SACLoss`` recompiles for many steps and a compiled step is no faster.
         resume: a run directory to continue from its last checkpoint.
         print_config: print the resolved config and exit.
     """

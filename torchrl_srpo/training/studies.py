@@ -48,7 +48,7 @@ METHODS: dict[str, MethodSpec] = {
 
 def sensitivity_methods() -> dict[str, MethodSpec]:
     """PPO against PPO+SRPO at a decade either side of the default ``lambda`` (in reward and in
-    ``sigma_J`` units) and with each rank proxy: the issue's sensitivity grid."""
+    ``sigma_J`` units) and with each rank proxy: the sensitivity grid."""
     settings = {"ppo": METHODS["ppo"], "srpo": METHODS["srpo"]}
     for units in ("reward", "sigma"):
         for lam in (0.1, 1.0, 10.0):
@@ -95,7 +95,7 @@ STUDIES: dict[str, Study] = {
         # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
         # 50k frames: every method has settled on ending the episode within 2 steps by then (docs/results/)
         overrides=("env.num_envs=64", "collector.total_frames=50000"),
-        evaluation=("highway_episodes=50",),  # the issue's >= 50 highway-env episodes per policy and test env
+        evaluation=("highway_episodes=50",),  # >= 50 highway-env episodes per policy and test env
     ),
     "acc_sensitivity": Study(
         "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
