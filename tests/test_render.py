@@ -18,13 +18,12 @@ from torchrl_srpo.envs.highway import HighwayConfig, SRPOHighwayEnv
 from torchrl_srpo.envs.acc.oracle import oracle_return, policy_return, sample_scenarios
 from torchrl_srpo.eval.episode_plots import PANELS, plot_acc_episodes, scenario_episodes, write_acc_episode_figure
 from torchrl_srpo.eval.highway import evaluate_highway
+from torchrl_srpo.envs.highway.drawing import highway_road, render_highway_scene
 from torchrl_srpo.eval.render import (
     HighwayFrameRecorder,
     check_video_writer,
     count_video_frames,
-    highway_road,
     record_highway_episodes,
-    render_highway_scene,
 )
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders

@@ -1,5 +1,9 @@
 """Former import path of :mod:`torchrl_srpo.eval.highway` (kept so existing code keeps working)."""
-import importlib
-import sys
+from __future__ import annotations
 
-sys.modules[__name__] = importlib.import_module("torchrl_srpo.eval.highway")
+from torchrl_srpo.eval import highway as _module
+from torchrl_srpo.eval.highway import *  # noqa: F401,F403
+
+
+def __getattr__(name: str):
+    return getattr(_module, name)

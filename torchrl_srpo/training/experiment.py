@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
+import torch
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
@@ -114,6 +115,20 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
 def _argv_value(argv: Sequence[str], key: str) -> str | None:
     values = [item.split("=", 1)[1] for item in argv if item.startswith(f"{key}=")]
     return values[-1] if values else None
+
+
+def _check_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
+    """Refuses optimizer state whose tensors do not have their parameters' shapes.
+
+    ``Optimizer.load_state_dict`` matches state to parameters by position only; a fused or
+    foreach step on a wrongly shaped moment reads out of bounds instead of raising.
+    """
+    for group in optimizer.param_groups:
+        for index, param in enumerate(group["params"]):
+            for key, value in optimizer.state.get(param, {}).items():
+                if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape != param.shape:
+                    raise ValueError(f"optimizer state '{key}' of parameter {index} has shape {list(value.shape)}, "
+                                     f"the parameter {list(param.shape)}")
 
 
 class Experiment:
@@ -266,6 +281,8 @@ class Experiment:
                                       f"(it holds {sorted(states)})")
             try:
                 obj.load_state_dict(states[name])
+                if isinstance(obj, torch.optim.Optimizer):
+                    _check_optimizer_state(obj)
             except (RuntimeError, KeyError, ValueError) as err:
                 raise CheckpointError(f"checkpoint '{self.run.checkpoint_path}': state '{name}' does not fit: "
                                       f"{str(err).splitlines()[0]}") from None

@@ -91,8 +91,11 @@ def encode_checkpoint(payload: Mapping[str, Any]) -> bytes:
     return _MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body
 
 
-def read_checkpoint(path: str | Path) -> dict:
+def read_checkpoint(path: str | Path, *, upgrade: bool = True) -> dict:
     """Loads a checkpoint written by :meth:`RunDirectory.save_checkpoint`, checking its checksum.
+
+    One written by an earlier version of the package is handed back in today's format
+    (:func:`~torchrl_srpo.training.checkpoint_format.upgrade_checkpoint`; ``upgrade=False``: as stored).
 
     Raises:
         CheckpointError: one line naming the file: missing, truncated, or its bytes do not
@@ -127,6 +130,10 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"checkpoint '{path}' cannot be read: {str(err).splitlines()[0]}") from None
     if not isinstance(checkpoint, dict) or "state" not in checkpoint:
         raise CheckpointError(f"checkpoint '{path}' holds no training state")
+    if upgrade:
+        from torchrl_srpo.training.checkpoint_format import upgrade_checkpoint
+
+        upgrade_checkpoint(checkpoint)
     return checkpoint
 
 

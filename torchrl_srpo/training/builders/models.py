@@ -27,27 +27,15 @@ def _mlp(in_features: int, out_features: int, hidden_sizes, device) -> MLP:
 
 
 def _state_independent_gaussian(loc_net: nn.Module, action_dim: int, init_log_std: float) -> nn.Sequential:
-    """``obs -> (loc, scale)`` with a learned, state-independent log standard deviation (floored at e^-5)."""
-    net = nn.Sequential(
+    """``obs -> (loc, scale)`` with a learned, state-independent log standard deviation (floored at e^-5).
+
+    Checkpoints of the policy net written before it was built from tensordict's module load
+    through :mod:`torchrl_srpo.training.checkpoint_format`.
+    """
+    return nn.Sequential(
         loc_net,
         AddStateIndependentNormalScale(action_dim, scale_mapping="exp", scale_lb=math.exp(-5.0), init_value=init_log_std),
     )
-    net.register_load_state_dict_pre_hook(_rename_legacy_scale_keys)
-    return net
-
-
-def _rename_legacy_scale_keys(module, state_dict, prefix, *args) -> None:
-    """Reads checkpoints written before the scale became tensordict's ``AddStateIndependentNormalScale``.
-
-    Their policy net named the mean network ``loc_net`` and the parameter ``log_std``; the same
-    values are now ``0.*`` and ``1.state_independent_scale``.
-    """
-    for key in [key for key in state_dict if key.startswith(prefix)]:
-        rest = key[len(prefix):]
-        if rest == "log_std":
-            state_dict[prefix + "1.state_independent_scale"] = state_dict.pop(key)
-        elif rest.startswith("loc_net."):
-            state_dict[prefix + "0." + rest[len("loc_net."):]] = state_dict.pop(key)
 
 
 def _input_size(env: EnvBase, observation_key: NestedKey, encoder: nn.Module | None) -> int:
