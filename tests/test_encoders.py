@@ -74,5 +74,5 @@ def test_without_an_encoder_parameter_names_are_unchanged():
     """Runs saved before the encoder existed (ACC: always ``none``) load into today's networks."""
     env = BatchedHighwayEnv(HighwayConfig(), batch_size=2, seed=0)
     actor, critic = builders.make_ppo_actor_critic(env, PPOConfig(hidden_sizes=[16]))
-    assert any(name.startswith("module.0.module.loc_net.") for name in actor.state_dict())
+    assert any(name.startswith("module.0.module.0.") for name in actor.state_dict())
     assert "module.0.weight" in critic.state_dict()

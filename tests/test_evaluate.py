@@ -13,6 +13,7 @@ import pytest
 import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.eval.acc import ACCTestSuite
 from torchrl_srpo.modules.encoders import make_observation_encoder
@@ -90,7 +91,7 @@ def test_condition_subset_and_no_oracle(runs, tmp_path):
 
 
 def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
-    cfg = load_config(PPOTrainConfig, ROOT / "recipes" / "configs" / "ppo_srpo.yaml",
+    cfg = load_config(PPOTrainConfig, CONFIGS_DIR / "ppo_srpo.yaml",
                       ["env.name=highway", "env.num_envs=1", "env.highway.duration=2", "seed=3"])
     env = builders.make_env(cfg.env, seed=0, num_envs=1)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo, encoder=make_observation_encoder(cfg.env))

@@ -13,6 +13,7 @@ import sac_srpo
 from recipe_helpers import ROOT, TINY_COMMON, read_rows
 from test_transforms import flat_batch
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo import ACCEnv, ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, SACTrainConfig, load_config
 from torchrl_srpo.training.probes import OnPolicyProbes
@@ -156,7 +157,7 @@ def test_sac_recipe_with_probes_resumes_exactly(tmp_path):
 def test_probe_config_errors_name_the_key(schema, override, key):
     overrides = [override] if schema is PPOTrainConfig or "probe_episodes" in override else [override, *PROBE]
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        load_config(schema, ROOT / "recipes" / "configs" / ("sac_srpo.yaml" if schema is SACTrainConfig else "ppo_srpo.yaml"),
+        load_config(schema, CONFIGS_DIR / ("sac_srpo.yaml" if schema is SACTrainConfig else "ppo_srpo.yaml"),
                     overrides)
 
 

@@ -14,6 +14,7 @@ import pytest
 import ppo_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
 from torchrl_srpo.training.run import read_checkpoint
 
@@ -198,4 +199,4 @@ def test_sac_refuses_the_advantage_proxy():
     from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
 
     with pytest.raises(ConfigError, match="srpo.proxy.*SAC does not estimate"):
-        load_config(SACTrainConfig, ROOT / "recipes" / "configs" / "sac_srpo.yaml", ["srpo.proxy=advantage"])
+        load_config(SACTrainConfig, CONFIGS_DIR / "sac_srpo.yaml", ["srpo.proxy=advantage"])

@@ -11,6 +11,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 import rarl
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config
 from torchrl_srpo.training.reporting import evaluate_against_adversary
@@ -75,7 +76,7 @@ def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeyp
 
 
 def test_adversary_writes_its_own_keys_and_disturbs_the_lead():
-    cfg = load_config(RARLTrainConfig, ROOT / "recipes" / "configs" / "rarl.yaml", TINY)
+    cfg = load_config(RARLTrainConfig, CONFIGS_DIR / "rarl.yaml", TINY)
     env = builders.make_adversary_env(builders.make_env(cfg.env, seed=0), cfg.env, cfg.rarl)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo)
     adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl)
@@ -87,7 +88,7 @@ def test_adversary_writes_its_own_keys_and_disturbs_the_lead():
     torch.testing.assert_close(td["next", *keys.reward], -td["next", "reward"])
 
     with torch.no_grad():  # an adversary that always brakes the lead as hard as it may
-        adversary.module[0].module.loc_net[-1].bias.fill_(-10.0)
+        adversary.module[0].module[0][-1].bias.fill_(-10.0)
     lead_speeds = []
     for policy in (actor, TensorDictSequential(actor, adversary)):
         env.set_seed(0)

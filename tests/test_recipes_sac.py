@@ -10,6 +10,7 @@ import torch
 import sac_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
 from torchrl_srpo.training.run import read_checkpoint
@@ -50,7 +51,7 @@ def test_sac_baseline_has_no_shaping(tmp_path):
 
 
 def _tiny_sac_pieces(lam: float):
-    cfg = load_config(SACTrainConfig, ROOT / "recipes" / "configs" / "sac_srpo.yaml", TINY + [f"srpo.lam={lam}"])
+    cfg = load_config(SACTrainConfig, CONFIGS_DIR / "sac_srpo.yaml", TINY + [f"srpo.lam={lam}"])
     env = builders.make_env(cfg.env, seed=0)
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac)
     shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)

@@ -39,11 +39,11 @@ def test_study_methods_use_registered_recipes():
 
 
 def test_recipes_do_not_import_each_other():
-    """Training recipes import no recipe; the study trains each recipe as its own process and only
-    reuses the evaluation tool (``evaluate``: its tables and drawings) in-process."""
+    """No recipe imports another: the study trains each recipe as its own process and scores the runs
+    with the library behind ``recipes/evaluate.py`` (:mod:`torchrl_srpo.studies.evaluation`)."""
     scripts = {path.stem for path in RECIPES_DIR.glob("*.py")}
     imports = {path.stem: imported_modules(path) & scripts for path in RECIPES_DIR.glob("*.py")}
-    assert imports == {name: ({"evaluate"} if name == "study" else set()) for name in scripts}
+    assert imports == {name: set() for name in scripts}
 
 
 def test_eval_does_not_import_training():

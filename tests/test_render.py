@@ -12,6 +12,7 @@ from PIL import Image
 import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
+from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.envs.acc.dynamics import ACCConfig
 from torchrl_srpo.envs.highway import HighwayConfig, SRPOHighwayEnv
@@ -149,7 +150,7 @@ def acc_run(tmp_path_factory):
 
 
 def highway_run(path):
-    cfg = load_config(PPOTrainConfig, ROOT / "recipes" / "configs" / "ppo_srpo.yaml",
+    cfg = load_config(PPOTrainConfig, CONFIGS_DIR / "ppo_srpo.yaml",
                       ["env.name=highway", "env.num_envs=1", "env.highway.duration=2",
                        "env.highway.simulation_frequency=5", "env.highway.vehicles_count=3"])
     env = builders.make_env(cfg.env, seed=0, num_envs=1)

@@ -72,9 +72,9 @@ def test_ppo_update_matches_the_minibatch_loop_it_replaces(fused):
         torch.testing.assert_close(new, old, **tolerance)
     for key, value in expected.items():
         assert stats[key] == pytest.approx(value, rel=1e-3, abs=1e-5), key
-    before = copy.deepcopy(actor.module[0].module.loc_net[0].weight)
+    before = copy.deepcopy(actor.module[0].module[0][0].weight)
     builders.ppo_update(loss, optimizer, data.clone(), PPO_CFG)
-    assert not torch.equal(before, actor.module[0].module.loc_net[0].weight)  # the update moves the policy
+    assert not torch.equal(before, actor.module[0].module[0][0].weight)  # the update moves the policy
 
 
 def test_ppo_minibatches_hold_only_what_the_loss_reads():
@@ -180,7 +180,7 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
     actor, critic = builders.make_ppo_actor_critic(env, PPO_CFG)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sampled actions, as a collector's
         data = env.rollout(25, actor, break_when_any_done=False)
-        actor.module[0].module.loc_net[-1].bias.add_(0.3)  # a policy that moved since: ratios != 1, some clipped
+        actor.module[0].module[0][-1].bias.add_(0.3)  # a policy that moved since: ratios != 1, some clipped
     loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
     updates._estimate_advantage(loss, data)
     minibatch = data.reshape(-1)[:64]
