@@ -1,7 +1,7 @@
 """SRPO as TorchRL transforms: the self-reflection score, rank credit assignment, probe-score shaping, bounds shaping."""
 from __future__ import annotations
 
-from torchrl_srpo.transforms._base import TrajectoryBatchTransform
+from torchrl_srpo.transforms._base import TensorKeysTransform, TrajectoryBatchTransform
 from torchrl_srpo.transforms.segments import TrajectorySegments, segment_batch
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
 from torchrl_srpo.transforms.advantage import AdvantageEstimate
@@ -18,6 +18,7 @@ __all__ = [
     "RankCreditAssignment",
     "ReturnReference",
     "SelfReflectionScore",
+    "TensorKeysTransform",
     "TrajectoryBatchTransform",
     "TrajectorySegments",
     "average_ranks",

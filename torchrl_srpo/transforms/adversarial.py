@@ -7,20 +7,22 @@ adversary's reward, so both players train with stock TorchRL losses.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Transform
+
+from torchrl_srpo.transforms._base import TensorKeysTransform
 
 __all__ = ["AdversarialPerturbation"]
 
 PerturbationMode = Literal["lead", "action"]
 
 
-class AdversarialPerturbation(Transform):
+class AdversarialPerturbation(TensorKeysTransform):
     """Injects an adversary's action as a bounded disturbance and pays it ``-reward``.
 
     The adversary's action ``u`` lives in ``[-1, 1]`` (declared in the state spec, so the
@@ -36,6 +38,10 @@ class AdversarialPerturbation(Transform):
     transform does nothing (evaluation without an adversary). The adversary's reward
     ``-reward`` is written under ``adversary_reward_key`` (an observation entry, so
     ``env.reward_key`` still names the protagonist's unchanged reward).
+
+    Its keys are set as a torchrl loss's are, with :meth:`set_keys` (the names are the fields of
+    ``_AcceptedKeys``; in an env, its specs are then recomputed); the key arguments below do the
+    same at construction.
 
     Args:
         bound: Largest disturbance magnitude (m/s^2 in ``"lead"`` mode, action units in
@@ -55,7 +61,38 @@ class AdversarialPerturbation(Transform):
         >>> td = env.rollout(3)
         >>> td["next", "adversary", "reward"].shape
         torch.Size([4, 3, 1])
+        >>> foe = AdversarialPerturbation(bound=1.0).set_keys(adversary_reward=("foe", "reward"))
+        >>> TransformedEnv(ACCEnv(batch_size=4, seed=0), foe).rollout(3)["next", "foe", "reward"].shape
+        torch.Size([4, 3, 1])
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using ``.set_keys(key_name=key_value)``
+        and their default values.
+
+        Attributes:
+            adversary_action (NestedKey): where the adversary's policy writes ``u``.
+                Defaults to ``("adversary", "action")``.
+            adversary_reward (NestedKey): where the adversary's reward is written (under
+                ``"next"``). Defaults to ``("adversary", "reward")``.
+            action (NestedKey): the protagonist's action. Defaults to ``"action"``.
+            reward (NestedKey): the protagonist's reward. Defaults to ``"reward"``.
+            lead_disturbance (NestedKey): input key of the lead disturbance in ``"lead"`` mode
+                (``None``: the base env's ``lead_disturbance_key``). Defaults to ``None``.
+        """
+
+        adversary_action: NestedKey = ("adversary", "action")
+        adversary_reward: NestedKey = ("adversary", "reward")
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        lead_disturbance: NestedKey | None = None
+
+    _in_key_fields = ("reward",)
+    _out_key_fields = ("adversary_reward",)
+    _optional_key_fields = frozenset({"lead_disturbance"})
 
     def __init__(
         self,
@@ -72,23 +109,45 @@ class AdversarialPerturbation(Transform):
             raise ValueError(f"AdversarialPerturbation bound must be > 0, got {bound!r}")
         if mode not in ("lead", "action"):
             raise ValueError(f"AdversarialPerturbation mode must be 'lead' or 'action', got {mode!r}")
-        super().__init__(in_keys=[reward_key], out_keys=[adversary_reward_key])
+        super().__init__()
         self.bound = float(bound)
         self.mode = mode
-        self.adversary_action_key = adversary_action_key
-        self.adversary_reward_key = adversary_reward_key
-        self.action_key = action_key
-        self.reward_key = reward_key
-        self._lead_disturbance_key = lead_disturbance_key
         # Filled when the container computes its specs; used to build zeros on reset.
         self._adversary_spec: Bounded | None = None
         self._adversary_reward_spec: Unbounded | None = None
+        self._init_tensor_keys(
+            adversary_action=adversary_action_key, adversary_reward=adversary_reward_key, action=action_key,
+            reward=reward_key, lead_disturbance=lead_disturbance_key,
+        )
+
+    def _set_in_keys(self) -> None:
+        super()._set_in_keys()
+        # Keys changed in an env: its cached specs (which declare the adversary's entries) are stale.
+        container = self.container if "_container" in self.__dict__ else None
+        if container is not None:
+            container.empty_cache()
+
+    @property
+    def adversary_action_key(self) -> NestedKey:
+        return self.tensor_keys.adversary_action
+
+    @property
+    def adversary_reward_key(self) -> NestedKey:
+        return self.tensor_keys.adversary_reward
+
+    @property
+    def action_key(self) -> NestedKey:
+        return self.tensor_keys.action
+
+    @property
+    def reward_key(self) -> NestedKey:
+        return self.tensor_keys.reward
 
     @property
     def lead_disturbance_key(self) -> NestedKey:
         """The base env's input key for the lead disturbance (``"lead"`` mode)."""
-        if self._lead_disturbance_key is not None:
-            return self._lead_disturbance_key
+        if self.tensor_keys.lead_disturbance is not None:
+            return self.tensor_keys.lead_disturbance
         parent = self.parent
         base_env = getattr(parent, "base_env", parent)
         key = getattr(base_env, "lead_disturbance_key", None)

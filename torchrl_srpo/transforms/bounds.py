@@ -1,6 +1,7 @@
 """The policy-invariant, bounds-based SRPO shaping (paper Sec. V-A, Eqs. 10-11)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -38,6 +39,9 @@ class BoundsShaping(TrajectoryBatchTransform):
     ``J(pi)`` is the batch mean of the complete trajectories' discounted returns unless
     ``policy_return`` is given; ``c`` is ``reference_return`` or ``reference.j_ref``.
 
+    Its keys are set as a torchrl loss's are, with :meth:`set_keys` (the names are the fields of
+    ``_AcceptedKeys``); the key arguments below do the same at construction.
+
     Args:
         r_min: lower bound of the per-step reward.
         r_max: upper bound of the per-step reward (> r_min).
@@ -64,7 +68,34 @@ class BoundsShaping(TrajectoryBatchTransform):
         ...                   horizon="episode")
         >>> t(td)["next", "shaped_reward"].squeeze(-1)  # J = 1, Delta = 0.5, b_min = 0
         tensor([1.5000, 0.0000])
+        >>> t.set_keys(shaped_reward=("next", "bounded"))(td)["next", "bounded"].squeeze(-1)
+        tensor([1.5000, 0.0000])
     """
+
+    @dataclass
+    class _AcceptedKeys(TrajectoryBatchTransform._AcceptedKeys):
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using ``.set_keys(key_name=key_value)``
+        and their default values.
+
+        Attributes:
+            reward (NestedKey): the environment's per-step reward. Defaults to ``("next", "reward")``.
+            shaped_reward (NestedKey): where the shaped reward is written.
+                Defaults to ``("next", "shaped_reward")``.
+            done (sequence of NestedKey): the keys marking the last step of a trajectory.
+                Defaults to ``(("next", "done"), ("next", "truncated"))``.
+            traj_ids (NestedKey): per-step trajectory ids, used when present (``None``: not read).
+                Defaults to ``("collector", "traj_ids")``.
+            mask (NestedKey): valid-step mask of padded trajectory batches (``None``: not read).
+                Defaults to ``("collector", "mask")``.
+        """
+
+        reward: NestedKey = ("next", "reward")
+        shaped_reward: NestedKey = ("next", "shaped_reward")
+
+    _in_key_fields = ("reward",)
+    _out_key_fields = ("shaped_reward",)
 
     def __init__(
         self,
@@ -96,9 +127,11 @@ class BoundsShaping(TrajectoryBatchTransform):
             )
         if reference is None and reference_return is None:
             raise ValueError("BoundsShaping: pass reference (exposing j_ref) or reference_return.")
-        in_keys = list(in_keys) if in_keys is not None else [("next", "reward")]
-        out_keys = list(out_keys) if out_keys is not None else [("next", "shaped_reward")]
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        super().__init__()
+        self._init_tensor_keys(
+            **self._listed_keys(in_keys=(self._in_key_fields, in_keys), out_keys=(self._out_key_fields, out_keys)),
+            done=done_keys, traj_ids=traj_key, mask=mask_key,
+        )
         self.r_min, self.r_max = float(r_min), float(r_max)
         self.lam = float(lam)
         self.gamma = float(gamma)
@@ -107,10 +140,17 @@ class BoundsShaping(TrajectoryBatchTransform):
         self.policy_return = policy_return
         self.horizon = horizon
         self.check_bounds = check_bounds
-        self._set_trajectory_keys(done_keys, traj_key, mask_key)
+
+    @property
+    def reward_key(self) -> NestedKey:
+        return self.tensor_keys.reward
+
+    @property
+    def shaped_reward_key(self) -> NestedKey:
+        return self.tensor_keys.shaped_reward
 
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
-        reward_key, shaped_key = self.in_keys[0], self.out_keys[0]
+        reward_key, shaped_key = self.reward_key, self.shaped_reward_key
         rewards = read_step_tensor(tensordict, reward_key)
         if self.check_bounds and ((rewards < self.r_min).any() or (rewards > self.r_max).any()):
             raise ValueError(

@@ -1,6 +1,7 @@
 """Off-policy SRPO with on-policy probe scoring (paper Sec. IV-A, practical note ii)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -48,6 +49,9 @@ class ProbeScoreShaping(CreditShapingTransform):
     and does not go stale. The price: one score for all replayed data, localised within each
     trajectory by its ranks only.
 
+    Its keys are set as a torchrl loss's are, with :meth:`set_keys` (the names are the fields of
+    ``_AcceptedKeys``); the key arguments below do the same at construction.
+
     Args:
         lam: the reflection coefficient ``lambda >= 0``.
         proxy: what orders the steps at write time: ``"reward"`` (default) or
@@ -91,7 +95,54 @@ class ProbeScoreShaping(CreditShapingTransform):
         >>> shaping.observe_probe(score(batch([1.0, 0.5])))  # probe return 1.5: g = 1.5
         >>> (rb[:]["next", "shaped_reward"] - rb[:]["next", "reward"]).squeeze(-1)
         tensor([0.2500, 0.7500, 0.5000])
+
+        Writing the shaped reward to ``("next", "my_reward")`` and reading probes scored into ``"g"``:
+
+        >>> shaping = ProbeScoreShaping(lam=1.0).set_keys(shaped_reward=("next", "my_reward"), score="g")
+        >>> shaping.out_keys, shaping.probe_keys
+        (['srpo_weight_pos', 'srpo_weight_neg', ('next', 'my_reward')], ['g', 'srpo_valid'])
     """
+
+    @dataclass
+    class _AcceptedKeys(CreditShapingTransform._AcceptedKeys):
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using ``.set_keys(key_name=key_value)``
+        and their default values.
+
+        Attributes:
+            reward (NestedKey): the stored per-step reward. Defaults to ``("next", "reward")``.
+            positive_weight (NestedKey): where the write pass stores ``w+``.
+                Defaults to ``"srpo_weight_pos"``.
+            negative_weight (NestedKey): where the write pass stores ``w-``.
+                Defaults to ``"srpo_weight_neg"``.
+            shaped_reward (NestedKey): where the sample pass writes ``r + lam * g_probe * w``.
+                Defaults to ``("next", "shaped_reward")``.
+            score (NestedKey): the score of a probe batch (read by :meth:`observe_probe`).
+                Defaults to ``"srpo_score"``.
+            valid (NestedKey): the complete-trajectory flag of a probe batch.
+                Defaults to ``"srpo_valid"``.
+            is_init (NestedKey): InitTracker's episode-start flag, used when present
+                (``None``: not read). Defaults to ``"is_init"``.
+            done (sequence of NestedKey): the keys marking the last step of a trajectory.
+                Defaults to ``(("next", "done"), ("next", "truncated"))``.
+            traj_ids (NestedKey): per-step trajectory ids, used when present (``None``: not read).
+                Defaults to ``("collector", "traj_ids")``.
+            mask (NestedKey): valid-step mask of padded trajectory batches (``None``: not read).
+                Defaults to ``("collector", "mask")``.
+        """
+
+        reward: NestedKey = ("next", "reward")
+        positive_weight: NestedKey = "srpo_weight_pos"
+        negative_weight: NestedKey = "srpo_weight_neg"
+        shaped_reward: NestedKey = ("next", "shaped_reward")
+        score: NestedKey = "srpo_score"
+        valid: NestedKey = "srpo_valid"
+        is_init: NestedKey | None = "is_init"
+
+    _in_key_fields = ("reward",)
+    _out_key_fields = ("positive_weight", "negative_weight", "shaped_reward")
+    _optional_key_fields = CreditShapingTransform._optional_key_fields | {"is_init"}
 
     def __init__(
         self,
@@ -117,42 +168,41 @@ class ProbeScoreShaping(CreditShapingTransform):
                 f"{name}: proxy must be one of {PROBE_PROXIES} (no advantage exists when data is written), "
                 f"got proxy={proxy!r}."
             )
-        in_keys = list(in_keys) if in_keys is not None else [("next", "reward")]
-        out_keys = (
-            list(out_keys) if out_keys is not None
-            else ["srpo_weight_pos", "srpo_weight_neg", ("next", "shaped_reward")]
-        )
-        probe_keys = list(probe_keys) if probe_keys is not None else ["srpo_score", "srpo_valid"]
-        if len(in_keys) != 1 or len(out_keys) != 3 or len(probe_keys) != 2:
-            raise ValueError(
-                f"{name}: in_keys must be [reward_key], out_keys [positive_weight_key, negative_weight_key, "
-                f"shaped_reward_key] and probe_keys [score_key, valid_key]; got in_keys={in_keys}, "
-                f"out_keys={out_keys}, probe_keys={probe_keys}."
-            )
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        super().__init__()
         self._set_credit_options(lam=lam, proxy=proxy, proxies=PROBE_PROXIES, credit=credit, power=power,
                                  gamma=gamma, max_shaping=max_shaping, lam_scale=lam_scale)
-        self._set_trajectory_keys(done_keys, traj_key, mask_key)
-        self.probe_keys = probe_keys
-        self.init_key = init_key
+        self._init_tensor_keys(
+            **self._listed_keys(in_keys=(self._in_key_fields, in_keys), out_keys=(self._out_key_fields, out_keys),
+                                probe_keys=(("score", "valid"), probe_keys)),
+            done=done_keys, traj_ids=traj_key, mask=mask_key, is_init=init_key,
+        )
         self.register_buffer("probe_score", torch.zeros((), dtype=torch.float64))
         self.register_buffer("num_probes", torch.zeros((), dtype=torch.long))
 
     @property
     def reward_key(self) -> NestedKey:
-        return self.in_keys[0]
+        return self.tensor_keys.reward
 
     @property
     def positive_weight_key(self) -> NestedKey:
-        return self.out_keys[0]
+        return self.tensor_keys.positive_weight
 
     @property
     def negative_weight_key(self) -> NestedKey:
-        return self.out_keys[1]
+        return self.tensor_keys.negative_weight
 
     @property
     def shaped_reward_key(self) -> NestedKey:
-        return self.out_keys[2]
+        return self.tensor_keys.shaped_reward
+
+    @property
+    def probe_keys(self) -> list[NestedKey]:
+        """``[score_key, valid_key]`` of a scored probe batch."""
+        return [self.tensor_keys.score, self.tensor_keys.valid]
+
+    @property
+    def init_key(self) -> NestedKey | None:
+        return self.tensor_keys.is_init
 
     @torch.no_grad()
     def observe_probe(self, probe: TensorDictBase) -> None:

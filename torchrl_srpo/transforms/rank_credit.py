@@ -1,6 +1,7 @@
 """Rank-based step-level credit assignment of SRPO (paper Sec. IV-B, Eqs. 5-9)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -245,6 +246,10 @@ class RankCreditAssignment(CreditShapingTransform):
     Steps whose ``valid`` entry is ``False`` (trajectories cut by the batch, see
     :class:`SelfReflectionScore`) get weight 0 and keep their raw reward.
 
+    Its keys are set as the loss's are, with :meth:`set_keys` (the names are the fields of
+    ``_AcceptedKeys``), e.g. ``credit.set_keys(shaped_reward=("next", "my_reward"))``; the key
+    arguments below do the same at construction.
+
     Args:
         lam: the reflection coefficient ``lambda >= 0``.
         proxy: what orders the steps: ``"reward"`` (default), ``"return_to_go"``
@@ -302,6 +307,14 @@ class RankCreditAssignment(CreditShapingTransform):
         >>> td["next", "shaped_reward"].squeeze(-1)
         tensor([0.2500, 2.7500, 1.5000])
 
+        The same, written to ``("next", "my_reward")``:
+
+        >>> credit = RankCreditAssignment(lam=1.0).set_keys(shaped_reward=("next", "my_reward"))
+        >>> credit(td)["next", "my_reward"].squeeze(-1)
+        tensor([0.2500, 2.7500, 1.5000])
+        >>> credit.out_keys
+        ['srpo_weight', ('next', 'my_reward')]
+
         Clipped to ``c = 0.5`` times the running advantage magnitude (here ``mean |A| = 1``):
 
         >>> credit = RankCreditAssignment(lam=1.0, max_shaping_advantage_multiple=0.5)
@@ -310,6 +323,42 @@ class RankCreditAssignment(CreditShapingTransform):
         >>> (td["next", "shaped_reward"] - td["next", "reward"]).squeeze(-1)
         tensor([0.2500, 0.5000, 0.5000])
     """
+
+    @dataclass
+    class _AcceptedKeys(CreditShapingTransform._AcceptedKeys):
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using ``.set_keys(key_name=key_value)``
+        and their default values.
+
+        Attributes:
+            reward (NestedKey): the environment's per-step reward. Defaults to ``("next", "reward")``.
+            score (NestedKey): the self-reflection score ``g`` of each step's trajectory.
+                Defaults to ``"srpo_score"``.
+            valid (NestedKey): the complete-trajectory flag; a missing entry means all steps are
+                valid. Defaults to ``"srpo_valid"``.
+            weight (NestedKey): where the step weights ``w`` are written. Defaults to ``"srpo_weight"``.
+            shaped_reward (NestedKey): where ``r + lam * g * w`` is written.
+                Defaults to ``("next", "shaped_reward")``.
+            advantage (NestedKey): the advantage read by ``proxy="advantage"`` and by the relative
+                clip. Defaults to ``"advantage"``.
+            done (sequence of NestedKey): the keys marking the last step of a trajectory.
+                Defaults to ``(("next", "done"), ("next", "truncated"))``.
+            traj_ids (NestedKey): per-step trajectory ids, used when present (``None``: not read).
+                Defaults to ``("collector", "traj_ids")``.
+            mask (NestedKey): valid-step mask of padded trajectory batches (``None``: not read).
+                Defaults to ``("collector", "mask")``.
+        """
+
+        reward: NestedKey = ("next", "reward")
+        score: NestedKey = "srpo_score"
+        valid: NestedKey = "srpo_valid"
+        weight: NestedKey = "srpo_weight"
+        shaped_reward: NestedKey = ("next", "shaped_reward")
+        advantage: NestedKey = "advantage"
+
+    _in_key_fields = ("reward", "score", "valid")
+    _out_key_fields = ("weight", "shaped_reward")
 
     def __init__(
         self,
@@ -339,14 +388,11 @@ class RankCreditAssignment(CreditShapingTransform):
             raise ValueError(
                 f"RankCreditAssignment: advantage_scale_beta must be in [0, 1), got {advantage_scale_beta}."
             )
-        in_keys = list(in_keys) if in_keys is not None else [("next", "reward"), "srpo_score", "srpo_valid"]
-        out_keys = list(out_keys) if out_keys is not None else ["srpo_weight", ("next", "shaped_reward")]
-        if len(in_keys) != 3 or len(out_keys) != 2:
-            raise ValueError(
-                "RankCreditAssignment: in_keys must be [reward_key, score_key, valid_key] and out_keys "
-                f"[weight_key, shaped_reward_key]; got in_keys={in_keys}, out_keys={out_keys}."
-            )
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        super().__init__()
+        self._init_tensor_keys(
+            **self._listed_keys(in_keys=(self._in_key_fields, in_keys), out_keys=(self._out_key_fields, out_keys)),
+            advantage=advantage_key, done=done_keys, traj_ids=traj_key, mask=mask_key,
+        )
         self._set_credit_options(lam=lam, proxy=proxy, proxies=PROXIES, credit=credit, power=power, gamma=gamma,
                                  max_shaping=max_shaping, lam_scale=lam_scale)
         self.max_shaping_advantage_multiple = (
@@ -359,28 +405,30 @@ class RankCreditAssignment(CreditShapingTransform):
         self.register_buffer("advantage_scale_count", torch.zeros((), dtype=torch.long))
         self.register_buffer("reward_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("reward_scale_count", torch.zeros((), dtype=torch.long))
-        self.advantage_key = advantage_key
-        self._set_trajectory_keys(done_keys, traj_key, mask_key)
 
     @property
     def reward_key(self) -> NestedKey:
-        return self.in_keys[0]
+        return self.tensor_keys.reward
 
     @property
     def score_key(self) -> NestedKey:
-        return self.in_keys[1]
+        return self.tensor_keys.score
 
     @property
     def valid_key(self) -> NestedKey:
-        return self.in_keys[2]
+        return self.tensor_keys.valid
 
     @property
     def weight_key(self) -> NestedKey:
-        return self.out_keys[0]
+        return self.tensor_keys.weight
 
     @property
     def shaped_reward_key(self) -> NestedKey:
-        return self.out_keys[1]
+        return self.tensor_keys.shaped_reward
+
+    @property
+    def advantage_key(self) -> NestedKey:
+        return self.tensor_keys.advantage
 
     @staticmethod
     @torch.no_grad()

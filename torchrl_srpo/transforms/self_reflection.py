@@ -1,6 +1,7 @@
 """The self-reflection score of SRPO (paper Sec. IV-A, Eqs. 2-4)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, Sequence, runtime_checkable
 
 import torch
@@ -60,6 +61,9 @@ class SelfReflectionScore(TrajectoryBatchTransform):
     paper prescribes. The transform does not update them unless ``update_reference=True``; if the
     reference reports ``initialized=False`` it is initialised from this batch's returns first.
 
+    Its keys are set as a torchrl loss's are, with :meth:`set_keys` (the names are the fields of
+    ``_AcceptedKeys``); the key arguments below do the same at construction.
+
     Args:
         reference: any object exposing ``j_ref`` and ``sigma_j`` (see :class:`ReturnReference`).
         gamma: discount factor of Eq. 2.
@@ -90,7 +94,52 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         >>> td = TensorDict({"next": {"reward": reward, "done": done}}, batch_size=[1, 4])
         >>> score(td)["srpo_score"].squeeze(-1)
         tensor([[ 2.,  2., -1., -1.]])
+
+        Reading the reward from ``("next", "cost")`` and writing the score to ``"g"``:
+
+        >>> score = SelfReflectionScore(ref, gamma=1.0).set_keys(reward=("next", "cost"), score="g")
+        >>> td = TensorDict({"next": {"cost": reward, "done": done}}, batch_size=[1, 4])
+        >>> score(td)["g"].squeeze(-1)
+        tensor([[ 2.,  2., -1., -1.]])
+        >>> score.in_keys, score.out_keys
+        ([('next', 'cost')], ['srpo_return', 'g', 'srpo_valid'])
     """
+
+    @dataclass
+    class _AcceptedKeys(TrajectoryBatchTransform._AcceptedKeys):
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using ``.set_keys(key_name=key_value)``
+        and their default values.
+
+        Attributes:
+            reward (NestedKey): the per-step reward that is discounted into ``G``.
+                Defaults to ``("next", "reward")``.
+            discounted_return (NestedKey): where the trajectory's return ``G`` is written.
+                Defaults to ``"srpo_return"``.
+            score (NestedKey): where the self-reflection score ``g`` is written.
+                Defaults to ``"srpo_score"``.
+            valid (NestedKey): where the complete-trajectory flag is written.
+                Defaults to ``"srpo_valid"``.
+            is_init (NestedKey): InitTracker's episode-start flag, used when present
+                (``None``: not read). Defaults to ``"is_init"``.
+            done (sequence of NestedKey): the keys marking the last step of a trajectory.
+                Defaults to ``(("next", "done"), ("next", "truncated"))``.
+            traj_ids (NestedKey): per-step trajectory ids, used when present (``None``: not read).
+                Defaults to ``("collector", "traj_ids")``.
+            mask (NestedKey): valid-step mask of padded trajectory batches (``None``: not read).
+                Defaults to ``("collector", "mask")``.
+        """
+
+        reward: NestedKey = ("next", "reward")
+        discounted_return: NestedKey = "srpo_return"
+        score: NestedKey = "srpo_score"
+        valid: NestedKey = "srpo_valid"
+        is_init: NestedKey | None = "is_init"
+
+    _in_key_fields = ("reward",)
+    _out_key_fields = ("discounted_return", "score", "valid")
+    _optional_key_fields = TrajectoryBatchTransform._optional_key_fields | {"is_init"}
 
     def __init__(
         self,
@@ -120,24 +169,17 @@ class SelfReflectionScore(TrajectoryBatchTransform):
                     f"SelfReflectionScore: reference {type(reference).__name__} has no attribute "
                     f"{name!r}; pass a ReferencePolicy or an object exposing j_ref and sigma_j."
                 )
-        in_keys = list(in_keys) if in_keys is not None else [("next", "reward")]
-        out_keys = (
-            list(out_keys) if out_keys is not None else ["srpo_return", "srpo_score", "srpo_valid"]
+        super().__init__()
+        self._init_tensor_keys(
+            **self._listed_keys(in_keys=(self._in_key_fields, in_keys), out_keys=(self._out_key_fields, out_keys)),
+            done=done_keys, traj_ids=traj_key, mask=mask_key, is_init=init_key,
         )
-        if len(in_keys) != 1 or len(out_keys) != 3:
-            raise ValueError(
-                "SelfReflectionScore: in_keys must be [reward_key] and out_keys "
-                f"[return_key, score_key, valid_key]; got in_keys={in_keys}, out_keys={out_keys}."
-            )
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
         # Not a module attribute: a ReferencePolicy is an nn.Module and must not be registered
         # (and checkpointed) twice.
         self.__dict__["reference"] = reference
         self.gamma = float(gamma)
         self.g_max = float(g_max)
         self.eps = float(eps)
-        self._set_trajectory_keys(done_keys, traj_key, mask_key)
-        self.init_key = init_key
         self.update_reference = update_reference
         self.track_open_trajectories = track_open_trajectories
         self.last_returns: torch.Tensor | None = None
@@ -145,19 +187,23 @@ class SelfReflectionScore(TrajectoryBatchTransform):
 
     @property
     def reward_key(self) -> NestedKey:
-        return self.in_keys[0]
+        return self.tensor_keys.reward
 
     @property
     def return_key(self) -> NestedKey:
-        return self.out_keys[0]
+        return self.tensor_keys.discounted_return
 
     @property
     def score_key(self) -> NestedKey:
-        return self.out_keys[1]
+        return self.tensor_keys.score
 
     @property
     def valid_key(self) -> NestedKey:
-        return self.out_keys[2]
+        return self.tensor_keys.valid
+
+    @property
+    def init_key(self) -> NestedKey | None:
+        return self.tensor_keys.is_init
 
     def reset_trajectory_memory(self) -> None:
         """Forgets the trajectories left open by the previous batch."""

@@ -76,8 +76,7 @@ def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, *, critic: nn.Modul
             **_credit_arguments(srpo_cfg, reference, gamma),
             max_shaping_advantage_multiple=srpo_cfg.max_shaping_advantage_multiple,
             advantage_scale_beta=srpo_cfg.advantage_scale_beta,
-            out_keys=["srpo_weight", ("next", SHAPED_REWARD_KEY)],
-        ),
+        ).set_keys(shaped_reward=("next", SHAPED_REWARD_KEY)),
     )
     return shaping, reference
 
@@ -95,8 +94,7 @@ def make_probe_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
         return None, None, None
     reference = _make_reference(srpo_cfg, actor, gamma)
     score = _make_score(srpo_cfg, reference, gamma)
-    shaping = ProbeScoreShaping(
-        **_credit_arguments(srpo_cfg, reference, gamma),
-        out_keys=["srpo_weight_pos", "srpo_weight_neg", ("next", SHAPED_REWARD_KEY)],
+    shaping = ProbeScoreShaping(**_credit_arguments(srpo_cfg, reference, gamma)).set_keys(
+        shaped_reward=("next", SHAPED_REWARD_KEY)
     )
     return score, shaping, reference
