@@ -255,6 +255,7 @@ def fresh_kernel_cache():
     frame_kernel.load_kernel.cache_clear()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lanes", _lanes_available() or [pytest.param(8, marks=pytest.mark.skip("no AVX2/AVX-512"))])
 @pytest.mark.parametrize("adversarial", [False, True])
 def test_every_simd_width_matches_the_scalar_path_and_torch(lanes, adversarial, monkeypatch, fresh_kernel_cache):
@@ -293,6 +294,7 @@ def test_simd_width_follows_the_cpu_flags_and_the_switch(monkeypatch):
         frame_kernel.build_flags(16)
 
 
+@pytest.mark.slow
 def test_a_failing_simd_build_falls_back_to_the_scalar_kernel(monkeypatch, tmp_path, fresh_kernel_cache):
     monkeypatch.setenv("TORCHRL_SRPO_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset({"avx2"}))
@@ -302,6 +304,7 @@ def test_a_failing_simd_build_falls_back_to_the_scalar_kernel(monkeypatch, tmp_p
     assert kernel.highway_simd_lanes() == 1
 
 
+@pytest.mark.slow
 def test_a_cpu_without_simd_gets_the_scalar_kernel(monkeypatch, fresh_kernel_cache):
     monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset({"sse2"}))
     assert frame_kernel.load_kernel().highway_simd_lanes() == 1
@@ -335,6 +338,7 @@ def test_missing_compiler_refuses_cpp_and_auto_falls_back_with_a_warning(no_comp
     env.rollout(2, break_when_any_done=False)
 
 
+@pytest.mark.slow
 def test_concurrent_builds_are_atomic(tmp_path):
     """Several processes building into an empty cache at once all load a whole library."""
     cache = tmp_path / "cache"

@@ -54,6 +54,7 @@ def test_eval_does_not_import_training():
     assert result.stdout.strip() == "False", result.stderr
 
 
+@pytest.mark.slow
 def test_baseline_commands_run_their_recipe():
     result = subprocess.run([sys.executable, str(RECIPES_DIR / "ppo.py"), "print_config=true", "seed=4"],
                             capture_output=True, text=True, timeout=120)

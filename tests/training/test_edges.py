@@ -72,6 +72,7 @@ def test_acc_gym_twin_refuses_non_finite_and_misshaped_actions():
 
 
 # ---------------------------------------------------------------------------------------- highway
+@pytest.mark.slow
 def test_highway_non_finite_and_misshaped_actions_are_named():
     from torchrl_srpo.envs.highway import make_highway_env, make_highway_parallel_env
 

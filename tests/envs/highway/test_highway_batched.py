@@ -163,6 +163,7 @@ def test_float32_simulation_stays_close():
     assert report.max_error["state_x"] < 0.05
 
 
+@pytest.mark.slow
 def test_spawn_statistics_match_highway_env():
     config = HighwayConfig()
     ours = spawn_samples(400, config, backend="batched", seed=21)
@@ -173,6 +174,7 @@ def test_spawn_statistics_match_highway_env():
     np.testing.assert_allclose(ours["traffic_speed"].max(), 24.0, atol=0.05)
 
 
+@pytest.mark.slow
 def test_batched_evaluation_agrees_with_highway_env_on_a_fixed_policy():
     from torchrl_srpo.eval.highway import highway_episodes
 

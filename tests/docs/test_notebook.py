@@ -10,7 +10,7 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK = ROOT / "notebooks" / "quickstart.ipynb"
 CELL_TIMEOUT_S = 120
 NOTEBOOK_BUDGET_S = 180  # the notebook takes ~1 min on 2 shared cores; this only catches gross slow-downs
@@ -38,6 +38,7 @@ def test_notebook_is_committed_without_outputs():
     assert notebook.metadata.kernelspec.name == "python3"
 
 
+@pytest.mark.slow
 def test_quickstart_executes(tmp_path, monkeypatch):
     # JUPYTER_PATH comes first in the kernelspec search path: the kernel is this interpreter.
     monkeypatch.setenv("JUPYTER_PATH", str(private_python3_kernel(tmp_path / "jupyter")))

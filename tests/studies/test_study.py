@@ -22,6 +22,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow
 def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     argv = ["acc", f"root={tmp_path}", *TINY]
     rows = study.main(argv)

@@ -67,11 +67,13 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_pool_trains_the_same_runs_as_inprocess(tmp_path, inprocess_results):
     study.main(["acc", f"root={tmp_path}", *GRID, "backend=pool", "workers=2"])
     assert results(tmp_path / "acc") == inprocess_results
 
 
+@pytest.mark.slow
 def test_ray_grid_interrupted_then_continued_trains_the_same_runs(tmp_path, local_ray, inprocess_results, capsys):
     argv = ["acc", f"root={tmp_path}", *GRID, "backend=ray", "workers=2"]
     root = tmp_path / "acc"
@@ -118,6 +120,7 @@ for _ in range(1200):
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["pool", "ray"])
 def test_a_failed_cell_stops_the_grid(tmp_path, backend, request):
     if backend == "ray":
@@ -156,6 +159,7 @@ def test_ray_not_installed_names_the_extra(tmp_path, monkeypatch):
         study.main(["acc", f"root={tmp_path}", "seeds=0", "backend=ray"])
 
 
+@pytest.mark.slow
 def test_a_cell_larger_than_every_ray_node_is_refused(tmp_path, local_ray):
     with pytest.raises(ConfigError, match=r"a run's task needs 3 CPUs .*\(largest: 2 CPUs\)"):
         study.main(["acc", f"root={tmp_path}", "seeds=0", "methods=ppo", "backend=ray", "ray.num_cpus=3"])
@@ -188,6 +192,7 @@ def test_a_retried_cell_waits_for_the_previous_attempt_to_release_the_run(tmp_pa
     held.close()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
 def test_a_killed_ray_worker_stops_its_recipe_process(tmp_path):
     """SIGKILL of the process running a cell's task reaches the recipe as SIGTERM (its safe stop)."""

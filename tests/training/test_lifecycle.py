@@ -56,6 +56,7 @@ def test_resume_refuses_changes_to_what_was_trained_and_writes_nothing(trained, 
     assert summary["frames"] == 3 * FRAMES_PER_ITERATION and summary["config"]["seed"] == 0
 
 
+@pytest.mark.slow
 def test_failed_highway_resume_command_exits_at_once_with_one_line(trained):
     started = time.time()
     result = recipe(f"resume={trained}", "env.name=highway", "env.num_envs=2")
@@ -188,6 +189,7 @@ def test_an_orphan_temp_file_is_removed_on_resume(trained):
 
 
 # ---------------------------------------------------------------------------------------- exits
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_at_the_next_iteration_with_a_checkpoint(tmp_path, signum):
     run_dir = tmp_path / "run"
@@ -216,6 +218,7 @@ def test_a_signal_stops_at_the_next_iteration_with_a_checkpoint(tmp_path, signum
     assert not list(run_dir.glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch):
     def fail(*args, **kwargs):
         raise RuntimeError("boom after the first batch")
@@ -232,6 +235,7 @@ def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch
     torch.set_num_threads(1)
 
 
+@pytest.mark.slow
 def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
     """Ctrl-C reaches the whole process group; the workers ignore it and the run stops cleanly."""
     run_dir = tmp_path / "hw"

@@ -112,6 +112,7 @@ def test_resume_errors(tmp_path):
         ppo_srpo.main([f"resume={tmp_path / 'nowhere'}"])
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_one_interval(tmp_path):
     args = [a for a in TINY if not a.startswith("run.checkpoint_interval")] + [
         "run.checkpoint_interval=3",

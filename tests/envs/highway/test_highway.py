@@ -490,6 +490,7 @@ def test_factory_pickles():
     assert env.observation_spec["observation"].shape == (20,)
 
 
+@pytest.mark.slow
 def test_parallel_env_two_workers():
     env = make_highway_parallel_env(2, HighwayConfig(vehicles_count=2), adversarial=True, seed=0)
     try:

@@ -170,7 +170,7 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
 
     from pathlib import Path
 
-    bench_path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_updates.py"
+    bench_path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_updates.py"
     spec = importlib.util.spec_from_file_location("bench_updates", bench_path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
