@@ -106,6 +106,7 @@ def test_the_reader_sees_lazy_and_relative_imports(tmp_path):
     assert {"torchrl_srpo.training.config", "torchrl_srpo.studies.report"} <= found
 
 
+@pytest.mark.slow
 def test_the_batched_env_and_config_load_without_highway_env():
     import subprocess
     import sys

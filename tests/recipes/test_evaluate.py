@@ -159,6 +159,7 @@ def test_sac_and_rarl_runs_are_rebuilt_by_their_builders(tmp_path):
     assert len(rows) == 2 * 4
 
 
+@pytest.mark.slow
 def test_command_line_error_is_one_line(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(tmp_path / "missing")],
                             capture_output=True, text=True, cwd=tmp_path, timeout=120)

@@ -124,6 +124,7 @@ def test_one_writer_per_run_directory(trained):
 
 @pytest.mark.parametrize("override, key", [("seed=-1", "seed"), ("device=cuda:7", "device"),
                                            ("env.highway.lanes_count=0", "env.highway")])
+@pytest.mark.slow
 def test_bad_values_fail_before_the_run_directory_exists(tmp_path, override, key):
     result = recipe(override, f"run.root={tmp_path}", "run.name=never")
     assert result.returncode == 1
@@ -159,6 +160,7 @@ def test_a_damaged_checkpoint_is_refused_and_the_previous_one_resumes(trained, d
     assert (trained / "checkpoint.pt.damaged").is_file()
 
 
+@pytest.mark.slow
 def test_both_checkpoints_damaged_is_one_line_naming_the_files(trained):
     for name in (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT):
         path = trained / name

@@ -46,6 +46,7 @@ def test_recipes_do_not_import_each_other():
     assert imports == {name: set() for name in scripts}
 
 
+@pytest.mark.slow
 def test_eval_does_not_import_training():
     for path in (ROOT / "torchrl_srpo" / "eval").glob("*.py"):
         assert not any(m.startswith("torchrl_srpo.training") for m in imported_modules(path)), path.name
