@@ -3,12 +3,16 @@
     python scripts/highway_alignment.py                       # all cells; resumes finished ones
     python scripts/highway_alignment.py --scenes 70 --out docs/results/highway_alignment.json
     python scripts/highway_alignment.py --report          # the markdown tables of a finished run
+    python scripts/highway_alignment.py --normalize-reward --scenes 10 --float32-scenes 5 \
+        --out docs/results/highway_alignment_normalized.json  # the same with reward.normalize on
 
 For 8 and 20 vehicles, nominal and adversarial, and each ego action sequence (random, zero,
 lane keeping), ``--scenes`` highway-env resets are copied into one BatchedHighwayEnv and both
 are stepped for whole episodes (float64; float32 on a smaller set); then two-sample KS tests
 compare ``--resets`` spawns of each simulator. Each finished cell is written to ``--out`` at
-once, so an interrupted run continues where it stopped.
+once, so an interrupted run continues where it stopped. ``--normalize-reward`` runs the
+task with ``reward.normalize=True`` (the compared reward is then the normalised one) and
+skips the spawn tests, which the reward does not touch.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ from pathlib import Path
 import torch
 from scipy.stats import ks_2samp
 
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs._highway_config import HighwayConfig, HighwayRewardConfig
 from torchrl_srpo.envs.highway_alignment import POLICIES, align_episodes, spawn_samples
 
 SETTINGS = [(8, False), (20, False), (8, True), (20, True)]
@@ -77,6 +81,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs/results/highway_alignment.json"))
     parser.add_argument("--report", action="store_true", help="print the tables of --out and exit")
+    parser.add_argument("--normalize-reward", action="store_true",
+                        help="the task with reward.normalize=True (no spawn tests)")
     args = parser.parse_args()
     if args.report:
         if not args.out.exists():
@@ -90,10 +96,12 @@ def main() -> None:
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results.setdefault("meta", {
         "command": "python scripts/highway_alignment.py " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out"),
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+            if k not in ("out", "report", "normalize_reward")) + (" --normalize-reward" if args.normalize_reward else ""),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}",
     })
     cells = results.setdefault("cells", {})
+    base = HighwayConfig(reward=HighwayRewardConfig(normalize=args.normalize_reward))
     for vehicles, adversarial in SETTINGS:
         setting = f"{vehicles} vehicles, {'adversarial' if adversarial else 'nominal'}"
         runs = [(policy, torch.float64, args.scenes) for policy in POLICIES] + [
@@ -107,7 +115,7 @@ def main() -> None:
             float32 = dtype == torch.float32
             report = align_episodes(
                 scenes=scenes, vehicles_count=vehicles, adversarial=adversarial, policy=policy,
-                seed=args.seed + 1000 * len(cells), dtype=dtype, progress=True,
+                seed=args.seed + 1000 * len(cells), dtype=dtype, progress=True, config=base,
                 rtol=1e-3 if float32 else None, atol=0.05 if float32 else None,
             )
             cells[name] = {
@@ -119,8 +127,8 @@ def main() -> None:
             _save(args.out, results)
             print(f"{name}: {report.agreeing}/{report.scenes} scenes agree over {report.steps} steps; "
                   f"events {report.events}")
-    spawn = results.setdefault("spawn_ks", {})
-    for vehicles in (8, 20):
+    spawn = {} if args.normalize_reward else results.setdefault("spawn_ks", {})
+    for vehicles in () if args.normalize_reward else (8, 20):
         key = f"{vehicles} vehicles"
         if key in spawn:
             continue

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_srpo.envs._highway_config import IDM_VEHICLE_PATH, NOISY_IDM_VEHICLE_PATH
+from torchrl_srpo.envs._highway_config import IDM_VEHICLE_PATH, NOISY_IDM_VEHICLE_PATH, task_reward_bounds
 from torchrl_srpo.envs._highway_sim import (
     steering_for_yaw_rate,
     time_headway,
@@ -499,3 +499,75 @@ def test_parallel_env_two_workers():
         assert td["next", "observation"].shape == (2, 3, 20)
     finally:
         env.close()
+
+
+# --- normalised reward -----------------------------------------------------------------------
+
+
+def test_reward_bounds_of_the_paper_task():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from torchrl_srpo.envs._highway_config import VEHICLE_SPEED_RANGE
+
+    assert VEHICLE_SPEED_RANGE == (Vehicle.MIN_SPEED, Vehicle.MAX_SPEED)
+    bounds = task_reward_bounds(HighwayConfig())
+    # v in [-40, 40]: 25 + 40; THW >= 0; |a_t - a_{t-1}| <= 12; gap >= 0; 0.5 + 5 x 0.2; +r_surv
+    assert bounds.terms == {"velocity": -65.0, "headway": -2.0, "impulsivity": -12.0, "risk": -30.0,
+                            "lane": -1.5, "crash": 2.0}
+    assert (bounds.lower, bounds.upper, bounds.span) == (-108.5, 2.0, 110.5)
+    other = task_reward_bounds(HighwayConfig(acceleration_limit=3.0, steering_limit=0.1,
+                                             reward=HighwayRewardConfig(min_speed=20.0, max_speed=35.0)))
+    assert other.terms["velocity"] == -60.0 and other.terms["impulsivity"] == -6.0 and other.terms["lane"] == -1.0
+    assert bounds.normalize(-108.5 + 0.25 * 110.5, crashed=False) == 0.25
+    assert bounds.normalize(-200.0, crashed=False) == 0.0 and bounds.normalize(5.0, crashed=False) == 1.0
+    assert bounds.normalize(2.0, crashed=True) == 0.0
+    with pytest.raises(ValueError, match="steering_cost"):
+        HighwayConfig(reward=HighwayRewardConfig(normalize=True, steering_cost=-1.0))
+    with pytest.raises(ValueError, match="normalize"):
+        HighwayRewardConfig(normalize="yes")
+
+
+def test_highway_env_wrappers_honour_the_normalised_reward():
+    config = HighwayConfig(vehicles_count=6, duration=6, reward=HighwayRewardConfig(normalize=True))
+    bounds = task_reward_bounds(config)
+    env = make_highway_env(config, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    steps = 0
+    for _ in range(4):
+        td = env.rollout(6, lambda td: td.set("action", torch.rand(2, generator=generator) * 2 - 1))
+        terms = td["next", "reward_terms"]
+        raw = sum(terms[name].double() for name in REWARD_TERM_NAMES)
+        crashed = terms["crash"] < 0
+        expected = torch.tensor([[bounds.normalize(float(r), bool(c))] for r, c in zip(raw, crashed)], dtype=torch.float64)
+        torch.testing.assert_close(td["next", "reward"].double(), expected, rtol=1e-6, atol=1e-6)
+        assert ((td["next", "reward"] >= 0) & (td["next", "reward"] <= 1)).all()
+        steps += td.shape[0]
+    assert steps >= 8
+    # the gym level: a crash, or leaving the road, earns exactly 0
+    gym = gym_env(config)
+    gym.reset(seed=0)
+    place_scene(gym, (1, 100.0, 25.0), [(1, 104.0, 10.0)])
+    _, reward, terminated, _, info = gym.step(np.zeros(2))
+    assert terminated and info["rewards"]["crash"] == -5.0 and reward == 0.0 == gym.last_reward
+    gym.reset(seed=0)
+    ego, _ = place_scene(gym, (3, 100.0, 25.0))
+    ego.position = ego.position + np.array([0.0, 3.0])
+    ego.on_state_update()
+    _, reward, terminated, _, info = gym.step(np.zeros(2))
+    assert terminated and not ego.crashed and reward == 0.0
+    # a quiet step: the affine map of the raw sum
+    gym.reset(seed=0)
+    place_scene(gym, (1, 100.0, 25.0), [(1, 140.0, 25.0)])
+    _, reward, _, _, info = gym.step(np.array([0.5, 0.0]))
+    raw = sum(info["rewards"].values())
+    assert -108.5 < raw < 2.0 and reward == pytest.approx((raw + 108.5) / 110.5, abs=1e-12)
+
+
+def test_normalized_reward_from_the_recipes_command_line():
+    from torchrl_srpo.training.config import PPOTrainConfig, load_config, to_dataclass
+
+    cfg = load_config(PPOTrainConfig, overrides=["env.name=highway", "env.highway.reward.normalize=true"])
+    config = to_dataclass(cfg.env.highway)
+    assert isinstance(config, HighwayConfig) and config.reward.normalize is True
+    assert load_config(PPOTrainConfig, overrides=["env.name=highway"]).env.highway.reward.normalize is False
+    assert highway_env_config(config)["srpo_reward"]["normalize"] is True

@@ -6,6 +6,7 @@ acceptance run, >= 200 scenes per setting, results in docs/highway_batched.md).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,13 @@ from scipy.stats import ks_2samp
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_srpo.envs._highway_config import HighwayAdversaryConfig, HighwayConfig
+from torchrl_srpo.envs import _highway_batched_sim as sim
+from torchrl_srpo.envs._highway_config import (
+    HighwayAdversaryConfig,
+    HighwayConfig,
+    HighwayRewardConfig,
+    task_reward_bounds,
+)
 from torchrl_srpo.envs.highway import REWARD_TERM_NAMES, make_highway_env
 from torchrl_srpo.envs.highway_alignment import align_episodes, spawn_samples
 from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
@@ -213,3 +220,75 @@ def test_staged_traffic_collisions_match_highway_env():
     report = align_episodes(scenes=4, vehicles_count=4, policy="zero", seed=8, steps=4, prepare=stage)
     assert report.divergences == [] and report.agreeing == 4
     assert report.events["traffic_crashes"] >= 8 and report.events["impacts"] >= 4
+
+
+# ------------------------------------------------------------------------- normalised reward
+NORMALIZED = HighwayConfig(reward=HighwayRewardConfig(normalize=True))
+
+
+def _extreme_scenes(env: BatchedHighwayEnv, generator: torch.Generator) -> None:
+    """Random scenes pushed to the bounds: speeds anywhere in [-40, 40] m/s, headings off the
+    lane, traffic packed around the ego (gaps down to overlap)."""
+    s = env.scenes
+    shape = s.x.shape
+    uniform = lambda low, high: torch.rand(shape, generator=generator, dtype=torch.float64) * (high - low) + low  # noqa: E731
+    x = s.x[:, :1] + uniform(-40.0, 60.0)
+    x[:, 0] = s.x[:, 0]
+    lane = torch.randint(env.config.lanes_count, shape, generator=generator)
+    y = lane.double() * 4.0 + uniform(-1.5, 1.5)
+    speed = uniform(-40.0, 40.0)
+    heading = uniform(-0.3, 0.3)
+    ego_lane = sim.closest_lane(x, y, heading, env.config.lanes_count)
+    previous = torch.rand(shape[0], generator=generator, dtype=torch.float64) * 12 - 6
+    env.set_scenes(replace(s, x=x, y=y, speed=speed, heading=heading, lane=ego_lane, target_lane=ego_lane,
+                           previous_acceleration=previous))
+
+
+@pytest.mark.parametrize("adversarial", [False, True])
+def test_normalized_reward_is_the_affine_map_of_the_raw_sum_within_its_bounds(adversarial):
+    bounds = task_reward_bounds(NORMALIZED)
+    generator = torch.Generator().manual_seed(3)
+    rewards, crashed, terms_seen = [], [], {name: [] for name in REWARD_TERM_NAMES}
+    for round_ in range(6):
+        env = BatchedHighwayEnv(NORMALIZED, batch_size=512, adversarial=adversarial, seed=round_)
+        if round_ % 2:  # half the rounds from packed, fast, skewed scenes
+            _extreme_scenes(env, generator)
+        for _ in range(3):
+            action = torch.rand(512, 2, generator=generator) * 2.4 - 1.2  # beyond [-1, 1]: clipped
+            action[::3] = action[::3].sign()  # a third at the limits
+            td = env.step(TensorDict({"action": action}, [512]))["next"]
+            rewards.append(td["reward"])
+            crashed.append(td["reward_terms", "crash"] < 0)
+            for name in REWARD_TERM_NAMES:
+                terms_seen[name].append(td["reward_terms", name])
+            done = td["done"].squeeze(-1)
+            if done.any():
+                env.set_scenes(env.scenes.put(done, env._spawn(int(done.sum()))))
+    raw = torch.stack([torch.cat(terms_seen[name]) for name in REWARD_TERM_NAMES]).double().sum(0)
+    reward, crash = torch.cat(rewards), torch.cat(crashed)
+    assert crash.any() and (~crash).sum() > 1000
+    assert ((reward >= 0) & (reward <= 1)).all()
+    assert (reward[crash] == 0).all()  # exactly 0: ending the episode never pays
+    survived = ~crash
+    # the bounds hold: every surviving step's raw sum and terms lie within them (the speed may
+    # overshoot +-40 m/s by a frame's acceleration, 6 / 15 m/s)
+    overshoot = NORMALIZED.acceleration_limit / NORMALIZED.simulation_frequency
+    assert (raw[survived] <= bounds.upper + 1e-5).all()
+    assert (raw[survived] >= bounds.lower - overshoot - 1e-5).all()
+    for name, values in terms_seen.items():
+        values = torch.cat(values).double()[survived]
+        slack = overshoot if name == "velocity" else 0.0
+        assert (values >= bounds.terms[name] - slack - 1e-5).all(), name
+    # the terms reach far into their ranges, so the bounds are tight enough to matter
+    assert torch.cat(terms_seen["velocity"]).min() < -50 and torch.cat(terms_seen["risk"]).min() < -25
+    # the affine map reproduces the raw sum
+    inside = survived & (raw > bounds.lower) & (raw < bounds.upper)
+    torch.testing.assert_close(bounds.lower + reward[inside].double() * bounds.span, raw[inside], rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("policy, adversarial", [("random", False), ("lane_keeping", False), ("lane_keeping", True)])
+def test_normalized_reward_step_exact_against_highway_env(policy, adversarial):
+    report = align_episodes(scenes=3, vehicles_count=20 if adversarial else 8, adversarial=adversarial,
+                            policy=policy, seed=13, config=NORMALIZED)
+    assert report.divergences == [] and report.agreeing == 3
+    assert "reward" in report.max_error and report.max_error["reward"] < 1e-6

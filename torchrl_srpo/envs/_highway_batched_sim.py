@@ -857,3 +857,10 @@ def reward_terms(
         "crash": torch.where(crashed_or_off_road, torch.full_like(speed, -c.crash_penalty),
                              torch.full_like(speed, c.survival_bonus)),
     }
+
+
+def normalized_reward(raw: torch.Tensor, crashed_or_off_road: torch.Tensor, lower: float, upper: float) -> torch.Tensor:
+    """``HighwayRewardBounds.normalize`` for ``[B]`` raw reward sums: 0 where crashed or off-road,
+    else ``(raw - lower) / (upper - lower)`` clipped to [0, 1]."""
+    normalized = ((raw - lower) / (upper - lower)).clamp(0.0, 1.0)
+    return torch.where(crashed_or_off_road, torch.zeros_like(normalized), normalized)

@@ -14,6 +14,8 @@ HIGHWAY_BACKENDS: tuple[str, ...] = ("batched", "highway_env")
 
 NOISY_IDM_VEHICLE_PATH = "torchrl_srpo.envs._highway_sim.NoisyIDMVehicle"
 IDM_VEHICLE_PATH = "highway_env.vehicle.behavior.IDMVehicle"
+VEHICLE_SPEED_RANGE: tuple[float, float] = (-40.0, 40.0)
+"""highway-env's ``Vehicle.MIN_SPEED``, ``Vehicle.MAX_SPEED`` [m/s]: the range its vehicles' speed is held to."""
 
 
 @dataclass
@@ -29,10 +31,18 @@ class HighwayRewardConfig:
         steering_cost: c_delta, multiplies the |steering angle| in rad (R_lane).
         crash_penalty: r_crash, paid (negated) on collision or off-road (R_crash).
         survival_bonus: r_surv, earned on every other step (R_crash).
+        normalize: highway-env's ``normalize_reward`` convention: the reward is the six
+            terms' sum mapped affinely into [0, 1] by :func:`highway_reward_bounds`
+            (clipped), and 0 on a collision or off-road step, so that every surviving step
+            earns at least as much as ending the episode. The reward terms stay the raw
+            paper terms (docs/highway.md, "Normalised reward"). Off (default): the reward
+            is the raw sum.
 
     Examples:
         >>> HighwayRewardConfig().safe_distance
         30.0
+        >>> HighwayRewardConfig(normalize=True).normalize
+        True
     """
 
     min_speed: float = 25.0
@@ -43,8 +53,11 @@ class HighwayRewardConfig:
     steering_cost: float = 5.0
     crash_penalty: float = 5.0
     survival_bonus: float = 2.0
+    normalize: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.normalize, bool):
+            raise ValueError(f"HighwayRewardConfig.normalize must be a bool, got {self.normalize!r}")
         if self.min_speed > self.max_speed:
             raise ValueError(
                 f"HighwayRewardConfig.min_speed ({self.min_speed}) must not exceed "
@@ -55,6 +68,113 @@ class HighwayRewardConfig:
                 raise ValueError(
                     f"HighwayRewardConfig.{name} must be >= 0, got {getattr(self, name)}"
                 )
+
+
+@dataclass(frozen=True)
+class HighwayRewardBounds:
+    """Bounds of the per-step sum of the paper's six reward terms on a surviving step.
+
+    Attributes:
+        lower: the sum's lower bound (every term at its worst, R_crash = +r_surv).
+        upper: its upper bound (every penalty 0, R_crash = +r_surv).
+        terms: the lower bound of each term, by name (``"crash"``: +r_surv).
+
+    Examples:
+        >>> bounds = task_reward_bounds(HighwayConfig())
+        >>> bounds.lower, bounds.upper
+        (-108.5, 2.0)
+        >>> bounds.normalize(2.0, crashed=False), bounds.normalize(-108.5, crashed=False)
+        (1.0, 0.0)
+        >>> bounds.normalize(1.0, crashed=True)
+        0.0
+    """
+
+    lower: float
+    upper: float
+    terms: dict[str, float]
+
+    @property
+    def span(self) -> float:
+        return self.upper - self.lower
+
+    def normalize(self, raw: float, crashed: bool) -> float:
+        """The normalised reward of a step whose terms sum to ``raw``: 0 if ``crashed`` (or
+        off-road), else ``(raw - lower) / (upper - lower)`` clipped to [0, 1]."""
+        if crashed:
+            return 0.0
+        return min(max((raw - self.lower) / self.span, 0.0), 1.0)
+
+
+def highway_reward_bounds(
+    reward: HighwayRewardConfig,
+    acceleration_range: tuple[float, float],
+    steering_range: tuple[float, float],
+    speed_range: tuple[float, float] = VEHICLE_SPEED_RANGE,
+) -> HighwayRewardBounds:
+    """Bounds of the per-step reward sum over the action limits and the vehicles' speed range.
+
+    On a surviving step, with the commanded acceleration in ``[a_lo, a_hi]``, the steering
+    angle in ``[delta_lo, delta_hi]`` and the forward speed ``v`` in ``[v_lo, v_hi]``:
+
+    * R_vel  >= -max(v_min - v_lo, v_hi - v_max, 0)
+    * R_head >= -T_des                 (THW >= 0)
+    * R_imp  >= -(a_hi - a_lo)         (a_t, a_{t-1} in the range; a_{-1} = 0)
+    * R_risk >= -d_safe                (gap >= 0)
+    * R_lane >= -c_lane - c_delta max(|delta_lo|, |delta_hi|)
+    * R_crash = +r_surv
+
+    and the sum is at most ``r_surv`` (every penalty 0). highway-env lets a vehicle's speed
+    overshoot ``v_hi`` by up to ``a_hi / simulation_frequency`` for a frame, which the
+    normalisation's clipping absorbs.
+
+    Args:
+        reward: the reward coefficients (``lane_change_cost``, ``steering_cost`` >= 0).
+        acceleration_range: ``(a_lo, a_hi)`` [m/s^2], e.g. ``(-6, 6)``.
+        steering_range: ``(delta_lo, delta_hi)`` [rad], e.g. ``(-0.2, 0.2)``.
+        speed_range: ``(v_lo, v_hi)`` [m/s]; default highway-env's.
+
+    Examples:
+        >>> bounds = highway_reward_bounds(HighwayRewardConfig(), (-6.0, 6.0), (-0.2, 0.2))
+        >>> bounds.terms["velocity"], bounds.lower
+        (-65.0, -108.5)
+    """
+    c = reward
+    (low_acceleration, high_acceleration), (low_steering, high_steering) = acceleration_range, steering_range
+    low_speed, high_speed = speed_range
+    for name in ("lane_change_cost", "steering_cost"):
+        if getattr(c, name) < 0:
+            raise ValueError(f"HighwayRewardConfig.{name} must be >= 0 for reward bounds, got {getattr(c, name)}")
+    terms = {
+        "velocity": -max(c.min_speed - low_speed, high_speed - c.max_speed, 0.0),
+        "headway": -float(c.desired_time_headway),
+        "impulsivity": -float(high_acceleration - low_acceleration),
+        "risk": -float(c.safe_distance),
+        "lane": -float(c.lane_change_cost) - float(c.steering_cost) * max(abs(low_steering), abs(high_steering)),
+        "crash": float(c.survival_bonus),
+    }
+    terms = {name: float(value) + 0.0 for name, value in terms.items()}  # no -0.0
+    upper = float(c.survival_bonus)
+    lower = sum(terms.values())
+    if not upper > lower:
+        raise ValueError(
+            f"highway_reward_bounds: the reward sum's bounds [{lower}, {upper}] are empty; "
+            "HighwayRewardConfig.normalize needs a penalty that can be non-zero"
+        )
+    return HighwayRewardBounds(lower=lower, upper=upper, terms=terms)
+
+
+def task_reward_bounds(config: HighwayConfig) -> HighwayRewardBounds:
+    """:func:`highway_reward_bounds` of a task: its reward, ``[-A, A]``, ``[-delta_max, delta_max]``.
+
+    Examples:
+        >>> task_reward_bounds(HighwayConfig()).upper
+        2.0
+    """
+    return highway_reward_bounds(
+        config.reward,
+        (-float(config.acceleration_limit), float(config.acceleration_limit)),
+        (-float(config.steering_limit), float(config.steering_limit)),
+    )
 
 
 @dataclass
@@ -187,6 +307,8 @@ class HighwayConfig:
             self.reward = HighwayRewardConfig(**self.reward)
         if isinstance(self.adversary, dict):
             self.adversary = HighwayAdversaryConfig(**self.adversary)
+        if self.reward.normalize:
+            task_reward_bounds(self)  # refuses coefficients the bounds do not hold for
 
 
 KINEMATIC_FEATURES = ["x", "y", "vx", "vy"]

@@ -29,6 +29,7 @@ from torchrl_srpo.envs._highway_config import (  # noqa: E402
     HighwayConfig,
     HighwayRewardConfig,
     highway_env_config,
+    highway_reward_bounds,
 )
 
 REWARD_TERM_NAMES: tuple[str, ...] = (
@@ -247,8 +248,11 @@ class SRPOHighwayEnv(HighwayEnv):
     * ``"flatten_observation"``: return the observation as a flat vector.
 
     The reward is the sum of :func:`highway_reward_terms` evaluated on the state
-    after the step; the terms are in ``info["rewards"]`` (zeros after a reset).
-    Actions must go through highway-env's ``ContinuousAction`` with both axes.
+    after the step; with ``srpo_reward["normalize"]`` that sum mapped into [0, 1] by
+    :func:`~torchrl_srpo.envs._highway_config.highway_reward_bounds` over the action ranges
+    (0 on a collision or off-road step). The raw terms are in ``info["rewards"]`` (zeros
+    after a reset), the step's reward in :attr:`last_reward`. Actions must go through
+    highway-env's ``ContinuousAction`` with both axes.
 
     Examples:
         >>> env = SRPOHighwayEnv({"vehicles_count": 3})
@@ -285,6 +289,14 @@ class SRPOHighwayEnv(HighwayEnv):
 
     def _reset(self) -> None:
         self._reward_coefficients = HighwayRewardConfig(**self.config["srpo_reward"])
+        self._reward_bounds = None
+        if self._reward_coefficients.normalize:
+            self._reward_bounds = highway_reward_bounds(
+                self._reward_coefficients,
+                tuple(self.action_type.acceleration_range),
+                tuple(self.action_type.steering_range),
+                speed_range=(Vehicle.MIN_SPEED, Vehicle.MAX_SPEED),
+            )
         noise = self.config["npc_noise"]
         if noise["resample"] not in NOISE_RESAMPLING_MODES:
             raise ValueError(
@@ -296,6 +308,7 @@ class SRPOHighwayEnv(HighwayEnv):
         self._command = {"acceleration": 0.0, "steering": 0.0}
         self._lane_id_before_step = self.vehicle.lane_index[2]
         self._reward_terms = dict.fromkeys(REWARD_TERM_NAMES, 0.0)
+        self.last_reward = 0.0
         self._noisy_vehicles = [
             v for v in self.road.vehicles if isinstance(v, NoisyIDMVehicle)
         ]
@@ -344,7 +357,12 @@ class SRPOHighwayEnv(HighwayEnv):
             lane_changed=self.vehicle.lane_index[2] != self._lane_id_before_step,
             coefficients=self._reward_coefficients,
         )
-        return float(sum(self._reward_terms.values()))
+        reward = float(sum(self._reward_terms.values()))
+        if self._reward_bounds is not None:
+            crashed_or_off_road = bool(self.vehicle.crashed) or not self.vehicle.on_road
+            reward = self._reward_bounds.normalize(reward, crashed_or_off_road)
+        self.last_reward = reward
+        return reward
 
     def _rewards(self, action: np.ndarray) -> dict[str, float]:
         return dict(self._reward_terms)

@@ -32,8 +32,11 @@ from torchrl_srpo.envs._action_checks import check_batched_action
 from torchrl_srpo.envs._highway_config import (
     HighwayAdversaryConfig,
     HighwayConfig,
+    HighwayRewardBounds,
     HighwayRewardConfig,
     highway_env_config,
+    highway_reward_bounds,
+    task_reward_bounds,
 )
 from torchrl_srpo.envs._highway_sim import (
     REWARD_TERM_NAMES,
@@ -48,14 +51,17 @@ __all__ = [
     "HighwayConfig",
     "HighwayEnvFactory",
     "HighwayParallelEnv",
+    "HighwayRewardBounds",
     "HighwayRewardConfig",
     "HighwayRewardTermsReader",
     "NoisyIDMVehicle",
     "SRPOHighwayEnv",
     "highway_env_config",
+    "highway_reward_bounds",
     "highway_reward_terms",
     "make_highway_env",
     "make_highway_parallel_env",
+    "task_reward_bounds",
 ]
 
 
@@ -133,8 +139,9 @@ def make_highway_env(
     ``config.flatten_observation`` else ``[5, 4]``: rows ego + 4 nearest
     vehicles, columns absolute x, y, vx, vy, zero rows as padding), ``"action"``
     (``[2]`` in [-1, 1]: acceleration, steering, scaled to the physical limits),
-    ``"reward"`` ``[1]``, ``"done"``/``"terminated"``/``"truncated"`` and the six
-    reward terms under ``(reward_terms_key, name)`` for ``name`` in
+    ``"reward"`` ``[1]`` (the terms' sum; with ``config.reward.normalize`` that sum mapped
+    into [0, 1], 0 on a crash or off-road), ``"done"``/``"terminated"``/``"truncated"`` and
+    the six raw reward terms under ``(reward_terms_key, name)`` for ``name`` in
     :data:`REWARD_TERM_NAMES`.
 
     Args:

@@ -4,8 +4,8 @@ As EnvPool's highway alignment tests do: every vehicle's state is copied from a 
 highway-env scene (position, heading, speed, lane and target lane, target speed, IDM
 exponent, lane-change timer, crashed flag, pending impact, control noise), both simulators
 are driven by the same ego actions and, adversarially, the same injected noise draws, and
-every output is compared step by step: observation, each reward term, terminated,
-truncated, and the full state of every vehicle.
+every output is compared step by step: observation, reward (raw or normalised, as the
+config says), each reward term, terminated, truncated, and the full state of every vehicle.
 
 ``python scripts/highway_alignment.py`` runs the acceptance study (>= 200 scenes per
 setting); tests/test_highway_batched.py runs a slice of it.
@@ -290,12 +290,15 @@ def align_episodes(
         td = batched.step(action)["next"]
         ours_state = batched.scenes
         for k in np.flatnonzero(live):
-            observation, _, terminated, truncated, info = envs[k].step(actions[k])
+            observation, reward, terminated, truncated, info = envs[k].step(actions[k])
             observations[k] = observation
             report.steps += 1
             # highway-env's observation and our outputs are float32: compare at float32 rounding
             ok, error = _close(td["observation"][k].double().numpy(), observation.astype(np.float64), max(rtol, 1e-6), atol)
             record("observation", ok, error, k, step)
+            ok, error = _close(td["reward"][k].double().numpy(), np.asarray([reward], dtype=np.float64),
+                               max(rtol, 1e-6), atol)
+            record("reward", ok, error, k, step)
             for name in REWARD_TERM_NAMES:
                 ok, error = _close(
                     td[batched._term_keys[name]][k].double().numpy(), np.asarray([info["rewards"][name]]), rtol, atol

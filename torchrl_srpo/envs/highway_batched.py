@@ -32,7 +32,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_srpo.envs import _highway_batched_sim as sim
 from torchrl_srpo.envs import _highway_frame_kernel as frame_kernel
-from torchrl_srpo.envs._highway_config import HighwayConfig
+from torchrl_srpo.envs._highway_config import HighwayConfig, highway_reward_bounds
 from torchrl_srpo.envs._highway_sim import REWARD_TERM_NAMES, NOISE_RESAMPLING_MODES
 
 __all__ = ["BatchedHighwayEnv", "HighwayScenes", "KERNELS"]
@@ -108,7 +108,8 @@ class BatchedHighwayEnv(EnvBase):
     ``"observation"`` (``[20]`` or ``[5, 4]``: ego + 4 nearest vehicles, absolute x, y, vx,
     vy), ``"action"`` (``[2]`` in [-1, 1]: acceleration, steering), ``"reward"`` ``[1]``,
     ``"done"``/``"terminated"``/``"truncated"`` ``[1]`` and the six reward terms under
-    ``(reward_terms_key, name)``. Done scenes are reset alone through TorchRL's ``"_reset"``
+    ``(reward_terms_key, name)`` (raw; the reward is their sum, or with
+    ``config.reward.normalize`` that sum normalised as highway-env's task does it). Done scenes are reset alone through TorchRL's ``"_reset"``
     mask; new scenes are drawn as highway-env's ``_create_vehicles`` draws them, from the
     env's own torch generator.
 
@@ -188,6 +189,14 @@ class BatchedHighwayEnv(EnvBase):
         self._term_keys = {name: (*prefix, name) for name in REWARD_TERM_NAMES}
         self.noise_source = noise_source
         self._resample_every_frame = config.adversary.noise_resampling == "frame"
+        self.reward_bounds = None
+        if config.reward.normalize:
+            self.reward_bounds = highway_reward_bounds(
+                config.reward,
+                (-float(config.acceleration_limit), float(config.acceleration_limit)),
+                (-float(config.steering_limit), float(config.steering_limit)),
+                speed_range=(sim.MIN_SPEED, sim.MAX_SPEED),
+            )
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"BatchedHighwayEnv: threads must be a positive int, got {threads!r}")
         if self.kernel == "cpp":
@@ -366,6 +375,10 @@ class BatchedHighwayEnv(EnvBase):
         self._last_observation = (_state_version(self.scenes), observation)
         out = self._output(terms, observation)
         reward = sum(terms[name] for name in REWARD_TERM_NAMES)
+        if self.reward_bounds is not None:
+            crashed_or_off_road = scenes.crashed[:, 0] | ~sim.on_road(scenes)
+            reward = sim.normalized_reward(reward, crashed_or_off_road, self.reward_bounds.lower,
+                                           self.reward_bounds.upper)
         out.update(
             {
                 "reward": reward.unsqueeze(-1).to(torch.float32),

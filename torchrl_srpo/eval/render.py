@@ -441,9 +441,9 @@ def record_highway_episodes(
     recorder = HighwayFrameRecorder(env, label=condition)
 
     def after_step(_env: Any, tensordict: TensorDictBase) -> None:
-        # rollout's callback gets the step's output moved to the root: no "reward" there, but
-        # its terms, which sum to it.
-        recorder.episode_return += float(sum(term.sum() for term in tensordict["reward_terms"].values()))
+        # rollout's callback gets the step's output moved to the root, without "reward": read
+        # the step's reward (raw or normalised) from highway-env.
+        recorder.episode_return += float(recorder.env.last_reward)
         recorder.capture()
 
     videos = []
