@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                  conditions=[RENDERED_CONDITION[study.env]])
     if drawn:
         print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
-    written = write_study_report(root, root / "report", reps=options["report_reps"],
+    written = write_study_report(root, root / "report", reps=options["report_reps"], reference=study.reference,
                                  command=f"written by `{command}` after its evaluation")
     print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
           f"rewrite it with python recipes/study_report.py {root})")

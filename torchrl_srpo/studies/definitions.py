@@ -16,7 +16,7 @@ from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.registry import get_recipe
 
 __all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
-           "resume_argv", "sensitivity_methods"]
+           "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,7 @@ class Study:
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
         evaluation: options of ``recipes/evaluate.py``.
         seeds: the seeds a study runs unless told otherwise (``seeds=`` on the command line).
+        reference: the method (its reported label) the report compares with every other one.
     """
 
     description: str
@@ -79,8 +80,31 @@ class Study:
     overrides: tuple[str, ...] = ()
     evaluation: tuple[str, ...] = ()
     seeds: tuple[int, ...] = tuple(range(10))
+    reference: str = "PPO+SRPO"
 
 
+def highway_recipe_methods() -> dict[str, MethodSpec]:
+    """What makes PPO and SAC drive on highway-v0: one factor changed at a time from a base recipe.
+
+    The base is PPO on the normalised reward (``env.highway.reward.normalize=true``) at 150k
+    frames with 64 scenes a batch; each other method changes one thing. Every method carries its
+    own ``run.label``, so the report keeps them apart.
+    """
+    base = ("env.num_envs=64", "env.highway.reward.normalize=true", "collector.total_frames=150000")
+    factors = {
+        "ppo-base": ("PPO base", ()),
+        "ppo-400k": ("PPO 400k frames", ("collector.total_frames=400000",)),
+        "ppo-logstd-1.5": ("PPO init log std -1.5", ("ppo.init_log_std=-1.5",)),
+        "ppo-envs128-mb1024": ("PPO 128 envs, minibatch 1024", ("env.num_envs=128", "ppo.minibatch_size=1024")),
+        "ppo-entropy0.01": ("PPO entropy 0.01", ("ppo.entropy_coef=0.01",)),
+        "ppo-raw-obs": ("PPO raw observation", ("env.observation_encoder=none",)),
+        "ppo-literal": ("PPO literal reward", ("env.highway.reward.normalize=false",)),
+        "sac-base": ("SAC base", ()),
+    }
+    return {
+        name: MethodSpec("sac" if name.startswith("sac") else "ppo", (*base, *changes, f"run.label={label}"))
+        for name, (label, changes) in factors.items()
+    }
 STUDIES: dict[str, Study] = {
     "acc": Study(
         "Sec. VI-B (ACC, our simulator instead of CARLA): training curves (Fig. 5), returns at "
@@ -105,6 +129,16 @@ STUDIES: dict[str, Study] = {
         overrides=("collector.total_frames=150000",),
         evaluation=("conditions=all",),
         seeds=tuple(range(5)),
+    ),
+    "highway_recipe": Study(
+        "What makes PPO and SAC drive on highway-v0: the initial action spread, the frame budget, "
+        "envs per batch and minibatch size, entropy, the observation encoder and the reward's "
+        "normalisation, one at a time (trained on the batched env, evaluated on highway-env)",
+        env="highway",
+        methods=highway_recipe_methods(),
+        evaluation=("highway_episodes=30",),
+        seeds=tuple(range(3)),
+        reference="PPO base",
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "

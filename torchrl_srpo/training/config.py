@@ -235,6 +235,8 @@ class RunConfig:
         logger: ``csv`` (torchrl's CSVLogger), ``tensorboard`` or ``none`` (``metrics.csv``
             is always written).
         progress: show a tqdm progress bar.
+        label: the name the run's method is reported under by evaluation and studies
+            (``None``: derived from the config, e.g. ``"PPO+SRPO"``).
     """
 
     root: str = "runs"
@@ -242,6 +244,7 @@ class RunConfig:
     checkpoint_interval: int = 10
     logger: str = "csv"
     progress: bool = True
+    label: Optional[str] = None
 
 
 @dataclass

@@ -42,7 +42,7 @@ from torchrl_srpo.training.state import RunState
 
 __all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
 
-RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval",
+RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval", "run.label",
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
 _IGNORED_KEYS = ("resume", "print_config")

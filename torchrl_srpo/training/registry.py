@@ -126,7 +126,8 @@ def method_label(cfg: Any) -> str:
 
     The trajectory-level shaping ablation (``srpo.credit=uniform``) is labelled
     ``"<base>+traj. shaping"``. A non-default ``lambda``, its units or the rank proxy are named
-    in brackets, so that the settings of a sensitivity study stay apart.
+    in brackets, so that the settings of a sensitivity study stay apart. ``run.label``, when
+    set, is the label.
 
     Examples:
         >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
@@ -134,7 +135,12 @@ def method_label(cfg: Any) -> str:
         'PPO+traj. shaping'
         >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.lam=0.1", "srpo.lam_units=sigma"]))
         'PPO+SRPO (lambda=0.1 sigma_J)'
+        >>> method_label(load_config(PPOTrainConfig, overrides=["run.label=PPO (400k frames)"]))
+        'PPO (400k frames)'
     """
+    run = cfg.get("run") if hasattr(cfg, "get") else None
+    if run is not None and run.get("label"):
+        return str(run.label)
     recipe = str(cfg.recipe)
     base = RECIPES[recipe].algorithm if recipe in RECIPES else recipe
     srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
