@@ -11,7 +11,12 @@ nominal and the adversarial test env with the Table I violation metrics. The pol
 deterministic and every run is scored on the same scenarios (``seed=``), so columns are
 comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
 ``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
-``oracle_episodes`` scenarios per condition.
+``oracle_episodes`` scenarios per condition. Highway returns likewise as a fraction of the
+planner's (:mod:`torchrl_srpo.envs.highway_planner`, 0 = random, 1 = planner), on
+``planner_episodes`` scenarios per env (initial scenes and adversarial noise fixed, run on the
+batched simulator, which is step-exact with highway-env), under the run's reward (raw or
+``env.highway.reward.normalize``); NaN (``-`` in the table) where the planner does not beat
+the random policy.
 
 Runs are grouped by method (``PPO+SRPO``, ``PPO``, ``PPO+traj. shaping``, ``SAC``, ...): with
 several runs (seeds) of a method a cell is the mean ± std over runs of their mean; with one
@@ -19,7 +24,8 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 ``<out>_summary.csv`` the table.
 
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
-``oracle_iterations`` (200), ``highway_episodes`` (10), ``seed`` (10000, of the evaluation
+``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
+planner), ``seed`` (10000, of the evaluation
 scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
 ``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``).
 
@@ -53,6 +59,7 @@ OPTIONS: dict[str, Any] = {
     "oracle_episodes": 16,
     "oracle_iterations": 200,
     "highway_episodes": 10,
+    "planner_episodes": 4,
     "seed": 10_000,
     "conditions": "all",
     "out": "eval.csv",
@@ -81,7 +88,7 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     for key in ("episodes", "highway_episodes"):
         if options[key] < 1:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
-    for key in ("oracle_episodes", "oracle_iterations", "render_episodes"):
+    for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes"):
         if options[key] < 0:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
     if options["conditions"] not in CONDITION_SETS:
@@ -133,7 +140,40 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) 
         metrics = evaluate_highway(run.actor, to_dataclass(run.cfg.env.highway), episodes=options["highway_episodes"],
                                    adversarial=adversarial, seed=options["seed"])
         rows.append({**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **metrics})
+    if options["planner_episodes"] > 0:
+        add_planner_scores(rows, runs, options, progress)
     return rows
+
+
+def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, progress: bool) -> None:
+    """Adds ``planner_mean``, ``planner_random_mean``, ``planner_policy_mean`` and ``normalized`` to
+    the highway rows: returns on ``planner_episodes`` fixed scenarios per env, the planner solved
+    once per distinct task."""
+    from torchrl_srpo.envs.highway_planner import (
+        HighwayPlanner,
+        normalized_score,
+        policy_episodes,
+        random_policy,
+        sample_highway_scenarios,
+    )
+
+    references: dict[tuple, tuple] = {}  # (task, adversarial) -> (scenario, planner returns, random returns)
+    jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
+    for run, adversarial in tqdm(jobs, desc="highway: planner and scores", unit="env", disable=not progress,
+                                 dynamic_ncols=True):
+        config = to_dataclass(run.cfg.env.highway)
+        key = (dataclasses.astuple(config), adversarial)
+        if key not in references:
+            scenario = sample_highway_scenarios(config, options["planner_episodes"], adversarial=adversarial,
+                                                seed=options["seed"])
+            references[key] = (scenario, HighwayPlanner(config, seed=options["seed"]).run(scenario).returns,
+                               policy_episodes(random_policy(options["seed"]), scenario).returns)
+        scenario, planner, random = references[key]
+        ours = policy_episodes(run.actor, scenario).returns
+        condition = "adversarial" if adversarial else "nominal"
+        row = next(r for r in rows if r["run"] == str(run.path) and r["condition"] == condition)
+        row.update(planner_mean=float(planner.mean()), planner_random_mean=float(random.mean()),
+                   planner_policy_mean=float(ours.mean()), normalized=normalized_score(ours, planner, random))
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -291,6 +331,17 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
                                                    for m in hw_methods])
         tables.append(("highway: Table I per-step violation metrics, lower is better (mean ± std over episodes; "
                        "several runs: over runs)", ["metric (env)"] + header_of("highway")[1:], body))
+        if any("planner_mean" in r for r in rows if r["env"] == "highway"):
+            body = []
+            for label, key, digits in (("return", "planner_policy_mean", 2), ("planner", "planner_mean", 2),
+                                       ("random policy", "planner_random_mean", 2),
+                                       ("normalised score", "normalized", 3)):
+                for c in highway_conditions:
+                    body.append([f"{label} ({c})"] + [_cell(groups.get(("highway", c, m), []), key, None, digits)
+                                                      for m in hw_methods])
+            tables.append(("highway: episode return on the planner's scenarios and the fraction of the planner's, "
+                           "(R - R_random) / (R_planner - R_random) (0 = random, 1 = planner; -: the planner does "
+                           "not beat random; mean ± std over runs)", ["return (env)"] + header_of("highway")[1:], body))
     return tables
 
 
@@ -356,7 +407,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     write_summary_csv(summary_path, tables)
     print(f"{len(runs)} run(s): " + ", ".join(f"{run.method} seed {run.seed}" for run in runs))
     print(f"evaluation scenarios: seed {options['seed']}, {options['episodes']} episodes per ACC condition, "
-          f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes\n")
+          f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes, "
+          f"{options['planner_episodes']} highway planner episodes\n")
     print("\n\n".join(format_table(*table) for table in tables))
     print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
     drawn = render_runs(runs, options)

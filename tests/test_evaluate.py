@@ -103,7 +103,17 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     assert [r["condition"] for r in rows] == ["nominal", "adversarial"]
     for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
         assert rows[0][f"{metric}_mean"] >= 0
-    assert "impulsivity (adversarial)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "impulsivity (adversarial)" in printed
+    # the planner reference: the same 4 scenarios per env for the planner, the random policy and the run
+    assert "fraction of the planner's" in printed and "normalised score (adversarial)" in printed
+    for row in rows:
+        planner, random, ours = row["planner_mean"], row["planner_random_mean"], row["planner_policy_mean"]
+        assert planner > random  # 2 s episodes: the planner survives them, random driving does not
+        assert row["normalized"] == pytest.approx((ours - random) / (planner - random))
+    quiet = evaluate.main([str(run.path), "highway_episodes=1", "planner_episodes=0", "progress=false",
+                           f"out={tmp_path / 'hw0.csv'}"])
+    assert "planner_mean" not in quiet[0]
 
 
 def test_errors_name_the_file_before_any_work(runs, tmp_path):
