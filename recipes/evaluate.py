@@ -11,7 +11,12 @@ nominal and the adversarial test env with the Table I violation metrics. The pol
 deterministic and every run is scored on the same scenarios (``seed=``), so columns are
 comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
 ``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
-``oracle_episodes`` scenarios per condition.
+``oracle_episodes`` scenarios per condition. Highway returns likewise as a fraction of the
+planner's (:mod:`torchrl_srpo.envs.highway.planner`, 0 = random, 1 = planner), on
+``planner_episodes`` scenarios per env (initial scenes and adversarial noise fixed, run on the
+batched simulator, which is step-exact with highway-env), under the run's reward (raw or
+``env.highway.reward.normalize``); NaN (``-`` in the table) where the planner does not beat
+the random policy.
 
 Runs are grouped by method (``PPO+SRPO``, ``PPO``, ``PPO+traj. shaping``, ``SAC``, ...): with
 several runs (seeds) of a method a cell is the mean ± std over runs of their mean; with one
@@ -19,7 +24,8 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 ``<out>_summary.csv`` the table.
 
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
-``oracle_iterations`` (200), ``highway_episodes`` (10), ``seed`` (10000, of the evaluation
+``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
+planner), ``seed`` (10000, of the evaluation
 scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
 ``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``).
 
