@@ -4,7 +4,7 @@ Each is a TensorDict policy on the Kinematics observation as our config builds i
 ``[x, y, vx, vy]`` rows, ego first, missing vehicles as zero rows; flat or ``[5, 4]``) that
 writes ``"action"`` in ``[-1, 1]^2`` (acceleration, steering), batched over any leading
 dimensions, for either highway backend. They put the learned policies' returns into context
-(``scripts/highway_reference_returns.py``).
+(``scripts/highway_planner.py`` scores them beside the planner and the random policy).
 """
 from __future__ import annotations
 
