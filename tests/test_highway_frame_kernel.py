@@ -360,3 +360,74 @@ def test_generated_header_carries_the_python_constants():
     assert f"constexpr double PI = {math.pi.hex()};" in header
     for index, name in enumerate(frame_kernel.KERNEL_FIELDS):
         assert f"FIELD_{name.upper()} = {index}," in header
+
+
+def test_the_cache_check_catches_truncated_corrupted_and_unrecorded_libraries(tmp_path):
+    library = tmp_path / "highway_frame_kernel_x.so"
+    library.write_bytes(bytes(range(256)) * 40)
+    assert not frame_kernel.cached_library_intact(library)  # no sidecar: never trusted
+    frame_kernel._write_atomically(frame_kernel._sidecar(library), frame_kernel._digest_file(library))
+    assert frame_kernel.cached_library_intact(library)
+    original = library.read_bytes()
+    library.write_bytes(original[: len(original) // 2])
+    assert not frame_kernel.cached_library_intact(library)
+    library.write_bytes(original[:100] + b"\xff" + original[101:])  # same size, one byte changed
+    assert not frame_kernel.cached_library_intact(library)
+    library.write_bytes(original)
+    assert frame_kernel.cached_library_intact(library)
+    library.unlink()
+    assert not frame_kernel.cached_library_intact(library)
+
+
+def test_a_damaged_library_whose_rebuild_fails_falls_back_with_one_warning(monkeypatch, tmp_path, fresh_kernel_cache):
+    monkeypatch.setenv("TORCHRL_SRPO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(frame_kernel, "cpu_flags", lambda: frozenset({"sse2"}))
+    library = frame_kernel.kernel_library_path()[0]
+    library.parent.mkdir(parents=True)
+    library.write_bytes(b"not a shared object")
+
+    def failing_build(*args):
+        raise frame_kernel.KernelUnavailable("compiler exploded")
+
+    monkeypatch.setattr(frame_kernel, "_build", failing_build)
+    with pytest.warns(UserWarning) as caught:
+        env = BatchedHighwayEnv(batch_size=2, seed=0)
+    assert env.kernel == "torch"
+    assert len(caught) == 1 and "compiler exploded" in str(caught[0].message)
+
+
+_LOAD_IN_A_FRESH_PROCESS = (
+    "from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv; "
+    "import warnings; warnings.simplefilter('error'); "
+    "print(BatchedHighwayEnv(batch_size=2, seed=0).kernel)"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["truncate", "same_size_garbage", "short_garbage", "no_sidecar"])
+def test_a_damaged_cached_library_is_rebuilt_not_loaded(damage, tmp_path):
+    """A truncated shared object aborts the process in dlopen (SIGBUS); the cache never opens one."""
+    environment = {**os.environ, "TORCHRL_SRPO_CACHE": str(tmp_path / "cache"), frame_kernel.SIMD_ENV: "0"}
+
+    def fresh_process() -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", _LOAD_IN_A_FRESH_PROCESS], env=environment,
+                              capture_output=True, text=True, timeout=600)
+
+    first = fresh_process()
+    assert first.returncode == 0 and first.stdout.strip() == "cpp", first.stderr
+    (library,) = (tmp_path / "cache").glob("*.so")
+    built = library.read_bytes()
+    if damage == "truncate":
+        with open(library, "r+b") as handle:
+            handle.truncate(len(built) // 3)
+    elif damage == "same_size_garbage":
+        library.write_bytes(bytes(len(built)))
+    elif damage == "short_garbage":
+        library.write_bytes(b"garbage\n")
+    else:
+        frame_kernel._sidecar(library).unlink()
+    second = fresh_process()
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert second.stdout.strip() == "cpp", second.stderr  # rebuilt, no fallback warning
+    assert library.read_bytes() == built and frame_kernel.cached_library_intact(library)
+    assert not list((tmp_path / "cache").glob(".build-*"))

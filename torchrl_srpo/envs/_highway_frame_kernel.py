@@ -16,8 +16,11 @@ into ``$TORCHRL_SRPO_CACHE`` (default ``$XDG_CACHE_HOME/torchrl_srpo`` or
 ``~/.cache/torchrl_srpo``), named by a hash of the sources, flags (the SIMD width, from the
 CPU's flags, among them) and compiler version. The
 library is written under a unique temporary name and renamed into place, so processes that
-build at once never load a half-written file. It is loaded with :mod:`ctypes` and called
-with the tensors' ``data_ptr()``.
+build at once never load a half-written file; then a sidecar ``<library>.sha256`` (its
+SHA-256 and size, written the same way) records what was built. Before a cached library is
+loaded it is checked against its sidecar: a truncated, corrupted or unrecorded library is
+never opened (a truncated shared object kills the process in ``dlopen``) but rebuilt in
+place. It is loaded with :mod:`ctypes` and called with the tensors' ``data_ptr()``.
 """
 from __future__ import annotations
 
@@ -166,6 +169,47 @@ def kernel_library_path(lanes: int | None = None) -> tuple[Path, str, int]:
     return _cache_dir() / f"highway_frame_kernel_{digest.hexdigest()[:20]}.so", compiler, lanes
 
 
+def _digest_file(path: Path) -> str:
+    """``"<sha256 hex> <size>"`` of a file (the sidecar's content)."""
+    data = path.read_bytes()
+    return f"{hashlib.sha256(data).hexdigest()} {len(data)}"
+
+
+def _sidecar(library: Path) -> Path:
+    return library.with_name(library.name + ".sha256")
+
+
+def cached_library_intact(library: Path) -> bool:
+    """Whether ``library`` exists and matches the hash and size its sidecar recorded at build time.
+
+    A missing or unreadable sidecar (a library from an interrupted build or an older version)
+    counts as damaged: the library is rebuilt, never opened on trust.
+    """
+    try:
+        recorded = _sidecar(library).read_text().strip()
+        size = library.stat().st_size
+    except OSError:
+        return False
+    if recorded.rpartition(" ")[2] != str(size):  # cheap check first: truncated or grown
+        return False
+    try:
+        return _digest_file(library) == recorded
+    except OSError:
+        return False
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    descriptor, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-")
+    try:
+        with os.fdopen(descriptor, "w") as handle:
+            handle.write(text + "\n")
+        os.chmod(partial, 0o644)
+        os.replace(partial, path)
+    except BaseException:
+        Path(partial).unlink(missing_ok=True)
+        raise
+
+
 def _build(library: Path, compiler: str, lanes: int) -> None:
     flags, links = build_flags(lanes)
     library.parent.mkdir(parents=True, exist_ok=True)
@@ -179,7 +223,10 @@ def _build(library: Path, compiler: str, lanes: int) -> None:
             raise KernelUnavailable(f"compiling the frame kernel failed ({' '.join(command)}): {error}") from error
         if result.returncode != 0:
             raise KernelUnavailable(f"compiling the frame kernel failed ({' '.join(command)}):\n{result.stderr[-2000:]}")
+        digest = _digest_file(partial)
         os.replace(partial, library)  # atomic: other processes see no file or the whole one
+    # recorded after the library is in place: a library without its sidecar is never trusted
+    _write_atomically(_sidecar(library), digest)
 
 
 def _load(library: Path) -> ctypes.CDLL:
@@ -214,11 +261,15 @@ def load_kernel(lanes: int | None = None) -> ctypes.CDLL:
             default: the best this CPU has (:func:`simd_lanes`). If the SIMD build fails
             (e.g. no glibc libmvec), the scalar one is used, with a warning.
 
+    A cached library that does not match its build-time sidecar (truncated, corrupted, or
+    from an interrupted build) is rebuilt before anything opens it.
+
     Raises:
-        KernelUnavailable: no compiler, a failed compile, or a library that does not load.
+        KernelUnavailable: no compiler, a failed compile (or rebuild), or a library that does
+            not load.
     """
     library, compiler, lanes = kernel_library_path(lanes)
-    if not library.exists():
+    if not cached_library_intact(library):
         try:
             _build(library, compiler, lanes)
         except KernelUnavailable as error:
@@ -228,6 +279,8 @@ def load_kernel(lanes: int | None = None) -> ctypes.CDLL:
             return load_kernel(1)
         except OSError as error:  # e.g. an unwritable cache directory
             raise KernelUnavailable(f"cannot build the frame kernel in {library.parent}: {error}") from error
+        if not cached_library_intact(library):  # e.g. a disk that filled up while writing
+            raise KernelUnavailable(f"the freshly built {library} does not match its recorded hash")
     return _load(library)
 
 
