@@ -125,3 +125,87 @@ def test_config_values_are_checked_at_load(override, key):
 def test_cuda_on_a_machine_without_it_is_refused_at_load():
     with pytest.raises(ConfigError, match="config key 'device' = 'cuda': CUDA is not available"):
         load_config(PPOTrainConfig, overrides=["device=cuda"])
+
+
+# ---------------------------------------------------------------------------------------- non-finite settings
+def _float_keys(schema) -> list[str]:
+    from torchrl_srpo.training.config import _float_settings
+
+    return [key for key, _ in _float_settings(load_config(schema))]
+
+
+@pytest.mark.parametrize("schema", ["PPOTrainConfig", "SACTrainConfig", "RARLTrainConfig"])
+def test_every_float_setting_of_every_recipe_refuses_inf_and_nan(schema):
+    """One rule walks every float field (nested env configs included), so a new one is covered too."""
+    from torchrl_srpo.training import config as config_module
+
+    schema = getattr(config_module, schema)
+    keys = _float_keys(schema)
+    assert {"srpo.lam", "env.acc.init_gap_max", "env.highway.reward.crash_penalty"} <= set(keys)
+    assert ("ppo.lr" in keys) != ("sac.lr" in keys)
+    for index, key in enumerate(keys):
+        value = ("inf", "-inf", "nan")[index % 3]
+        with pytest.raises(ConfigError, match=rf"config key '{re.escape(key)}' = -?{value.lstrip('-')}: must be a finite"):
+            load_config(schema, overrides=[f"{key}={value}"])
+    for key in ("srpo.max_shaping", "srpo.max_shaping_advantage_multiple"):  # optional floats: null is allowed
+        with pytest.raises(ConfigError, match=rf"config key '{key}' = inf"):
+            load_config(schema, overrides=[f"{key}=inf"])
+        load_config(schema, overrides=[f"{key}=null"])
+
+
+def test_an_infinite_learning_rate_stops_the_recipe_before_its_run_directory(tmp_path):
+    import ppo_srpo
+
+    for override in ("ppo.lr=inf", "srpo.lam=inf"):
+        with pytest.raises(ConfigError, match=rf"'{re.escape(override.split('=')[0])}' = inf"):
+            ppo_srpo.main(["env.num_envs=4", override, f"run.root={tmp_path}"])
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("-inf"), float("nan")])
+def test_env_configs_refuse_non_finite_numbers_in_any_field(value):
+    from torchrl_srpo.envs._highway_config import HighwayAdversaryConfig, HighwayRewardConfig
+
+    acc_floats = [f.name for f in ACCConfig.__dataclass_fields__.values() if f.type in ("float", float)]
+    assert len(acc_floats) > 30
+    for name in acc_floats:
+        with pytest.raises(ValueError, match=rf"ACCConfig.{name} must be a finite number"):
+            ACCConfig(**{name: value}).validate()
+    for config, names in ((HighwayConfig, ("vehicles_density", "ego_spacing")),
+                          (HighwayRewardConfig, ("max_speed", "crash_penalty", "survival_bonus")),
+                          (HighwayAdversaryConfig, ("acceleration_noise_std",))):
+        for name in names:
+            with pytest.raises(ValueError, match=rf"{config.__name__}.{name} must be a finite number"):
+                config(**{name: value})
+    with pytest.raises(ValueError, match="ACCConfig.init_gap_max must be a finite number"):
+        ACCEnv(ACCConfig(init_gap_max=value), batch_size=2)
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("nan")])
+def test_transforms_refuse_non_finite_arguments(value):
+    from torchrl_srpo import AdversarialPerturbation
+
+    reference = SimpleNamespace(j_ref=0.0, sigma_j=1.0)
+    cases = [
+        (lambda: RankCreditAssignment(lam=value), "lam must be finite"),
+        (lambda: RankCreditAssignment(lam=1.0, power=value), "power must be finite"),
+        (lambda: RankCreditAssignment(lam=1.0, max_shaping=value), "max_shaping must be finite"),
+        (lambda: RankCreditAssignment(lam=1.0, max_shaping_advantage_multiple=value),
+         "max_shaping_advantage_multiple must be finite"),
+        (lambda: SelfReflectionScore(reference, gamma=0.9, g_max=value), "g_max must be finite"),
+        (lambda: SelfReflectionScore(reference, gamma=0.9, eps=value), "eps must be finite"),
+        (lambda: BoundsShaping(-1.0, value, lam=1.0, gamma=0.9, reference_return=0.0), "r_max must be finite"),
+        (lambda: BoundsShaping(-1.0, 1.0, lam=value, gamma=0.9, reference_return=0.0), "lam must be finite"),
+        (lambda: AdversarialPerturbation(value), "bound must be finite"),
+    ]
+    for make, match in cases:
+        with pytest.raises(ValueError, match=match):
+            make()
+
+
+def test_a_non_finite_ray_resource_is_refused():
+    from torchrl_srpo.training.study_backends import parse_backend_options
+
+    for key in ("ray.num_cpus", "ray.num_gpus"):
+        with pytest.raises(ConfigError, match=rf"option '{key}' = 'inf': expected a finite number"):
+            parse_backend_options({"backend": "ray", key: "inf"})

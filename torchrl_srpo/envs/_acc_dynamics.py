@@ -12,6 +12,7 @@ The physical model is documented in :mod:`torchrl_srpo.envs.acc` (and ``docs/acc
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -120,7 +121,12 @@ class ACCConfig:
     obs_acceleration_scale: float = 1.0
 
     def validate(self) -> None:
-        """Raises ``ValueError`` naming the first field whose value is physically invalid."""
+        """Raises ``ValueError`` naming the first field whose value is physically invalid
+        (every number must be finite: ``inf``/``nan`` are refused in any field)."""
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
+                raise ValueError(f"ACCConfig.{field.name} must be a finite number, got {value!r}")
         for field in _POSITIVE_FIELDS:
             _check_positive(field, getattr(self, field))
         for field in _NON_NEGATIVE_FIELDS:

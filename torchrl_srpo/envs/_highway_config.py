@@ -16,6 +16,13 @@ NOISY_IDM_VEHICLE_PATH = "torchrl_srpo.envs._highway_sim.NoisyIDMVehicle"
 IDM_VEHICLE_PATH = "highway_env.vehicle.behavior.IDMVehicle"
 
 
+def _check_finite_fields(config: object) -> None:
+    """Refuses ``inf``/``nan`` in any number field of a highway config dataclass, naming it."""
+    for name, value in vars(config).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{type(config).__name__}.{name} must be a finite number, got {value!r}")
+
+
 @dataclass
 class HighwayRewardConfig:
     """Coefficients of the paper's six-term highway reward (Section VI-A); defaults are the paper's.
@@ -45,6 +52,7 @@ class HighwayRewardConfig:
     survival_bonus: float = 2.0
 
     def __post_init__(self) -> None:
+        _check_finite_fields(self)
         if self.min_speed > self.max_speed:
             raise ValueError(
                 f"HighwayRewardConfig.min_speed ({self.min_speed}) must not exceed "
@@ -82,6 +90,7 @@ class HighwayAdversaryConfig:
     noise_resampling: str = "frame"
 
     def __post_init__(self) -> None:
+        _check_finite_fields(self)
         if self.noise_resampling not in ("frame", "policy_step"):
             raise ValueError(
                 "HighwayAdversaryConfig.noise_resampling must be 'frame' or 'policy_step', "
@@ -150,6 +159,7 @@ class HighwayConfig:
     backend: str = "batched"
 
     def __post_init__(self) -> None:
+        _check_finite_fields(self)
         if self.backend not in HIGHWAY_BACKENDS:
             raise ValueError(f"HighwayConfig.backend must be one of {HIGHWAY_BACKENDS}, got {self.backend!r}")
         for name in ("lanes_count", "vehicles_count", "duration", "simulation_frequency", "policy_frequency",

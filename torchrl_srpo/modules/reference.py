@@ -1,6 +1,7 @@
 """The slowly updated reference policy of SRPO and its return statistics (paper Sec. IV-A)."""
 from __future__ import annotations
 
+import math
 import copy
 
 import torch
@@ -100,8 +101,8 @@ class ReferencePolicy(nn.Module):
             raise ValueError(f"ReferencePolicy: beta must be in (0, 1), got beta={beta}.")
         if not 0.0 <= sigma_beta < 1.0:
             raise ValueError(f"ReferencePolicy: sigma_beta must be in [0, 1), got sigma_beta={sigma_beta}.")
-        if not min_sigma > 0:
-            raise ValueError(f"ReferencePolicy: min_sigma must be > 0, got min_sigma={min_sigma}.")
+        if not (math.isfinite(min_sigma) and min_sigma > 0):
+            raise ValueError(f"ReferencePolicy: min_sigma must be finite and > 0, got min_sigma={min_sigma}.")
         if window < 2 or buffer_size < 1:
             raise ValueError(
                 f"ReferencePolicy: need window >= 2 and buffer_size >= 1, got window={window}, "

@@ -6,17 +6,19 @@ defaults under ``recipes/configs/`` and dot-list overrides from the command line
     python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
     python recipes/ppo_srpo.py print_config=true      # print the resolved config and exit
 
-An unknown key, a value of the wrong type or an impossible value stops the run before
-anything starts, with a :class:`ConfigError` naming the key.
+An unknown key, a value of the wrong type, a non-finite number (``inf``/``nan``, in any
+float setting) or an impossible value stops the run before anything starts, with a
+:class:`ConfigError` naming the key.
 """
 from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence, TypeVar
+from typing import Any, Iterator, Mapping, Optional, Sequence, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -338,6 +340,41 @@ def _check(condition: bool, key: str, value: Any, requirement: str) -> None:
         raise ConfigError(f"config key '{key}' = {value!r}: {requirement}")
 
 
+def _float_settings(node: Any, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """Every float in a config tree (mappings, lists, dataclasses), with its dotted key."""
+    if isinstance(node, DictConfig) or (dataclasses.is_dataclass(node) and not isinstance(node, type)):
+        node = OmegaConf.to_container(OmegaConf.structured(node) if dataclasses.is_dataclass(node) else node,
+                                      resolve=True, throw_on_missing=False)
+    if isinstance(node, Mapping):
+        for key, value in node.items():
+            yield from _float_settings(value, f"{prefix}{key}.")
+    elif isinstance(node, (list, tuple)):
+        for index, value in enumerate(node):
+            yield from _float_settings(value, f"{prefix[:-1]}[{index}].")
+    elif isinstance(node, float):
+        yield prefix[:-1], node
+
+
+def check_finite(cfg: Any) -> None:
+    """Refuses ``inf`` and ``nan`` in every float setting of a config, nested ones included.
+
+    One rule for all the config dataclasses (recipes, envs, studies): no setting of this project
+    means anything as a non-finite number (``null`` is how an optional one is switched off).
+
+    Raises:
+        ConfigError: naming the first non-finite setting's dotted key and value.
+
+    Examples:
+        >>> check_finite(load_config(PPOTrainConfig))
+        >>> check_finite({"ppo": {"lr": float("inf")}})
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: config key 'ppo.lr' = inf: must be a finite number (not inf or nan)
+    """
+    for key, value in _float_settings(cfg):
+        _check(math.isfinite(value), key, value, "must be a finite number (not inf or nan)")
+
+
 def _check_device(device: str) -> None:
     _check(device == "cpu" or device == "cuda" or device.startswith("cuda:") or device == "mps", "device", device,
            "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
@@ -372,9 +409,10 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
             config is only read, e.g. to evaluate a GPU-trained run on a CPU).
 
     Raises:
-        ConfigError: for the first invalid value found.
+        ConfigError: for the first invalid value found (non-finite numbers first, anywhere).
     """
     c = cfg
+    check_finite(c)
     _check(0 <= c.seed <= MAX_SEED, "seed", c.seed, f"must be in [0, {MAX_SEED}]")
     _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
     _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")

@@ -29,6 +29,7 @@ system), as the driver evaluates the runs the nodes wrote.
 """
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -122,9 +123,10 @@ def _positive(text: str, key: str, kind: type, allow_zero: bool = False) -> Any:
         value = kind(text)
     except ValueError:
         value = None
-    if value is None or not (value >= 0 if allow_zero else value > 0):  # NaN fails both
+    if value is None or not math.isfinite(value) or not (value >= 0 if allow_zero else value > 0):
         bound = ">= 0" if allow_zero else "> 0"
-        raise ConfigError(f"option '{key}' = {text!r}: expected {'an integer' if kind is int else 'a number'} {bound}")
+        what = "an integer" if kind is int else "a finite number"
+        raise ConfigError(f"option '{key}' = {text!r}: expected {what} {bound}")
     return value
 
 

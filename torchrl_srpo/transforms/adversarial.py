@@ -7,6 +7,7 @@ adversary's reward, so both players train with stock TorchRL losses.
 """
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -68,8 +69,8 @@ class AdversarialPerturbation(Transform):
         reward_key: NestedKey = "reward",
         lead_disturbance_key: NestedKey | None = None,
     ) -> None:
-        if not float(bound) > 0:
-            raise ValueError(f"AdversarialPerturbation bound must be > 0, got {bound!r}")
+        if not (math.isfinite(float(bound)) and float(bound) > 0):
+            raise ValueError(f"AdversarialPerturbation bound must be finite and > 0, got {bound!r}")
         if mode not in ("lead", "action"):
             raise ValueError(f"AdversarialPerturbation mode must be 'lead' or 'action', got {mode!r}")
         super().__init__(in_keys=[reward_key], out_keys=[adversary_reward_key])

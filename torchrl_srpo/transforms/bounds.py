@@ -1,6 +1,7 @@
 """The policy-invariant, bounds-based SRPO shaping (paper Sec. V-A, Eqs. 10-11)."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -84,10 +85,12 @@ class BoundsShaping(TrajectoryBatchTransform):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
+        if not (math.isfinite(r_min) and math.isfinite(r_max)):
+            raise ValueError(f"BoundsShaping: r_min and r_max must be finite, got r_min={r_min}, r_max={r_max}.")
         if not r_max > r_min:
             raise ValueError(f"BoundsShaping: need r_max > r_min, got r_min={r_min}, r_max={r_max}.")
-        if not lam >= 0:
-            raise ValueError(f"BoundsShaping: lam must be >= 0, got lam={lam}.")
+        if not (math.isfinite(lam) and lam >= 0):
+            raise ValueError(f"BoundsShaping: lam must be finite and >= 0, got lam={lam}.")
         if horizon not in HORIZONS:
             raise ValueError(f"BoundsShaping: horizon must be one of {HORIZONS}, got horizon={horizon!r}.")
         if not (0.0 <= gamma < 1.0 or (horizon == "episode" and gamma == 1.0)):

@@ -1,6 +1,7 @@
 """Rank-based step-level credit assignment of SRPO (paper Sec. IV-B, Eqs. 5-9)."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -197,20 +198,20 @@ class CreditShapingTransform(TrajectoryBatchTransform):
             ValueError / TypeError: naming the transform and the argument at fault.
         """
         name = type(self).__name__
-        if not lam >= 0:
-            raise ValueError(f"{name}: lam must be >= 0, got lam={lam}.")
+        if not (math.isfinite(lam) and lam >= 0):
+            raise ValueError(f"{name}: lam must be finite and >= 0, got lam={lam}.")
         if proxy not in proxies:
             raise ValueError(f"{name}: proxy must be one of {tuple(proxies)}, got proxy={proxy!r}.")
         if credit not in CREDITS:
             raise ValueError(f"{name}: credit must be one of {CREDITS}, got credit={credit!r}.")
-        if not power > 0:
-            raise ValueError(f"{name}: power must be > 0, got power={power}.")
+        if not (math.isfinite(power) and power > 0):
+            raise ValueError(f"{name}: power must be finite and > 0, got power={power}.")
         if proxy == "return_to_go" and gamma is None:
             raise ValueError(f"{name}: proxy='return_to_go' needs gamma.")
         if gamma is not None and not 0.0 <= gamma <= 1.0:
             raise ValueError(f"{name}: gamma must be in [0, 1], got gamma={gamma}.")
-        if max_shaping is not None and not max_shaping > 0:
-            raise ValueError(f"{name}: max_shaping must be > 0, got max_shaping={max_shaping}.")
+        if max_shaping is not None and not (math.isfinite(max_shaping) and max_shaping > 0):
+            raise ValueError(f"{name}: max_shaping must be finite and > 0 (or None), got max_shaping={max_shaping}.")
         if lam_scale is not None and not hasattr(lam_scale, "sigma_j"):
             raise TypeError(
                 f"{name}: lam_scale {type(lam_scale).__name__} has no attribute 'sigma_j'; "
@@ -330,9 +331,11 @@ class RankCreditAssignment(CreditShapingTransform):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
-        if max_shaping_advantage_multiple is not None and not max_shaping_advantage_multiple > 0:
+        if max_shaping_advantage_multiple is not None and not (
+            math.isfinite(max_shaping_advantage_multiple) and max_shaping_advantage_multiple > 0
+        ):
             raise ValueError(
-                "RankCreditAssignment: max_shaping_advantage_multiple must be > 0, got "
+                "RankCreditAssignment: max_shaping_advantage_multiple must be finite and > 0, got "
                 f"max_shaping_advantage_multiple={max_shaping_advantage_multiple}."
             )
         if not 0.0 <= advantage_scale_beta < 1.0:

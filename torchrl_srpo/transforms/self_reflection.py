@@ -1,6 +1,7 @@
 """The self-reflection score of SRPO (paper Sec. IV-A, Eqs. 2-4)."""
 from __future__ import annotations
 
+import math
 from typing import Protocol, Sequence, runtime_checkable
 
 import torch
@@ -110,10 +111,10 @@ class SelfReflectionScore(TrajectoryBatchTransform):
     ) -> None:
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"SelfReflectionScore: gamma must be in [0, 1], got gamma={gamma}.")
-        if not g_max > 0:
-            raise ValueError(f"SelfReflectionScore: g_max must be > 0, got g_max={g_max}.")
-        if not eps > 0:
-            raise ValueError(f"SelfReflectionScore: eps must be > 0, got eps={eps}.")
+        if not (math.isfinite(g_max) and g_max > 0):
+            raise ValueError(f"SelfReflectionScore: g_max must be finite and > 0, got g_max={g_max}.")
+        if not (math.isfinite(eps) and eps > 0):
+            raise ValueError(f"SelfReflectionScore: eps must be finite and > 0, got eps={eps}.")
         for name in ("j_ref", "sigma_j"):
             if not hasattr(reference, name):
                 raise TypeError(
