@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if drawn:
         print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
     written = write_study_report(root, root / "report", reps=options["report_reps"],
-                                 command=f"written by `{command}` after its evaluation")
+                                 command=f"written by `{command}` after its evaluation",
+                                 run_dirs=[plan.run_dir for plan in plans])
     print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
           f"rewrite it with python recipes/study_report.py {root})")
     return rows

@@ -15,7 +15,10 @@ Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
 ``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default
 ``PPO+SRPO``, e.g. ``reference=PPO`` for a sensitivity study), ``seeds`` (a comma list: report only
-those seeds' runs, e.g. a replication on fresh seeds; default all).
+those seeds' runs, e.g. a replication on fresh seeds; default all), ``partial`` (``true``: write the
+report even from an incomplete ``eval.csv``, naming what is missing; default ``false``: an
+``eval.csv`` cut short, or lacking a score of some method, seed or condition, is refused with one
+line naming what is missing, exit status 1).
 """
 from __future__ import annotations
 
@@ -28,9 +31,10 @@ from torchrl_srpo.training.study_report import REFERENCE_METHOD, REPORT_FILE, wr
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
-OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD, "seeds": ""}
+OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD, "seeds": "",
+                           "partial": False}
 USAGE = ("python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>] "
-         "[seeds=a,b,...]")
+         "[seeds=a,b,...] [partial=true]")
 
 
 def parse_arguments(argv: Sequence[str]) -> tuple[Path, dict[str, Any]]:
@@ -63,7 +67,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
                                  command=f"`python recipes/study_report.py {' '.join(argv)}`",
                                  reference=None if options["reference"] == REFERENCE_METHOD else options["reference"],
-                                 seeds=options["seeds"])
+                                 seeds=options["seeds"], partial=options["partial"])
     report = next(path for path in written if path.name == REPORT_FILE)
     print(f"study report: {report} ({len(written) - 1} tables and figures beside it)")
     return written

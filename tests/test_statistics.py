@@ -337,3 +337,69 @@ def test_shaping_scale_compares_the_shaping_with_the_advantage(tmp_path):
     assert float(rows[0]["ratio_median"]) == pytest.approx(0.02) and float(rows[0]["ratio_max"]) == pytest.approx(0.03)
     section = (folder / "report" / "report.md").read_text().split("## Shaping scale")[1]
     assert "| PPO+SRPO | 2 | 0.0200 | [0.0100, 0.0300] | yes |" in section
+
+
+# ---------------------------------------------------------------------------------------- incomplete inputs
+def _error_line(argv) -> str:
+    with pytest.raises(SystemExit) as stopped:
+        run_cli(study_report.main, argv=argv)
+    message = str(stopped.value.code)
+    assert message.startswith("error: ") and "\n" not in message  # exit status 1, one line
+    return message
+
+
+def test_a_truncated_eval_csv_is_refused_naming_the_line_and_what_is_missing(tmp_path):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    text = (folder / "eval.csv").read_text()
+    lines = text.splitlines(keepends=True)
+    (folder / "eval.csv").write_text("".join(lines[:12]) + lines[12][:20])  # cut inside line 13
+    message = _error_line([str(folder), "reps=20"])
+    assert "line(s) 13 cut short" in message and "partial=true" in message
+    # rows by seed, then method, then the 7 conditions: line 13 is PPO seed 0's first OOD condition
+    assert "table acc_ood (Table II) lacks PPO seed 0: no scores |" in message
+    assert ("table acc_normalized (Fig. 6 + Table II) lacks PPO seed 0: env1_low_friction, env2_low_perception, "
+            "env3_high_friction (") in message
+    assert "acc_noise" not in message  # seed 0's noise conditions are all there
+    for key, method in {"srpo": "PPO+SRPO", "ppo": "PPO"}.items():  # the runs' own records name seed 1 too
+        for seed in (0, 1):
+            (folder / f"{key}-seed{seed}" / "summary.json").write_text(
+                f'{{"method": "{method}", "env": "acc", "seed": {seed}}}')
+    message = _error_line([str(folder), "reps=20"])
+    assert "table acc_noise (Fig. 6) lacks PPO+SRPO seed 1: no scores; PPO seed 1: no scores |" in message
+    assert not (folder / "report").exists()
+
+    (folder / "eval.csv").write_text(text.rstrip("\n")[:-3])  # the last value cut, the row still whole
+    assert f"line(s) {len(lines)} cut short" in _error_line([str(folder), "reps=20"])
+
+
+def test_a_missing_condition_method_or_recorded_run_is_named(tmp_path):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    with open(folder / "eval.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    kept = [r for r in rows if not (r["method"] == "PPO" and r["seed"] == "1" and r["condition"] == "noise_var_2")]
+    write_rows(folder / "eval.csv", kept)
+    message = _error_line([str(folder), "reps=20"])
+    assert "table acc_noise (Fig. 6) lacks PPO seed 1: noise_var_2 |" in message
+    assert "table acc_normalized (Fig. 6 + Table II) lacks PPO seed 1: noise_var_2 (" in message
+    assert "acc_ood" not in message  # complete
+
+    write_rows(folder / "eval.csv", rows)
+    (folder / "ppo-seed2").mkdir()  # a run of the study that eval.csv does not cover
+    (folder / "ppo-seed2" / "summary.json").write_text('{"method": "PPO", "env": "acc", "seed": 2}')
+    message = _error_line([str(folder), "reps=20"])
+    assert "lacks PPO+SRPO seed 2: no scores; PPO seed 2: no scores" in message  # the grid is methods x seeds
+    study_report.main([str(folder), "reps=20", "seeds=0,1"])  # the seeds asked for are complete
+
+
+def test_partial_report_names_the_gaps_and_uses_what_is_there(tmp_path, capsys):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    with open(folder / "eval.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    write_rows(folder / "eval.csv", [r for r in rows if not (r["method"] == "PPO" and r["seed"] == "1")])
+    written = study_report.main([str(folder), "reps=20", "partial=true"])
+    assert "warning: partial report" in capsys.readouterr().err
+    report = written[0].read_text()
+    assert "**Partial report**" in report and "acc_ood: lacks PPO seed 1: no scores." in report
+    assert report.count("**Incomplete** (partial report): lacks PPO seed 1: no scores.") == 3  # every table
+    stats = read_stats(folder / "report" / "stats_acc_ood.csv")
+    assert {(r["method"], r["seeds"]) for r in stats} == {("PPO+SRPO", "0 1"), ("PPO", "0")}

@@ -18,6 +18,13 @@ plus ``sample_efficiency.png`` (IQM of the training return over seeds against fr
 bands: Figs. 3 and 5) and ``report.md``, which puts the tables, the paper's numbers, one plain
 sentence per comparison and the figures together, each table with its seeds, machine and command.
 
+Incomplete inputs are refused, not reported around: a truncated ``eval.csv`` (a row cut short,
+no final newline) or a table lacking a score of some method, seed or condition stops the report
+with one line naming what is missing (:class:`ConfigError`), unless a partial report is asked
+for (``partial=True``), which then names the gaps at its top and in each table. The runs
+expected are every method x seed the file mentions for an env, and every run directory of the
+study folder with a ``summary.json`` (or the run directories given).
+
 The statistics are those of :mod:`torchrl_srpo.eval.statistics` (rliable and ``scipy.stats``).
 A comparison is *resolved* when both Welch's t-test and the permutation test reject equal
 means at two-sided 0.05; *Welch only* when Welch's test alone does (it assumes roughly normal
@@ -228,26 +235,98 @@ def record_invocation(study_dir: Path, command: str) -> Path:
 
 
 # ---------------------------------------------------------------------------------------- reading
-def _read_eval(study_dir: Path) -> list[dict[str, str]]:
+PARTIAL_HINT = "pass partial=true to write a report of what is there, with the gaps named"
+MAX_GAPS_NAMED = 8  # per table, in the one-line error
+
+
+def _well_formed(row: Mapping[str | None, str | None]) -> bool:
+    """Whether a ``csv.DictReader`` row has exactly the header's fields and a usable key."""
+    if None in row or any(value is None for value in row.values()):  # too many / too few fields
+        return False
+    if any(row[key] == "" for key in EVAL_KEYS):
+        return False
+    try:
+        int(row[SEED])
+    except ValueError:
+        return False
+    return True
+
+
+def _read_eval(study_dir: Path) -> tuple[list[dict[str, str]], list[int]]:
+    """``eval.csv``'s well-formed rows, and the line numbers of the others (a truncated or damaged file)."""
     path = study_dir / EVAL_FILE
     if not study_dir.is_dir():
         raise ConfigError(f"study folder '{study_dir}' does not exist")
     if not path.is_file():
         raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} (run recipes/study.py, or "
                           f"recipes/evaluate.py with out={path}, first)")
-    with open(path, newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    missing = [key for key in EVAL_KEYS if rows and key not in rows[0]]
-    if not rows or missing:
-        raise ConfigError(f"'{path}' is not an evaluation table: " + (f"no column(s) {missing}" if rows else "no rows"))
-    return rows
+    text = path.read_text()
+    reader = csv.DictReader(text.splitlines(keepends=True))
+    missing = [key for key in EVAL_KEYS if key not in (reader.fieldnames or [])]
+    if missing:
+        raise ConfigError(f"'{path}' is not an evaluation table: no column(s) {missing}")
+    rows: list[dict[str, str]] = []
+    malformed: list[int] = []
+    last_good = False
+    for row in reader:
+        last_good = _well_formed(row)
+        if last_good:
+            rows.append(row)
+        else:
+            malformed.append(reader.line_num)
+    if last_good and not text.endswith("\n"):
+        rows.pop()  # no final newline: the last row may have lost the end of its last value
+        malformed.append(reader.line_num)
+    if not (rows or malformed):
+        raise ConfigError(f"'{path}' is not an evaluation table: no rows")
+    if not rows:
+        raise ConfigError(f"'{path}' holds no complete row (line(s) {_lines(malformed)} are cut short or damaged)")
+    return rows, malformed
 
 
-def _value(row: Mapping[str, str] | None, column: str) -> float:
+def _lines(numbers: Sequence[int]) -> str:
+    shown = ", ".join(map(str, numbers[:MAX_GAPS_NAMED]))
+    return shown + (f" and {len(numbers) - MAX_GAPS_NAMED} more" if len(numbers) > MAX_GAPS_NAMED else "")
+
+
+def _value(row: Mapping[str, str | None] | None, column: str) -> float:
     try:
-        return float(row[column]) if row is not None and row.get(column, "") != "" else math.nan
+        value = row.get(column) if row is not None else None
+        return float(value) if value not in (None, "") else math.nan
     except ValueError:
         return math.nan
+
+
+def _recorded_runs(run_dirs: Sequence[Path]) -> list[tuple[str, str, int]]:
+    """``(env, method, seed)`` of the run directories with a readable ``summary.json``."""
+    runs = []
+    for run_dir in run_dirs:
+        try:
+            summary = json.loads((Path(run_dir) / RunFiles.SUMMARY).read_text())
+            runs.append((str(summary["env"]), str(summary["method"]), int(summary["seed"])))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return runs
+
+
+def _table_gaps(spec: TableSpec, rows: list[dict[str, str]], methods: Sequence[str],
+                seeds: Sequence[int]) -> list[str]:
+    """What the table lacks: per method and seed expected, the cells without a score (blank or no row)."""
+    present: set[tuple[str, int, str]] = set()
+    for row in rows:
+        if row[ENV] == spec.env:
+            for cell in spec.cells:
+                if row[CONDITION] == cell.condition and row.get(cell.column) not in (None, ""):
+                    present.add((row[METHOD], int(row[SEED]), cell.label))
+    gaps = []
+    for method in methods:
+        for seed in seeds:
+            absent = [cell.label for cell in spec.cells if (method, seed, cell.label) not in present]
+            if len(absent) == len(spec.cells):
+                gaps.append(f"{method} seed {seed}: no scores")
+            elif absent:
+                gaps.append(f"{method} seed {seed}: {', '.join(absent)}")
+    return gaps
 
 
 @dataclass
@@ -679,7 +758,8 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
 
 def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
                        seed: int = 0, command: str | None = None, reference: str | None = None,
-                       seeds: Sequence[int] | None = None) -> list[Path]:
+                       seeds: Sequence[int] | None = None, partial: bool = False,
+                       run_dirs: Sequence[str | Path] | None = None) -> list[Path]:
     """Writes the statistics report of a study folder; returns the files written.
 
     Args:
@@ -694,13 +774,19 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             has it (else no comparisons).
         seeds: report only the runs of these seeds (e.g. a replication on fresh seeds);
             default: every run in ``eval.csv``.
+        partial: write the report even where ``eval.csv`` is incomplete (rows cut short, or
+            scores missing for some method, seed or condition), naming the gaps in it;
+            default: refuse an incomplete input.
+        run_dirs: the run directories the report must cover (their ``summary.json`` gives
+            method, env and seed); default: every ``<study_dir>/*/summary.json``.
 
     Returns:
         The paths of ``report.md``, the ``stats_<table>.csv`` files and the PNGs.
 
     Raises:
         ConfigError: the folder does not exist, holds no (readable) ``eval.csv``, has no
-            method ``reference``, or no run of one of ``seeds``.
+            method ``reference``, no run of one of ``seeds``, or (without ``partial``) is
+            incomplete: the message names the table and the method, seed and condition missing.
 
     Examples:
         >>> write_study_report("no/such/study")
@@ -709,7 +795,10 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         torchrl_srpo.training.config.ConfigError: study folder 'no/such/study' does not exist
     """
     study_dir = Path(study_dir)
-    rows = _read_eval(study_dir)
+    rows, malformed = _read_eval(study_dir)
+    if run_dirs is None:
+        run_dirs = sorted(path.parent for path in study_dir.glob(f"*/{RunFiles.SUMMARY}"))
+    recorded = _recorded_runs([Path(path) for path in run_dirs])
     if seeds is not None:
         wanted, present = set(seeds), {int(r[SEED]) for r in rows}
         missing = sorted(wanted - present)
@@ -717,8 +806,30 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             raise ConfigError(f"seeds = {list(seeds)}: no runs of seed(s) {missing} in {study_dir / EVAL_FILE} "
                               f"(it has {sorted(present)})")
         rows = [r for r in rows if int(r[SEED]) in wanted]
+        recorded = [run for run in recorded if run[2] in wanted]
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
+    envs = [env for env in TABLES if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
+    gaps: dict[str, list[str]] = {}  # table name -> what it lacks
+    for env in envs:
+        expected_methods = list(dict.fromkeys([r[METHOD] for r in rows if r[ENV] == env]
+                                              + [run[1] for run in recorded if run[0] == env]))
+        expected_seeds = sorted({int(r[SEED]) for r in rows if r[ENV] == env} | {run[2] for run in recorded
+                                                                                if run[0] == env})
+        fields = set(rows[0])
+        for spec in TABLES[env]:
+            if spec.cells[0].column in fields:  # a table eval.csv has columns for (an oracle-less ACC study: no normalised one)
+                table_gaps = _table_gaps(spec, rows, expected_methods, expected_seeds)
+                if table_gaps:
+                    gaps[spec.name] = table_gaps
+    if (gaps or malformed) and not partial:
+        parts = [f"line(s) {_lines(malformed)} cut short or damaged (a truncated file?)"] if malformed else []
+        specs = {spec.name: spec for env in TABLES for spec in TABLES[env]}
+        for name, table_gaps in gaps.items():
+            shown = "; ".join(table_gaps[:MAX_GAPS_NAMED])
+            more = f"; and {len(table_gaps) - MAX_GAPS_NAMED} more" if len(table_gaps) > MAX_GAPS_NAMED else ""
+            parts.append(f"table {name} ({specs[name].source}) lacks {shown}{more}")
+        raise ConfigError(f"{study_dir / EVAL_FILE} is incomplete: {' | '.join(parts)} ({PARTIAL_HINT})")
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     methods = list(dict.fromkeys(r[METHOD] for r in rows))
@@ -728,11 +839,18 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     if reference in methods:  # the reference first
         methods.insert(0, methods.pop(methods.index(reference)))
     colors = _colors(methods)
-    envs = [env for env in TABLES if any(r[ENV] == env for r in rows)]
+    envs = [env for env in envs if any(r[ENV] == env for r in rows)]
     written, sections = [], []
     first_table = None
+    omitted = []
     for env in envs:
-        tables = [t for t in (_build_table(spec, rows, methods) for spec in TABLES[env]) if t is not None]
+        tables = []
+        for spec in TABLES[env]:
+            table = _build_table(spec, rows, methods)
+            if table is not None:
+                tables.append(table)
+            elif spec.name in gaps:
+                omitted.append(spec)
         first_table = first_table or (tables[0] if tables else None)
         _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
         logs = _run_metrics(study_dir, rows, env, methods)
@@ -761,12 +879,24 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             if table.spec.pooled:
                 figures.append(_plot_profiles(stats, colors, reps, seed, out / f"profile_{name}.png"))
             written += figures
-            sections += _table_section(stats, provenance, figures)
+            section = _table_section(stats, provenance, figures)
+            if table.spec.name in gaps:  # partial: what this table lacks, under its provenance line
+                section[4:4] = [f"**Incomplete** (partial report): lacks {'; '.join(gaps[table.spec.name])}.", ""]
+            sections += section
         if scale:
             name = "shaping_scale.csv" if len(envs) == 1 else f"{env}_shaping_scale.csv"
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
             sections += _shaping_section(scale)
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
+    if gaps or malformed:
+        header += [f"- **Partial report**: `{EVAL_FILE}` is incomplete; the statistics use the scores that are there."]
+        if malformed:
+            header += [f"  - line(s) {_lines(malformed)} of `{EVAL_FILE}` are cut short or damaged: left out."]
+        header += [f"  - {spec.source} ({spec.name}): omitted, no run has all its scores." for spec in omitted]
+        header += [f"  - {name}: lacks {'; '.join(table_gaps)}." for name, table_gaps in gaps.items()]
+        print(f"warning: partial report: {study_dir / EVAL_FILE} is incomplete "
+              f"({len(malformed)} damaged line(s); {len(gaps)} table(s) with gaps); named in {out / REPORT_FILE}",
+              file=sys.stderr)
     title = f"# Statistics of the study in `{study_dir.name}`: {reference} against each other method"
     report = out / REPORT_FILE
     report.write_text("\n".join([title, "", *header, "", *sections]).rstrip() + "\n")
