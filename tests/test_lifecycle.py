@@ -1,9 +1,12 @@
 """The run lifecycle: a run directory is never falsified, damaged checkpoints are refused, every exit is clean."""
 from __future__ import annotations
 
+import errno
 import json
 import multiprocessing
 import os
+import resource
+import shutil
 import signal
 import subprocess
 import sys
@@ -273,3 +276,145 @@ def test_a_run_directory_of_the_previous_format_still_loads_and_resumes(trained)
     assert load_run(trained).state.frames == 3 * FRAMES_PER_ITERATION
     summary = ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
     assert summary["iterations"] == 4 and "anneal_lr" not in (trained / RunFiles.CONFIG).read_text()
+
+
+# ---------------------------------------------------------------------------------------- file-system failures
+def _no_dac_override() -> list[str]:
+    """A command prefix under which permission bits hold (root bypasses them: its DAC capabilities dropped)."""
+    if os.geteuid() != 0:
+        return []
+    if shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: permission bits cannot be tested")
+    return ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner"]
+
+
+def _command(prefix: list[str], *args: str, limit_bytes: int | None = None) -> subprocess.CompletedProcess:
+    def limit() -> None:
+        if limit_bytes is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return subprocess.run([*prefix, sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), *args],
+                          capture_output=True, text=True, timeout=300, preexec_fn=limit,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def _one_error_line(result: subprocess.CompletedProcess) -> str:
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    (line,) = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    return line
+
+
+def test_a_full_disk_mid_training_is_one_line_and_the_run_resumes(tmp_path, monkeypatch):
+    """The second checkpoint's write fails with ENOSPC: the first one is intact, the command says how to resume."""
+    from torchrl_srpo.training import run as run_module
+    from torchrl_srpo.training.run import run_cli
+
+    original, saves = run_module._atomic_write_bytes, []
+
+    def filling_up(path, writer):
+        if path.name == f".{RunFiles.CHECKPOINT}.tmp":
+            saves.append(path)
+            if len(saves) == 2:
+                def half_then_full(handle):
+                    handle.write(b"half a checkpoint")
+                    raise OSError(errno.ENOSPC, "No space left on device")  # a write to an open file: no name
+                return original(path, half_then_full)
+        return original(path, writer)
+
+    monkeypatch.setattr(run_module, "_atomic_write_bytes", filling_up)
+    argv = TINY + [f"collector.total_frames={3 * FRAMES_PER_ITERATION}", f"run.root={tmp_path}", "run.name=run"]
+    with pytest.raises(SystemExit) as stopped:
+        run_cli(ppo_srpo.main, argv=argv)
+    run_dir = tmp_path / "run"
+    assert stopped.value.code == (
+        f"error: cannot write '{run_dir / ('.' + RunFiles.CHECKPOINT + '.tmp')}': no space left on the device; "
+        f"free disk space, then resume from the checkpoint of iteration 1: "
+        f"python recipes/ppo_srpo.py resume={run_dir}")
+    assert read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"] == 1
+    assert not list(run_dir.glob(".*.tmp")) and not (run_dir / RunFiles.SUMMARY).exists()
+    monkeypatch.undo()
+    summary = ppo_srpo.main([f"resume={run_dir}"])
+    assert summary["frames"] == 3 * FRAMES_PER_ITERATION
+    assert [int(r["iteration"]) for r in read_rows(run_dir)] == [1, 2, 3]
+
+
+def test_a_failed_metrics_append_leaves_no_half_row(tmp_path, monkeypatch):
+    run = RunDirectory.create(tmp_path / "run")
+    run.log({"iteration": 1, "frames": 100, "episode_return": -1.0})
+    before = run.metrics_path.read_bytes()
+
+    real_open = open
+
+    def open_then_fill(path, mode="r", *args, **kwargs):
+        handle = real_open(path, mode, *args, **kwargs)
+        if str(path).endswith(RunFiles.METRICS) and "a" in mode:
+            real_write = handle.write
+
+            def write(text):
+                real_write(text[: len(text) // 2])
+                handle.flush()
+                raise OSError(errno.EFBIG, "File too large")
+            handle.write = write
+        return handle
+
+    monkeypatch.setattr("builtins.open", open_then_fill)
+    with pytest.raises(OSError) as failed:
+        run.log({"iteration": 2, "frames": 200, "episode_return": -2.0})
+    monkeypatch.undo()
+    assert failed.value.filename == str(run.metrics_path)
+    assert run.metrics_path.read_bytes() == before
+    run.close()
+
+
+def test_a_read_only_run_is_named_read_only_on_resume(trained, monkeypatch):
+    before = run_files(trained)
+    monkeypatch.setattr("torchrl_srpo.training.run.os.access", lambda path, mode: False)
+    with pytest.raises(ConfigError, match=rf"resume: run directory '{trained}' is read-only .*resume a writable copy"):
+        ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert run_files(trained) == before
+
+
+@pytest.mark.slow
+def test_an_unwritable_run_root_is_one_line(tmp_path):
+    root = tmp_path / "read_only_root"
+    root.mkdir()
+    root.chmod(0o555)
+    try:
+        line = _one_error_line(_command(_no_dac_override(), *TINY, f"run.root={root / 'runs'}"))
+    finally:
+        root.chmod(0o755)
+    assert line == (f"error: run.root: cannot write '{root / 'runs'}': permission denied; make it writable, "
+                    "or write elsewhere (pass another run.root=)")
+    assert list(root.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_resuming_a_read_only_run_says_so_and_changes_nothing(trained):
+    before = run_files(trained)
+    paths = [trained, *trained.rglob("*")]
+    for path in paths:
+        path.chmod(path.stat().st_mode & ~0o222)
+    try:
+        line = _one_error_line(_command(_no_dac_override(), f"resume={trained}",
+                                        f"collector.total_frames={4 * FRAMES_PER_ITERATION}"))
+    finally:
+        for path in paths:
+            path.chmod(path.stat().st_mode | 0o200)
+    assert line.startswith(f"error: resume: run directory '{trained}' is read-only")
+    assert run_files(trained) == before
+
+
+@pytest.mark.slow
+def test_a_file_size_limit_is_one_line_and_a_rerun_starts_clean(tmp_path):
+    """``ulimit -f`` below a checkpoint's size: the first checkpoint cannot be written (EFBIG)."""
+    argv = [*TINY, f"collector.total_frames={2 * FRAMES_PER_ITERATION}", f"run.root={tmp_path}", "run.name=run"]
+    line = _one_error_line(_command([], *argv, limit_bytes=100_000))
+    run_dir = tmp_path / "run"
+    assert line == (f"error: cannot write '{run_dir / ('.' + RunFiles.CHECKPOINT + '.tmp')}': file too large for "
+                    "the file-size limit (ulimit -f); raise the limit, then run the same command again "
+                    "(no checkpoint was saved)")
+    assert not list(run_dir.glob(".*.tmp")) and not (run_dir / RunFiles.CHECKPOINT).exists()
+    result = _command([], *argv)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert [int(r["iteration"]) for r in read_rows(run_dir)] == [1, 2]

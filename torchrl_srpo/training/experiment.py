@@ -21,7 +21,9 @@ The lifecycle never falsifies the run directory:
   change; each change is recorded as a new segment of :attr:`RunState.segments`);
 * checkpoints carry a checksum and the last two are kept (see :class:`RunDirectory`);
 * SIGINT / SIGTERM stop the run at the end of the current iteration with a last checkpoint and
-  one line saying how to resume; every exit, normal or not, closes the env worker processes.
+  one line saying how to resume; every exit, normal or not, closes the env worker processes;
+* a write that fails (a full disk, a file-size limit, no permission) leaves the files as they
+  were and ends in one line naming the file, the cause and the command that resumes the run.
 """
 from __future__ import annotations
 
@@ -35,7 +37,14 @@ from tqdm import tqdm
 
 from torchrl_srpo.training.config import ConfigError, load_config, to_container
 from torchrl_srpo.training.recipes import Recipe, get_recipe, read_run_config
-from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
+from torchrl_srpo.training.run import (
+    CheckpointError,
+    RunDirectory,
+    RunFiles,
+    RunInterrupted,
+    io_error_message,
+    is_io_error,
+)
 from torchrl_srpo.training.state import RunState
 
 __all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
@@ -348,11 +357,17 @@ class Experiment:
             self._previous_handlers.clear()
         return self
 
-    def __exit__(self, *exc_info: Any) -> None:
+    def __exit__(self, exc_type: Any, exc: BaseException | None, traceback: Any) -> None:
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)
         self._previous_handlers.clear()
         self.close()
+        if exc is not None and is_io_error(exc):  # a full disk, no permission: one line, with the way back
+            if self._saved_iteration >= 0:
+                then = f"resume from the checkpoint of iteration {self._saved_iteration}: {self.resume_command}"
+            else:
+                then = "run the same command again (no checkpoint was saved)"
+            raise ConfigError(io_error_message(exc, self.run.path, then)) from exc
 
     def close(self) -> None:
         """Shuts down every registered resource (latest first) and releases the run directory."""

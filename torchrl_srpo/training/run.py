@@ -11,11 +11,14 @@ Layout of a run directory (the names are :class:`RunFiles`, defined here only)::
     summary.json         final results
     .lock                held by the process writing the run (one writer at a time)
 
-Every file is written to a temp file and renamed, so a crash leaves the previous version.
+Every file is written to a temp file and renamed, so a crash leaves the previous version; a
+write that fails (a full disk, a file-size limit, no permission) leaves the previous version
+too, and ends the command in one line naming the file and what to do (:func:`io_error_message`).
 """
 from __future__ import annotations
 
 import csv
+import errno
 import fcntl
 import hashlib
 import io
@@ -32,7 +35,7 @@ from omegaconf import OmegaConf
 
 from torchrl_srpo.training.config import ConfigError
 
-__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "run_cli"]
+__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "io_error_message", "run_cli"]
 
 
 class RunFiles:
@@ -68,9 +71,51 @@ class RunInterrupted(KeyboardInterrupt):
 
 _MAGIC = b"torchrl-srpo checkpoint v1 sha256="
 
+# Failures of the file system, not of the program: told in one line (what happened, what to do).
+IO_ERRORS = {
+    errno.ENOSPC: ("no space left on the device", "free disk space"),
+    errno.EDQUOT: ("disk quota exceeded", "free space under the quota"),
+    errno.EFBIG: ("file too large for the file-size limit (ulimit -f)", "raise the limit"),
+    errno.EACCES: ("permission denied", "make it writable, or write elsewhere"),
+    errno.EPERM: ("operation not permitted", "make it writable, or write elsewhere"),
+    errno.EROFS: ("read-only file system", "write elsewhere"),
+}
+
+
+def is_io_error(err: BaseException) -> bool:
+    """Whether ``err`` is a file-system failure of :data:`IO_ERRORS` (no space, no permission, ...)."""
+    return isinstance(err, OSError) and err.errno in IO_ERRORS
+
+
+def io_error_message(err: OSError, path: str | Path | None = None, then: str = "") -> str:
+    """One line for a file-system failure: the path, what happened, what to do.
+
+    Args:
+        err: the error (one of :data:`IO_ERRORS`).
+        path: the path to name when the error has none (a write to an open file).
+        then: what to do once the cause is fixed (e.g. the resume command).
+
+    Examples:
+        >>> io_error_message(OSError(errno.ENOSPC, "No space left on device", "runs/a/metrics.csv"))
+        "cannot write 'runs/a/metrics.csv': no space left on the device; free disk space"
+    """
+    what, fix = IO_ERRORS.get(err.errno, (err.strerror or str(err), "fix it"))
+    where = err.filename if err.filename is not None else path
+    message = f"cannot write '{where}': {what}" if where is not None else f"a write failed: {what}"
+    return f"{message}; {fix}" + (f", then {then}" if then else "")
+
+
+def _named(err: OSError, path: Path) -> OSError:
+    """``err`` with ``path`` as its file name where it has none (writes to an open file carry none)."""
+    if err.filename is None:
+        named = OSError(err.errno, err.strerror, str(path))  # the same subclass (PermissionError, ...)
+        named.__cause__ = err
+        return named
+    return err
+
 
 def _atomic_write_bytes(path: Path, writer: Callable[[Any], Any]) -> None:
-    """Writes ``path`` through a temp file and a rename; an interrupted write leaves no temp file."""
+    """Writes ``path`` through a temp file and a rename; an interrupted or failed write leaves no temp file."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with open(tmp, "wb") as handle:
@@ -78,6 +123,9 @@ def _atomic_write_bytes(path: Path, writer: Callable[[Any], Any]) -> None:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise _named(err, path) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -173,14 +221,20 @@ class RunDirectory:
         from) are removed, so the new run's files never mix with the old ones.
 
         Raises:
-            ConfigError: ``path`` holds a run, or is locked by another process.
+            ConfigError: ``path`` holds a run, is locked by another process, or cannot be
+                created (an unwritable ``run.root``: one line naming it).
         """
         run = cls(path, logger)
         if any((run.path / name).exists() for name in (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT,
                                                         RunFiles.SUMMARY)):
             raise ConfigError(f"run.name: '{run.path}' already holds a run; pass resume={run.path} to continue it, "
                               "or another run.name")
-        run.path.mkdir(parents=True, exist_ok=True)
+        try:
+            run.path.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            if not is_io_error(err):
+                raise
+            raise ConfigError(f"run.root: {io_error_message(err)} (pass another run.root=)") from None
         run._acquire_lock()
         leftovers = [name for name in RunFiles.WRITTEN if (run.path / name).exists()]
         if leftovers:
@@ -196,17 +250,25 @@ class RunDirectory:
         """Opens an existing run directory to resume it (its lock taken, orphan temp files removed).
 
         Raises:
-            ConfigError: not a run directory, or locked by another process.
+            ConfigError: not a run directory, read-only, or locked by another process.
         """
         run = cls(path, logger)
         if not run.config_path.is_file():
             raise ConfigError(f"resume: '{run.path}' is not a run directory (no {RunFiles.CONFIG})")
+        if not os.access(run.path, os.W_OK) or not os.access(run.config_path, os.W_OK):
+            raise ConfigError(f"resume: run directory '{run.path}' is read-only (a resume rewrites its files); "
+                              f"make it writable, or resume a writable copy (cp -r {run.path} <copy>, then resume=<copy>)")
         run._acquire_lock()
         run._remove_temp_files()
         return run
 
     def _acquire_lock(self) -> None:
-        handle = open(self.path / RunFiles.LOCK, "a+")
+        try:
+            handle = open(self.path / RunFiles.LOCK, "a+")
+        except OSError as err:
+            if not is_io_error(err):
+                raise
+            raise ConfigError(f"run directory '{self.path}' cannot be locked: {io_error_message(err)}") from None
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -243,11 +305,19 @@ class RunDirectory:
         new_file = not self.metrics_path.is_file() or self.metrics_path.stat().st_size == 0
         if self._fieldnames is None:
             self._fieldnames = list(row) if new_file else self._existing_fieldnames(row)
-        with open(self.metrics_path, "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self._fieldnames, extrasaction="ignore")
-            if new_file:
-                writer.writeheader()
-            writer.writerow(row)
+        size = 0 if new_file else self.metrics_path.stat().st_size
+        try:
+            with open(self.metrics_path, "a", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=self._fieldnames, extrasaction="ignore")
+                if new_file:
+                    writer.writeheader()
+                writer.writerow(row)
+        except OSError as err:  # e.g. a full disk: no half row is left behind
+            try:
+                os.truncate(self.metrics_path, size)
+            except OSError:
+                pass
+            raise _named(err, self.metrics_path) from None
         logger = self._get_logger()
         if logger is not None:
             step = int(row.get("frames", row.get("iteration", 0)))
@@ -345,6 +415,8 @@ class RunDirectory:
         try:
             fig.savefig(tmp, dpi=100)
             os.replace(tmp, self.curve_path)
+        except OSError as err:
+            raise _named(err, self.curve_path) from None
         finally:
             tmp.unlink(missing_ok=True)
         return self.curve_path
@@ -365,7 +437,9 @@ def _rows_to_csv(fieldnames: list[str], rows: list[dict]) -> str:
 def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
     """Runs a recipe's ``main`` as a command, with one line (no traceback) for expected failures.
 
-    A :class:`ConfigError` (a bad config, a damaged checkpoint) exits 1 with ``error: ...``; a
+    A :class:`ConfigError` (a bad config, a damaged checkpoint) exits 1 with ``error: ...``, and
+    so does a file-system failure (:data:`IO_ERRORS`: no space, a file-size limit, no
+    permission, a read-only file system), naming the path; a
     :class:`RunInterrupted` (SIGINT / SIGTERM at a safe point) prints how to resume and exits
     ``128 + signal``; a bare Ctrl-C exits 130. Any other error keeps its traceback. Worker
     processes still alive after ``main`` (it should have closed them) are terminated, so the
@@ -376,6 +450,10 @@ def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
         main(**kwargs)
     except ConfigError as err:
         code = f"error: {err}"
+    except OSError as err:
+        if not is_io_error(err):
+            raise
+        code = f"error: {io_error_message(err)}"
     except RunInterrupted as err:
         code = err.exit_code
         print(str(err), file=sys.stderr)
