@@ -21,7 +21,9 @@ The lifecycle never falsifies the run directory:
   change; each change is recorded as a new segment of :attr:`RunState.segments`);
 * checkpoints carry a checksum and the last two are kept (see :class:`RunDirectory`);
 * SIGINT / SIGTERM stop the run at the end of the current iteration with a last checkpoint and
-  one line saying how to resume; every exit, normal or not, closes the env worker processes.
+  one line saying how to resume; every exit, normal or not, closes the env worker processes;
+* a write that fails (a full disk, a file-size limit, no permission) leaves the files as they
+  were and ends in one line naming the file, the cause and the command that resumes the run.
 """
 from __future__ import annotations
 
@@ -35,9 +37,16 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector
-from torchrl_srpo.training.config import ConfigError, load_config, to_container
+from torchrl_srpo.training.config import ConfigError, load_config, to_container, without_removed_keys
 from torchrl_srpo.training.registry import Recipe, get_recipe, read_run_config
-from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, RunInterrupted
+from torchrl_srpo.training.run import (
+    CheckpointError,
+    RunDirectory,
+    RunFiles,
+    RunInterrupted,
+    io_error_message,
+    is_io_error,
+)
 from torchrl_srpo.training.state import RunState
 
 __all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
@@ -225,8 +234,11 @@ class Experiment:
             checkpoint = run.load_checkpoint()
             trained = checkpoint.get("config")
             if trained is not None:
-                mismatch = {k: v for k, v in config_changes(OmegaConf.create(trained), cfg).items()
-                            if not _is_resumable(k)}
+                # typed by the schema: a key added to the package since gets its default, as the saved
+                # config.yaml does when it is loaded
+                trained_cfg = OmegaConf.merge(OmegaConf.structured(spec.schema),
+                                              without_removed_keys(OmegaConf.create(trained)))
+                mismatch = {k: v for k, v in config_changes(trained_cfg, cfg).items() if not _is_resumable(k)}
                 if mismatch:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "
                                       f"was trained with at {sorted(mismatch)}; restore it")
@@ -379,11 +391,17 @@ class Experiment:
             self._previous_handlers.clear()
         return self
 
-    def __exit__(self, *exc_info: Any) -> None:
+    def __exit__(self, exc_type: Any, exc: BaseException | None, traceback: Any) -> None:
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)
         self._previous_handlers.clear()
         self.close()
+        if exc is not None and is_io_error(exc):  # a full disk, no permission: one line, with the way back
+            if self._saved_iteration >= 0:
+                then = f"resume from the checkpoint of iteration {self._saved_iteration}: {self.resume_command}"
+            else:
+                then = "run the same command again (no checkpoint was saved)"
+            raise ConfigError(io_error_message(exc, self.run.path, then)) from exc
 
     def close(self) -> None:
         """Shuts down every registered resource (latest first) and releases the run directory."""

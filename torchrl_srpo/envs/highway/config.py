@@ -30,6 +30,13 @@ REWARD_TERM_NAMES: tuple[str, ...] = (
 NOISE_RESAMPLING_MODES: tuple[str, ...] = ("frame", "policy_step")
 
 
+def _check_finite_fields(config: object) -> None:
+    """Refuses ``inf``/``nan`` in any number field of a highway config dataclass, naming it."""
+    for name, value in vars(config).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{type(config).__name__}.{name} must be a finite number, got {value!r}")
+
+
 @dataclass
 class HighwayRewardConfig:
     """Coefficients of the paper's six-term highway reward (Section VI-A); defaults are the paper's.
@@ -70,6 +77,7 @@ class HighwayRewardConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.normalize, bool):
             raise ValueError(f"HighwayRewardConfig.normalize must be a bool, got {self.normalize!r}")
+        _check_finite_fields(self)
         if self.min_speed > self.max_speed:
             raise ValueError(
                 f"HighwayRewardConfig.min_speed ({self.min_speed}) must not exceed "
@@ -214,6 +222,7 @@ class HighwayAdversaryConfig:
     noise_resampling: str = "frame"
 
     def __post_init__(self) -> None:
+        _check_finite_fields(self)
         if self.noise_resampling not in ("frame", "policy_step"):
             raise ValueError(
                 "HighwayAdversaryConfig.noise_resampling must be 'frame' or 'policy_step', "
@@ -282,6 +291,7 @@ class HighwayConfig:
     backend: str = "batched"
 
     def __post_init__(self) -> None:
+        _check_finite_fields(self)
         if self.backend not in HIGHWAY_BACKENDS:
             raise ValueError(f"HighwayConfig.backend must be one of {HIGHWAY_BACKENDS}, got {self.backend!r}")
         for name in ("lanes_count", "vehicles_count", "duration", "simulation_frequency", "policy_frequency",
