@@ -2,6 +2,7 @@
 
     python recipes/study_report.py studies/acc                  # -> studies/acc/report/
     python recipes/study_report.py studies/highway out=docs/results/study_highway reps=10000
+    python recipes/study_report.py docs/results/study_highway out=docs/results/study_highway   # rebuilt from the rows
 
 The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval.csv`` (from
 ``recipes/evaluate.py``), the run directories ``<method>-seed<k>/`` with their ``metrics.csv``
@@ -10,6 +11,11 @@ The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval
 table of the paper, the mean and IQM of every method with 95 % stratified-bootstrap intervals,
 SRPO's probability of improvement over each baseline, Welch's and the permutation test, and the
 smallest difference these seeds can detect at 80 % power.
+
+A report written elsewhere (``out=``) carries the rows it is computed from: ``eval.csv``,
+``eval_summary.csv``, ``study.json`` and each run's ``metrics.csv``, ``config.yaml`` and
+``summary.json`` are copied into ``out`` first, and the report is computed from the copies, so
+that ``out`` rebuilds it alone.
 
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
@@ -27,7 +33,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
-from torchrl_srpo.studies.report import REFERENCE_METHOD, REPORT_FILE, write_study_report
+from torchrl_srpo.studies.report import REFERENCE_METHOD, REPORT_FILE, publish_study_rows, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
@@ -64,6 +70,11 @@ def main(argv: list[str] | None = None) -> list[Path]:
     """Writes the report of the study folder named in ``argv``; returns the files written."""
     argv = sys.argv[1:] if argv is None else argv
     folder, options = parse_arguments(argv)
+    if options["out"] and Path(options["out"]).resolve() != folder.resolve():
+        # a report published elsewhere carries its rows, and is computed from the copies
+        copied = publish_study_rows(folder, options["out"])
+        print(f"per-run rows: {len(copied)} files copied into {options['out']}")
+        folder = Path(options["out"])
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
                                  command=f"`python recipes/study_report.py {' '.join(argv)}`",
                                  reference=None if options["reference"] == REFERENCE_METHOD else options["reference"],

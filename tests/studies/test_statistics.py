@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import shutil
 import math
 
 import numpy as np
@@ -403,3 +404,26 @@ def test_partial_report_names_the_gaps_and_uses_what_is_there(tmp_path, capsys):
     assert report.count("**Incomplete** (partial report): lacks PPO seed 1: no scores.") == 3  # every table
     stats = read_stats(folder / "report" / "stats_acc_ood.csv")
     assert {(r["method"], r["seeds"]) for r in stats} == {("PPO+SRPO", "0 1"), ("PPO", "0")}
+
+
+def test_a_published_report_carries_its_rows_and_rebuilds_from_them(tmp_path):
+    folder = fake_study(tmp_path / "studies" / "acc", seeds=(0, 1, 2), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    (folder / "srpo-seed0" / "checkpoint.pt").write_bytes(b"not published")
+    (folder / "study.json").write_text("{}")
+    published = tmp_path / "docs" / "study_acc"
+    study_report.main([str(folder), f"out={published}", "reps=20"])
+    assert (published / "eval.csv").read_bytes() == (folder / "eval.csv").read_bytes()
+    assert (published / "srpo-seed2" / "metrics.csv").is_file() and (published / "study.json").is_file()
+    assert not (published / "srpo-seed0" / "checkpoint.pt").exists()
+    first = read_stats(published / "stats_acc_normalized.csv")
+    shutil.rmtree(tmp_path / "studies")  # the rows beside the report are all it needs
+    study_report.main([str(published), f"out={published}", "reps=20"])
+    assert read_stats(published / "stats_acc_normalized.csv") == first
+
+
+def test_publishing_refuses_a_run_without_its_training_curve(tmp_path):
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    (folder / "ppo-seed1" / "metrics.csv").unlink()
+    with pytest.raises(ConfigError, match="run 'ppo-seed1' of .* has no .*metrics.csv"):
+        study_report.main([str(folder), f"out={tmp_path / 'out'}", "reps=20"])
+    assert not (tmp_path / "out").exists()  # nothing copied before the check

@@ -66,6 +66,7 @@ from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = [
+    "publish_study_rows",
     "EVAL_FILE",
     "REFERENCE_METHOD",
     "REPORT_FILE",
@@ -901,3 +902,50 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     report = out / REPORT_FILE
     report.write_text("\n".join([title, "", *header, "", *sections]).rstrip() + "\n")
     return [report, *written]
+
+
+PUBLISHED_STUDY_FILES = (EVAL_FILE, "eval_summary.csv", "study.json")
+"""What of a study folder a published report carries: the per-run rows, the summary, the commands."""
+PUBLISHED_RUN_FILES = (RunFiles.METRICS, RunFiles.CONFIG, RunFiles.SUMMARY)
+"""What of each run directory it carries: the training curve, the config, the run's summary."""
+
+
+def publish_study_rows(study_dir: str | Path, out_dir: str | Path) -> list[Path]:
+    """Copies into ``out_dir`` the rows a study's report is computed from; returns the files written.
+
+    ``eval.csv`` (one row per run and condition), ``eval_summary.csv``, ``study.json`` and, for
+    every run ``eval.csv`` names, its ``metrics.csv``, ``config.yaml`` and ``summary.json`` (as
+    ``<out_dir>/<run>/``): small text files, so that a committed report is rebuilt from what is
+    committed beside it (``python recipes/study_report.py <out_dir> out=<out_dir>``). Checkpoints
+    stay behind.
+
+    Raises:
+        ConfigError: the study folder has no ``eval.csv``, or a run it names has no ``metrics.csv``.
+
+    Examples:
+        >>> publish_study_rows("studies/none", "docs/results/none")
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: study folder 'studies/none' holds no eval.csv to publish
+    """
+    import shutil
+
+    study_dir, out_dir = Path(study_dir), Path(out_dir)
+    if not (study_dir / EVAL_FILE).is_file():
+        raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} to publish")
+    with open(study_dir / EVAL_FILE, newline="") as handle:
+        runs = list(dict.fromkeys(Path(row[RUN]).name for row in csv.DictReader(handle) if row.get(RUN)))
+    sources = []
+    for run in runs:
+        run_dir = study_dir / run
+        if not (run_dir / RunFiles.METRICS).is_file():
+            raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE} has no {run_dir / RunFiles.METRICS}")
+        sources += [(run_dir / name, out_dir / run / name) for name in PUBLISHED_RUN_FILES if (run_dir / name).is_file()]
+    sources = [(study_dir / name, out_dir / name) for name in PUBLISHED_STUDY_FILES
+               if (study_dir / name).is_file()] + sources
+    written = []
+    for source, target in sources:  # everything was checked before the first copy
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, target)
+        written.append(target)
+    return written
