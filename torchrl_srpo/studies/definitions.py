@@ -87,8 +87,9 @@ def highway_recipe_methods() -> dict[str, MethodSpec]:
     """What makes PPO and SAC drive on highway-v0: one factor changed at a time from a base recipe.
 
     The base is PPO on the normalised reward (``env.highway.reward.normalize=true``) at 150k
-    frames with 64 scenes a batch; each other method changes one thing. Every method carries its
-    own ``run.label``, so the report keeps them apart.
+    frames with 64 scenes a batch; each other method changes one thing. SAC, about five times
+    PPO's cost per frame, trains 60k frames of the same task. Every method carries its own
+    ``run.label``, so the report keeps them apart.
     """
     base = ("env.num_envs=64", "env.highway.reward.normalize=true", "collector.total_frames=150000")
     factors = {
@@ -99,7 +100,7 @@ def highway_recipe_methods() -> dict[str, MethodSpec]:
         "ppo-entropy0.01": ("PPO entropy 0.01", ("ppo.entropy_coef=0.01",)),
         "ppo-raw-obs": ("PPO raw observation", ("env.observation_encoder=none",)),
         "ppo-literal": ("PPO literal reward", ("env.highway.reward.normalize=false",)),
-        "sac-base": ("SAC base", ()),
+        "sac-base": ("SAC 60k frames", ("collector.total_frames=60000",)),  # ~5x PPO's cost per frame
     }
     return {
         name: MethodSpec("sac" if name.startswith("sac") else "ppo", (*base, *changes, f"run.label={label}"))
