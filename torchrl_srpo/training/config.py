@@ -527,7 +527,7 @@ def _format_omegaconf_error(err: OmegaConfBaseException, source: str) -> ConfigE
 
 def load_config(
     schema: type[T],
-    defaults_file: str | Path | None = None,
+    defaults_file: str | Path | Sequence[str | Path] | None = None,
     overrides: Sequence[str] = (),
     check_device: bool = True,
 ) -> T:
@@ -535,7 +535,7 @@ def load_config(
 
     Args:
         schema: the recipe's config dataclass (e.g. :class:`PPOTrainConfig`).
-        defaults_file: YAML file of the recipe's defaults.
+        defaults_file: YAML file of the recipe's defaults, or several, each overriding the ones before.
         overrides: ``key=value`` strings, e.g. ``["srpo.lam=0.5", "seed=3"]``.
         check_device: check that ``device`` exists on this machine (see :func:`validate_config`).
 
@@ -553,8 +553,13 @@ def load_config(
     """
     cfg = OmegaConf.structured(schema)
     OmegaConf.set_struct(cfg, True)
-    if defaults_file is not None:
-        path = Path(defaults_file)
+    if defaults_file is None:
+        files = []
+    elif isinstance(defaults_file, (str, Path)):
+        files = [defaults_file]
+    else:
+        files = list(defaults_file)
+    for path in map(Path, files):
         if not path.is_file():
             raise ConfigError(f"config file '{path}' does not exist")
         try:

@@ -207,7 +207,9 @@ class Experiment:
         resume = _argv_value(argv, "resume")
         if resume:
             return cls._resume(Path(resume), [item for item in argv if not item.startswith("resume=")], own)
-        cfg = load_config(spec.schema, spec.defaults, argv)
+        # the task's own defaults (e.g. highway's) apply once the command line has named the task
+        env_name = load_config(spec.schema, spec.defaults, argv, check_device=False).env.name
+        cfg = load_config(spec.schema, spec.defaults_files(env_name), argv)
         if cfg.print_config:
             print(OmegaConf.to_yaml(cfg))
             return None

@@ -84,6 +84,13 @@ class Recipe:
         """Its YAML defaults, ``torchrl_srpo/training/configs/<name>.yaml``."""
         return CONFIGS_DIR / f"{self.name}.yaml"
 
+    def defaults_files(self, env_name: str) -> list[Path]:
+        """Its YAML defaults for task ``env_name``: the recipe's file, then the task's file for its
+        algorithm where there is one (``torchrl_srpo/training/configs/<env>/<algorithm>.yaml``, e.g.
+        highway's budget and reward convention), which overrides it."""
+        task_file = CONFIGS_DIR / str(env_name) / f"{self.algorithm.lower()}.yaml"
+        return [self.defaults, *([task_file] if task_file.is_file() else [])]
+
     @property
     def script_path(self) -> Path:
         return RECIPES_DIR / self.script
