@@ -116,3 +116,10 @@ def test_the_batched_env_and_config_load_without_highway_env():
             "print(sorted(m for m in ('highway_env', 'pygame') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("name", sorted(name for name in SOURCES if layer(name)))
+def test_no_package_imports_another_packages_private_module(name):
+    private = sorted(m for m in imported_modules(SOURCES[name])
+                     if layer(m) and layer(m) != layer(name) and any(part.startswith("_") for part in m.split(".")))
+    assert not private, f"{name} imports private modules of another package: {private} (make them public)"
