@@ -61,3 +61,27 @@ def test_baseline_commands_run_their_recipe():
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "recipe: ppo\n" in result.stdout and "seed: 4" in result.stdout and "enabled: false" in result.stdout
+
+
+@pytest.mark.parametrize("recipe, expected", [
+    ("ppo_srpo", {"collector.total_frames": 150_000, "ppo.init_log_std": -1.5}),
+    ("sac", {"collector.total_frames": 60_000}),
+    ("rarl", {"collector.total_frames": 150_000, "ppo.minibatch_size": 256, "rarl.disturbance_scale": 0.2}),
+])
+def test_highway_runs_take_the_tasks_defaults_and_the_command_line_wins(recipe, expected, capsys):
+    from omegaconf import OmegaConf
+
+    from torchrl_srpo.training.experiment import Experiment
+
+    def printed(*argv):
+        capsys.readouterr()
+        assert Experiment.from_command_line([f"recipe={recipe}", *argv, "print_config=true"], recipe=recipe) is None
+        return OmegaConf.create(capsys.readouterr().out)
+
+    highway = printed("env.name=highway")
+    assert highway.env.highway.reward.normalize is True and highway.env.num_envs == 64
+    for key, value in expected.items():
+        assert OmegaConf.select(highway, key) == value, key
+    acc = printed()
+    assert acc.env.name == "acc" and acc.collector.total_frames != expected["collector.total_frames"]
+    assert printed("env.name=highway", "collector.total_frames=5000").collector.total_frames == 5000

@@ -102,8 +102,10 @@ def highway_recipe_methods() -> dict[str, MethodSpec]:
         "ppo-literal": ("PPO literal reward", ("env.highway.reward.normalize=false",)),
         "sac-base": ("SAC 60k frames", ("collector.total_frames=60000",)),  # ~5x PPO's cost per frame
     }
+    ppo_base = ("ppo.init_log_std=-0.5",)  # the schema's spread, pinned: the recipe's highway default is the factor's
     return {
-        name: MethodSpec("sac" if name.startswith("sac") else "ppo", (*base, *changes, f"run.label={label}"))
+        name: MethodSpec("sac", (*base, *changes, f"run.label={label}")) if name.startswith("sac")
+        else MethodSpec("ppo", (*base, *ppo_base, *changes, f"run.label={label}"))
         for name, (label, changes) in factors.items()
     }
 STUDIES: dict[str, Study] = {
@@ -117,9 +119,8 @@ STUDIES: dict[str, Study] = {
         "Sec. VI-A (highway-v0): training curves (Fig. 3) and the Table I violation metrics on the "
         "nominal and the adversarial test env",
         env="highway",
-        # trained on the batched highway-v0 (64 scenes a batch), evaluated on highway-env
-        # 50k frames: every method has settled on ending the episode within 2 steps by then (docs/results/)
-        overrides=("env.num_envs=64", "collector.total_frames=50000"),
+        # trained on the batched highway-v0 with each recipe's highway defaults
+        # (torchrl_srpo/training/configs/highway/), evaluated on highway-env
         evaluation=("highway_episodes=50",),  # >= 50 highway-env episodes per policy and test env
     ),
     "acc_sensitivity": Study(
@@ -146,7 +147,6 @@ STUDIES: dict[str, Study] = {
         "evaluated on highway-env",
         env="highway",
         methods=sensitivity_methods(),
-        overrides=("env.num_envs=64", "collector.total_frames=50000"),
         evaluation=("highway_episodes=50",),
         seeds=tuple(range(5)),
     ),
