@@ -212,3 +212,84 @@ def test_a_killed_ray_worker_stops_its_recipe_process(tmp_path):
     while not (stopped.is_file() and stopped.read_text() == "stopped") and time.monotonic() < deadline:
         time.sleep(0.1)  # the handler creates the file, then writes it
     assert stopped.is_file() and stopped.read_text() == "stopped"
+
+
+def _children(pid: int, running: str) -> set[int]:
+    """The child processes of ``pid`` whose command line holds ``running`` (Linux's ``/proc``)."""
+    found = set()
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as handle:
+            found |= {int(child) for child in handle.read().split()}
+    commands = {}
+    for child in found:
+        with open(f"/proc/{child}/cmdline", "rb") as handle:
+            commands[child] = handle.read().replace(b"\0", b" ").decode()
+    return {child for child, command in commands.items() if running in command}
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead but not reaped by its new parent, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            return handle.read().rpartition(")")[2].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+@pytest.mark.parametrize("backend", ["inprocess", "pool"])
+def test_a_killed_study_stops_its_recipes_and_a_rerun_continues(tmp_path, backend):
+    """SIGKILL of recipes/study.py: its recipe process stops (SIGTERM: a checkpoint at its safe point)
+    instead of training on orphaned, and the same command, run at once, resumes the run."""
+    grid = [a.replace("collector.total_frames=4000", "collector.total_frames=16000") for a in GRID]  # 80 iterations
+    argv = [sys.executable, str(cell_process.Path(study.__file__)), "acc", f"root={tmp_path}", *grid,
+            "methods=ppo", f"backend={backend}", "run.progress=false"]
+    run_dir = tmp_path / "acc" / "ppo-seed0"
+    first = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while not (run_dir / RunFiles.CHECKPOINT).is_file() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    recipes = _children(first.pid, "recipes/ppo_srpo.py")
+    assert len(recipes) == 1 and first.poll() is None, "the recipe did not start training"
+    first.kill()
+    first.wait()
+    (recipe,) = recipes
+    while _alive(recipe) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(recipe), "the recipe trains on after its study was killed"
+    assert not (run_dir / RunFiles.SUMMARY).exists(), "the recipe trained on, orphaned, to the end"
+    stopped_at = read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"]
+    assert 1 <= stopped_at < 80
+    assert not cell_process.run_locked(run_dir)
+
+    rerun = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "ppo-seed0 (resume)" in rerun.stdout and "in use" not in rerun.stderr
+    assert json.loads((run_dir / RunFiles.SUMMARY).read_text())["frames"] == 16000
+
+
+def test_a_local_cell_waits_for_its_run_lock_without_blocking_the_grid(tmp_path):
+    """A study started again while the killed one's recipe is still stopping: its cell starts once
+    the run is free, and a signal meanwhile stops the grid without starting it."""
+    import fcntl
+
+    run_dir = tmp_path / "ppo-seed0"
+    run_dir.mkdir()
+    held = open(run_dir / RunFiles.LOCK, "a+")
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the stopping recipe still holds it
+    assert cell_process.run_locked(run_dir)
+    cell = GridCell("ppo-seed0", "ppo-seed0", [sys.executable, "-c", "open('trained', 'w')"], [], cwd=str(tmp_path))
+    backend = make_backend(BackendOptions("pool", workers=2), [cell])
+    handle = backend.start(cell)
+    assert handle.poll() is None and handle.process is None  # returned at once, waiting
+    threading.Timer(0.5, lambda: fcntl.flock(held, fcntl.LOCK_UN)).start()
+    assert handle.wait(timeout=30) == 0 and (tmp_path / "trained").is_file()
+    assert not cell_process.run_locked(run_dir)
+
+    (tmp_path / "trained").unlink()
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    handle = backend.start(cell)
+    backend.stop(handle, signal.SIGTERM)
+    assert handle.poll() == cell_process.STOPPED_BEFORE_START and not (tmp_path / "trained").exists()
+    held.close()

@@ -6,6 +6,11 @@ The command is chosen when the cell starts: a run that finished meanwhile is not
 and one that saved a checkpoint since it was planned is resumed (a Ray task retried after a
 lost worker continues the run instead of refusing its folder).
 
+Every backend's recipe processes end with the study: each gets SIGTERM (its safe stop, a
+checkpoint at the end of its iteration) when the process that started it dies, even by
+SIGKILL (Linux's parent-death signal), so none trains on, orphaned, holding its run's lock; a
+study started again meanwhile waits for that lock instead of finding the run "in use".
+
 This module uses the standard library only: a Ray worker runs :func:`run_cell_task` from a
 pickled copy of it, so the worker never imports torch (the recipe's process does).
 """
@@ -24,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable, Optional
 
-__all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task", "wait_for_run_lock"]
+__all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task", "run_locked", "wait_for_run_lock"]
 
 # The names of RunFiles.SUMMARY, its checkpoints and its lock (tests/test_study_backends.py checks they match).
 SUMMARY_FILE = "summary.json"
@@ -60,6 +65,26 @@ def _trained_frames(summary: Path) -> int:
         raise RuntimeError(f"'{summary}' is not a run summary with its 'frames' ({err})") from None
 
 
+def run_locked(run_dir: str | Path) -> bool:
+    """Whether a live process holds the run directory's lock (``RunFiles.LOCK``).
+
+    The lock is an ``flock``: the kernel releases it when its holder dies, however it dies,
+    so a lock file left by a killed process is never mistaken for a live one.
+    """
+    path = Path(run_dir, LOCK_FILE)
+    try:
+        handle = open(path, "r")
+    except OSError:  # no lock file (never opened), or unreadable: nothing to wait for here
+        return False
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        return False
+
+
 def wait_for_run_lock(run_dir: str | Path, timeout: float = 600.0, poll: float = 1.0,
                       write_line: Optional[LineWriter] = None) -> None:
     """Waits until no process holds the run directory's lock (``RunFiles.LOCK``).
@@ -90,12 +115,20 @@ def wait_for_run_lock(run_dir: str | Path, timeout: float = 600.0, poll: float =
                 return
 
 
-def _terminate_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Linux: the child gets SIGTERM (a checkpoint at its next safe point) when its parent dies."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+def _terminate_with_parent(parent: int) -> Callable[[], None]:
+    """Linux: a ``preexec_fn`` by which the child gets SIGTERM (its safe stop) when ``parent`` dies.
+
+    The signal is tied to the thread that forks (the caller's, which outlives its cells). A
+    parent that died before the ``prctl`` took effect is caught by the check after it.
+    """
+    def preexec() -> None:  # pragma: no cover - runs in the child between fork and exec
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        except (OSError, AttributeError):
+            return
+        if os.getppid() != parent:
+            os._exit(128 + signal.SIGTERM)
+    return preexec
 
 
 _PR_SET_PDEATHSIG = 1
@@ -160,10 +193,15 @@ class CellProcess:
         write_line: where its output lines go, prefixed ``[<name>]``; ``None``: the process
             writes to this process's stdout / stderr directly.
         stop_with_parent: the recipe gets SIGTERM if this process dies (Linux), so a killed
-            Ray worker does not leave it training on, holding the run's lock.
+            study or Ray worker does not leave it training on, holding the run's lock.
         lock_timeout: seconds to wait for the run's lock to be free (:func:`wait_for_run_lock`)
             before deciding what to run, so that a retried Ray task does not race the process
-            of the attempt it replaces; 0: the recipe finds the folder in use and says so.
+            of the attempt it replaces, nor a study started again the recipe process of the
+            killed one (stopping at its safe point); 0: the recipe finds the folder in use and
+            says so.
+        wait_in_poll: wait for the lock in :meth:`poll` / :meth:`wait` instead of here (the
+            cell starts once it is free), so that a study's loop stays responsive meanwhile;
+            :meth:`stop` before the start gives :data:`STOPPED_BEFORE_START`.
 
     Examples:
         >>> import tempfile
@@ -175,20 +213,34 @@ class CellProcess:
     """
 
     def __init__(self, cell: GridCell, write_line: Optional[LineWriter] = None, stop_with_parent: bool = False,
-                 lock_timeout: float = 0.0) -> None:
+                 lock_timeout: float = 0.0, wait_in_poll: bool = False) -> None:
         self.cell = cell
         self.process: Optional[subprocess.Popen] = None
         self._relays: list[threading.Thread] = []
-        if lock_timeout > 0:
-            wait_for_run_lock(Path(cell.cwd, cell.run_dir), lock_timeout, write_line=write_line or _print_line)
+        self._write_line = write_line
+        self._stop_with_parent = stop_with_parent
+        self._waiting_until: Optional[float] = None  # waiting for the run's lock (wait_in_poll)
+        self._status = 0  # of a cell that never started
+        run_dir = Path(cell.cwd, cell.run_dir)
+        if lock_timeout > 0 and wait_in_poll:
+            if run_locked(run_dir):
+                self._waiting_until = time.monotonic() + lock_timeout
+                (write_line or _print_line)(f"waiting for the process still writing '{run_dir}' to stop", True)
+                return
+        elif lock_timeout > 0:
+            wait_for_run_lock(run_dir, lock_timeout, write_line=write_line or _print_line)
+        self._start()
+
+    def _start(self) -> None:
+        cell, write_line = self.cell, self._write_line
         command = cell.current_command()
         if command is None:  # finished since it was planned
             return
         pipe = subprocess.PIPE if write_line is not None else None
         env = dict(os.environ, PYTHONUNBUFFERED="1") if write_line is not None else None
+        preexec = _terminate_with_parent(os.getpid()) if self._stop_with_parent and sys.platform == "linux" else None
         self.process = subprocess.Popen(command, cwd=cell.cwd, stdout=pipe, stderr=pipe, env=env, text=True,
-                                        errors="replace", start_new_session=True,
-                                        preexec_fn=_terminate_with_parent if stop_with_parent and sys.platform == "linux" else None)
+                                        errors="replace", start_new_session=True, preexec_fn=preexec)
         if write_line is not None:
             for stream, is_stderr in ((self.process.stdout, False), (self.process.stderr, True)):
                 relay = threading.Thread(target=_relay_lines, args=(stream, f"[{cell.name}] ", is_stderr, write_line),
@@ -196,10 +248,28 @@ class CellProcess:
                 relay.start()
                 self._relays.append(relay)
 
+    def _still_waiting(self) -> bool:
+        """While waiting for the run's lock: ``True`` until it is free (then the cell starts) or the time is up."""
+        if self._waiting_until is None:
+            return False
+        run_dir = Path(self.cell.cwd, self.cell.run_dir)
+        if not run_locked(run_dir):
+            self._waiting_until = None
+            self._start()
+            return False
+        if time.monotonic() > self._waiting_until:
+            self._waiting_until = None
+            self._status = 1
+            (self._write_line or _print_line)(f"'{run_dir}' is still in use by another process: not started", True)
+            return False
+        return True
+
     def poll(self) -> Optional[int]:
         """Its exit status, or ``None`` while it runs (0 for a cell that had finished already)."""
+        if self._still_waiting():
+            return None
         if self.process is None:
-            return 0
+            return self._status
         code = self.process.poll()
         if code is not None:
             self._join_relays()
@@ -207,8 +277,15 @@ class CellProcess:
 
     def wait(self, timeout: Optional[float] = None) -> Optional[int]:
         """Waits for it to end: its exit status, or ``None`` when ``timeout`` seconds passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self._still_waiting():
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            time.sleep(0.1)
         if self.process is None:
-            return 0
+            return self._status
+        if deadline is not None:
+            timeout = max(0.0, deadline - time.monotonic())
         try:
             code = self.process.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -217,7 +294,12 @@ class CellProcess:
         return code
 
     def stop(self, signum: int = signal.SIGTERM) -> None:
-        """Sends ``signum`` to the running recipe (it stops at its next safe point)."""
+        """Sends ``signum`` to the running recipe (it stops at its next safe point); a cell still
+        waiting for its run's lock is not started."""
+        if self._waiting_until is not None:
+            self._waiting_until = None
+            self._status = STOPPED_BEFORE_START
+            return
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signum)
 

@@ -54,6 +54,10 @@ BACKEND_OPTIONS = {"backend": "inprocess", "workers": "", "ray.address": "local"
 RAY_EXTRA = "pip install 'torchrl-srpo[ray]' (ray==2.58.0)"
 RAY_CONNECT_TIMEOUT_S = 5.0
 """How long ``ray.address`` may take to answer before the study refuses it."""
+RELEASE_LOCK_TIMEOUT = 600.0
+"""Seconds a local cell waits for its run's lock: the recipe process of a killed study stops at its
+next safe point (the end of its iteration) before it releases the run."""
+
 INTERRUPTED_STATUSES = (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM)
 """Exit statuses of a recipe stopped by SIGINT / SIGTERM (negative: stopped before its handlers were set)."""
 
@@ -251,7 +255,10 @@ class LocalBackend(GridBackend):
         self._write_line = _write_above_bar if prefix_output else None
 
     def start(self, cell: GridCell) -> CellProcess:
-        return CellProcess(cell, self._write_line)
+        # the recipe stops with the study, even a SIGKILLed one; a study started again meanwhile
+        # waits (responsively) for the stopping recipe to release the run
+        return CellProcess(cell, self._write_line, stop_with_parent=True, lock_timeout=RELEASE_LOCK_TIMEOUT,
+                           wait_in_poll=True)
 
     def finished(self, handles: Sequence[CellProcess], timeout: float) -> list[tuple[Hashable, Optional[int], str]]:
         deadline = time.monotonic() + timeout
