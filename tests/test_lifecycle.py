@@ -159,6 +159,9 @@ def test_a_damaged_checkpoint_is_refused_and_the_previous_one_resumes(trained, d
     assert summary["iterations"] == 4  # lost one interval (iteration 3), redone from iteration 2
     assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4]
     assert (trained / "checkpoint.pt.damaged").is_file()
+    # the summary of the earlier end (iteration 3) is kept under its own iteration, not the checkpoint's (2)
+    assert [p.name for p in trained.glob("summary_at_iteration_*.json")] == ["summary_at_iteration_3.json"]
+    assert json.loads((trained / "summary_at_iteration_3.json").read_text())["iterations"] == 3
 
 
 def test_both_checkpoints_damaged_is_one_line_naming_the_files(trained):

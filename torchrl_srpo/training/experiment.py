@@ -27,6 +27,7 @@ The lifecycle never falsifies the run directory:
 """
 from __future__ import annotations
 
+import json
 import signal
 import time
 from pathlib import Path
@@ -117,6 +118,22 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
             f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
             "start a new run (another run.name) to train with other values")
     return spec, cfg, changes
+
+
+def _summary_iteration(run: RunDirectory, state: RunState) -> int:
+    """The iteration a run's ``summary.json`` was written at (the checkpoint's where it does not say)."""
+    try:
+        return int(json.loads(run.summary_path.read_text())["iterations"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return state.iteration
+
+
+def _free_path(folder: Path, stem: str, suffix: str = ".json") -> Path:
+    """``folder/stem.json``, or ``stem-2.json``, ... where that name is taken (nothing is overwritten)."""
+    path, index = folder / f"{stem}{suffix}", 2
+    while path.exists():
+        path, index = folder / f"{stem}-{index}{suffix}", index + 1
+    return path
 
 
 def _argv_value(argv: Sequence[str], key: str) -> str | None:
@@ -228,8 +245,9 @@ class Experiment:
                                   f"{state.frames} frames '{path}' has already trained")
             run.truncate_metrics(state.iteration)
             if run.summary_path.is_file() and cfg.collector.total_frames > state.frames:
-                # it describes an earlier end of the run, not the training that follows
-                run.summary_path.rename(run.path / f"summary_at_iteration_{state.iteration}.json")
+                # it describes an earlier end of the run, not the training that follows: kept aside,
+                # named by its own iteration (after a fallback to the previous checkpoint, a later one)
+                run.summary_path.rename(_free_path(run.path, f"summary_at_iteration_{_summary_iteration(run, state)}"))
             run.save_config(cfg)
         except BaseException:
             run.close()
