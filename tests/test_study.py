@@ -104,3 +104,25 @@ def test_sensitivity_study_plans_distinct_settings_with_distinct_labels(tmp_path
     assert len(labels) == 9 and "PPO+SRPO (lambda=10 sigma_J)" in labels and "PPO+SRPO (proxy=advantage)" in labels
     with pytest.raises(ConfigError, match="study 'acc' has"):
         study.parse_arguments(["acc", "methods=srpo-advantage"])
+
+
+def test_the_root_hint_is_given_only_for_a_change_to_what_a_run_was_trained_with(tmp_path):
+    from omegaconf import OmegaConf
+
+    from torchrl_srpo.training.config import load_config
+    from torchrl_srpo.training.recipes import RECIPES
+    from torchrl_srpo.training.studies import STUDIES, plan_runs
+
+    acc = STUDIES["acc"]
+    run = tmp_path / "ppo-seed0"  # an existing run of the study, with a checkpoint: it is resumed
+    run.mkdir()
+    recipe = RECIPES[acc.methods["ppo"].recipe]
+    overrides = [*acc.methods["ppo"].overrides, *acc.overrides]
+    OmegaConf.save(load_config(recipe.schema, recipe.defaults, ["env.name=acc", "seed=0", *overrides]),
+                   run / "config.yaml")
+    (run / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(ConfigError) as bad_value:
+        plan_runs(acc, tmp_path, [0], ["ppo"], ["ppo.lr=-1"])
+    assert str(bad_value.value) == "config key 'ppo.lr' = -1.0: must be > 0"  # no hint: another root would not help
+    with pytest.raises(ConfigError, match=r"ppo.lr=0.1 \(trained with 0.0003\).*pass another root= to train them"):
+        plan_runs(acc, tmp_path, [0], ["ppo"], ["ppo.lr=0.1"])

@@ -48,12 +48,16 @@ from torchrl_srpo.training.run import (
 )
 from torchrl_srpo.training.state import RunState
 
-__all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
+__all__ = ["RESUMABLE_KEYS", "Experiment", "ResumeRefused", "RunInterrupted", "config_changes", "resume_config"]
 
 RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval",
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
 _IGNORED_KEYS = ("resume", "print_config")
+
+
+class ResumeRefused(ConfigError):
+    """A resume would change what the run was trained with (the message names the keys and values)."""
 
 
 def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -99,8 +103,9 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
         set to ``path``) and ``{key: [saved, requested]}`` of what the resume changes.
 
     Raises:
-        ConfigError: ``path`` is not a run directory, an override is bad, or it changes
-            what the run was trained with (naming the keys and both values).
+        ResumeRefused: an override changes what the run was trained with (naming the keys
+            and both values).
+        ConfigError: ``path`` is not a run directory, or an override is bad.
     """
     path = Path(path)
     if not (path / RunFiles.CONFIG).is_file():
@@ -113,7 +118,7 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
     refused = {key: change for key, change in changes.items() if not _is_resumable(key)}
     if refused:
         listed = ", ".join(f"{key}={new!r} (trained with {old!r})" for key, (old, new) in refused.items())
-        raise ConfigError(
+        raise ResumeRefused(
             f"resume: {listed} would change what '{path}' was trained with; a resume may only change "
             f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
             "start a new run (another run.name) to train with other values")

@@ -165,7 +165,7 @@ def plan_runs(
     Raises:
         ConfigError: an existing run was trained with other values than the study asks for.
     """
-    from torchrl_srpo.training.experiment import resume_config
+    from torchrl_srpo.training.experiment import ResumeRefused, resume_config
 
     plans = []
     for seed in seeds:  # seed-major: an interrupted grid holds every method for its first seeds
@@ -176,8 +176,8 @@ def plan_runs(
             if action != "train":
                 try:
                     _, cfg, _ = resume_config(run_dir, overrides)
-                except ConfigError as err:
-                    raise ConfigError(f"{err} (for a study: pass another root=)") from None
+                except ResumeRefused as err:  # other values than the study's runs have: new runs, elsewhere
+                    raise ConfigError(f"{err} (for a study: pass another root= to train them as new runs)") from None
                 action = run_action(run_dir, cfg.collector.total_frames)
             if action == "skip":
                 plans.append(RunPlan(method, seed, run_dir, "skip", overrides=overrides, config=cfg))
