@@ -122,8 +122,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
     command = f"python recipes/study.py {' '.join(argv)}"
-    record_invocation(root, command)
-    run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells))
+    # recorded once the backend runs: an invocation it refused (e.g. ray.init failing) trained nothing
+    run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells),
+             on_start=lambda: record_invocation(root, command))
 
     rows = evaluate.main([str(p.run_dir) for p in plans] + [f"out={root / 'eval.csv'}", *evaluation])
     first_seeds = [load_run(plan.run_dir) for plan in plans if plan.seed == options["seeds"][0]]

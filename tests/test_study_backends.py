@@ -293,3 +293,23 @@ def test_a_local_cell_waits_for_its_run_lock_without_blocking_the_grid(tmp_path)
     backend.stop(handle, signal.SIGTERM)
     assert handle.poll() == cell_process.STOPPED_BEFORE_START and not (tmp_path / "trained").exists()
     held.close()
+
+
+def test_an_invocation_the_backend_refuses_is_not_recorded(tmp_path, monkeypatch):
+    """``ray.init`` failing (an address that answers but is no Ray): study.json does not cite the command."""
+    class RefusingBackend:
+        name, max_running = "ray", None
+
+        def __enter__(self):
+            raise ConfigError("option 'ray.address' = '127.0.0.1:8000': ray.init failed: timed out")
+
+        def __exit__(self, *exc_info):
+            pass
+
+    monkeypatch.setattr(study, "make_backend", lambda options, cells: RefusingBackend())
+    with pytest.raises(ConfigError, match="ray.init failed"):
+        study.main(["acc", f"root={tmp_path}", *GRID])
+    assert not (tmp_path / "acc" / "study.json").exists()
+    recorded = []
+    run_grid([], RefusingBackend(), "grid", on_start=lambda: recorded.append(True))  # nothing to train: recorded
+    assert recorded == [True]

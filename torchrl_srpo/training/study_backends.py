@@ -36,7 +36,7 @@ import socket
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Hashable, Mapping, Optional, Sequence
+from typing import Any, Callable, Hashable, Mapping, Optional, Sequence
 
 from tqdm import tqdm
 
@@ -444,7 +444,8 @@ def make_backend(options: BackendOptions, cells: Sequence[GridCell]) -> GridBack
     return RayBackend(options, cells)
 
 
-def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, finished: int = 0) -> None:
+def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, finished: int = 0,
+             on_start: Optional[Callable[[], Any]] = None) -> None:
     """Trains every cell on ``backend`` under one progress bar; returns once every cell has finished.
 
     SIGINT / SIGTERM received meanwhile are passed on to the running cells, once per signal
@@ -456,19 +457,26 @@ def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, 
         backend: the backend (entered here).
         description: the progress bar's label.
         finished: cells of the grid finished before (the bar starts there).
+        on_start: called once the backend has started (e.g. connected to Ray), before the
+            first cell; not called when the backend refuses to start.
 
     Raises:
         ConfigError: a cell failed (naming its run directory and its status).
         RunInterrupted: a signal stopped the grid (exit status 128 + signal number).
     """
     if not cells:  # every run of the grid has finished: no backend to start
+        if on_start is not None:
+            on_start()
         return
     received: list[int] = []
     previous = _catch_signals(received)
     try:
-        with backend, tqdm(total=finished + len(cells), initial=finished, desc=description, unit="run",
-                           dynamic_ncols=True) as bar:
-            failures = _train_cells(cells, backend, bar, received)
+        with backend:
+            if on_start is not None:
+                on_start()
+            with tqdm(total=finished + len(cells), initial=finished, desc=description, unit="run",
+                      dynamic_ncols=True) as bar:
+                failures = _train_cells(cells, backend, bar, received)
     finally:
         _restore_signals(previous)
     if failures:
