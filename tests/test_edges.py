@@ -209,3 +209,20 @@ def test_a_non_finite_ray_resource_is_refused():
     for key in ("ray.num_cpus", "ray.num_gpus"):
         with pytest.raises(ConfigError, match=rf"option '{key}' = 'inf': expected a finite number"):
             parse_backend_options({"backend": "ray", key: "inf"})
+
+
+def test_batched_highway_set_scenes_refuses_non_finite_states():
+    import dataclasses
+
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    env = BatchedHighwayEnv(batch_size=4, seed=0, kernel="torch")
+    env.reset()
+    before = env.scenes
+    for name, value in (("x", float("nan")), ("speed", float("inf")), ("time", float("nan"))):
+        field = getattr(before, name).clone()
+        field[2] = value
+        with pytest.raises(ValueError, match=rf"non-finite scenes.{name} in scene\(s\) \[2\]"):
+            env.set_scenes(dataclasses.replace(before, **{name: field}))
+        assert env.scenes is before  # unchanged
+    env.set_scenes(before)

@@ -259,12 +259,25 @@ class BatchedHighwayEnv(EnvBase):
         return torch.randn(shape, generator=self._generator, device=self.device, dtype=scenes.x.dtype) * std
 
     def set_scenes(self, scenes: HighwayScenes) -> None:
-        """Replace the simulator state (``B`` scenes of this env's vehicle count)."""
+        """Replace the simulator state (``B`` scenes of this env's vehicle count).
+
+        Raises:
+            ValueError: another number of scenes or vehicles, or a NaN / inf in any float field
+                (naming the field and the scenes): the simulator would carry it into every
+                later observation and reward.
+        """
         if scenes.batch_size != self.batch_size[0] or scenes.num_vehicles != 1 + self.vehicles_count:
             raise ValueError(
                 f"BatchedHighwayEnv.set_scenes: expected {self.batch_size[0]} scenes of "
                 f"{1 + self.vehicles_count} vehicles, got {scenes.batch_size} of {scenes.num_vehicles}"
             )
+        for f in fields(scenes):
+            value = getattr(scenes, f.name)
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(dim=1).nonzero().flatten()
+                more = f" ({bad.numel()} of {value.shape[0]})" if bad.numel() > 10 else ""
+                raise ValueError(f"BatchedHighwayEnv.set_scenes: non-finite scenes.{f.name} in scene(s) "
+                                 f"{bad[:10].tolist()}{more}")
         self.scenes = scenes.to(self.device)
 
     def _observation(self, scenes: HighwayScenes) -> torch.Tensor:
