@@ -163,3 +163,27 @@ def test_command_line_error_is_one_line(tmp_path):
                             capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert result.returncode != 0
     assert result.stderr.strip().startswith("error: run directory") and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("flag", ["--help", "-h"])
+def test_help_prints_the_usage_instead_of_reading_a_run_directory(flag, capsys):
+    import study
+    import study_report
+
+    from torchrl_srpo.training.run import run_cli
+
+    for script in (evaluate, study, study_report, ppo_srpo):
+        with pytest.raises(SystemExit) as stopped:
+            run_cli(script.main, argv=[flag])
+        assert stopped.value.code == 0
+        assert capsys.readouterr().out.strip() == script.__doc__.strip()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["evaluate.py", "ppo.py"])
+def test_help_on_the_command_line(script):
+    result = subprocess.run([sys.executable, str(ROOT / "recipes" / script), "--help"], capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0 and result.stderr == ""
+    doc = (ROOT / "recipes" / script).read_text().split('"""')[1]
+    assert result.stdout.strip() == doc.strip()  # ppo.py's own usage, not that of the script it runs

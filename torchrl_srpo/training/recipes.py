@@ -173,7 +173,11 @@ def exec_recipe(name: str, argv: list[str] | None = None) -> None:
     """Replaces this process by the script that trains recipe ``name`` (``recipe=<name>`` first).
 
     ``recipes/ppo.py`` is ``exec_recipe("ppo")``: ``python recipes/ppo_srpo.py recipe=ppo ...``.
+    ``-h`` / ``--help`` prints the calling script's docstring instead, and exits 0.
     """
     script = get_recipe(name).script_path
     args = sys.argv[1:] if argv is None else argv
+    if any(word in ("-h", "--help") for word in args):
+        print((getattr(sys.modules.get("__main__"), "__doc__", None) or f"recipe {name}").strip())
+        sys.exit(0)
     os.execv(sys.executable, [sys.executable, str(script), f"recipe={name}", *args])

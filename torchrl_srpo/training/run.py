@@ -443,8 +443,14 @@ def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
     :class:`RunInterrupted` (SIGINT / SIGTERM at a safe point) prints how to resume and exits
     ``128 + signal``; a bare Ctrl-C exits 130. Any other error keeps its traceback. Worker
     processes still alive after ``main`` (it should have closed them) are terminated, so the
-    command never hangs on exit.
+    command never hangs on exit. ``-h`` / ``--help`` on the command line prints the script's
+    docstring (its usage) and exits 0, before anything else.
     """
+    argv = kwargs.get("argv", sys.argv[1:])
+    if argv is not None and any(word in ("-h", "--help") for word in argv):
+        module = sys.modules.get(getattr(main, "__module__", ""), None)
+        print((getattr(module, "__doc__", None) or f"{main.__module__}: no usage documented").strip())
+        sys.exit(0)
     code: int | str = 0
     try:
         main(**kwargs)
