@@ -226,3 +226,13 @@ def test_batched_highway_set_scenes_refuses_non_finite_states():
             env.set_scenes(dataclasses.replace(before, **{name: field}))
         assert env.scenes is before  # unchanged
     env.set_scenes(before)
+
+
+def test_a_step_without_an_action_is_a_key_error_naming_it():
+    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+
+    for env, name, shape in ((ACCEnv(ACCConfig(), batch_size=2, seed=0), "ACCEnv", "(2, 1)"),
+                             (BatchedHighwayEnv(batch_size=2, seed=0), "BatchedHighwayEnv", "(2, 2)")):
+        td = env.reset()
+        with pytest.raises(KeyError, match=rf"{name}.step: the input tensordict has no 'action' entry .*{re.escape(shape)}"):
+            env.step(td)

@@ -7,19 +7,20 @@ from tensordict.utils import NestedKey
 __all__ = ["check_batched_action"]
 
 
-def check_batched_action(action: torch.Tensor, shape: tuple[int, ...], env_name: str, key: NestedKey) -> None:
-    """Checks a batch of actions: exactly ``shape``, every value finite.
+def check_batched_action(action: torch.Tensor | None, shape: tuple[int, ...], env_name: str, key: NestedKey) -> None:
+    """Checks a batch of actions: present, exactly ``shape``, every value finite.
 
     The finite check is one ``isfinite().all()`` reduction; the sub-envs at fault are only
     looked up when it fails.
 
     Args:
-        action: the batch of actions.
+        action: the batch of actions (``None``: the input tensordict has none).
         shape: the expected shape, batch dimensions first.
         env_name: names the env in the message.
         key: the action's key, for the message.
 
     Raises:
+        KeyError: no action, naming its key.
         ValueError: naming the key and the expected and actual shapes, or the sub-envs
             holding a non-finite value.
 
@@ -29,6 +30,9 @@ def check_batched_action(action: torch.Tensor, shape: tuple[int, ...], env_name:
         ...
         ValueError: ACCEnv: non-finite 'action' in sub-env(s) [1] (1 of 2), e.g. nan
     """
+    if action is None:
+        raise KeyError(f"{env_name}.step: the input tensordict has no {key!r} entry (the action to step with, "
+                       f"shape {tuple(shape)})")
     if tuple(action.shape) != tuple(shape):
         raise ValueError(f"{env_name}: {key!r} must have shape {tuple(shape)}, got shape {tuple(action.shape)}")
     if not torch.isfinite(action).all():

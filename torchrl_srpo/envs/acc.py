@@ -295,7 +295,7 @@ class ACCEnv(EnvBase):
         return self._output(self._state, perception_noise, fields)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(self.action_key_name)
+        action = tensordict.get(self.action_key_name, None)  # missing: a KeyError naming it, below
         # one isfinite().all() reduction per step (its cost: benchmarks/bench_acc.py): a NaN
         # action would make the sub-env's state NaN from here on
         check_batched_action(action, (*self.batch_size, 1), "ACCEnv", self.action_key_name)

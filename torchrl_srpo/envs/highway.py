@@ -213,7 +213,7 @@ class HighwayParallelEnv(ParallelEnv):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         for key in self.action_keys:
-            check_batched_action(tensordict.get(key), tuple(self.full_action_spec[key].shape), "highway", key)
+            check_batched_action(tensordict.get(key, None), tuple(self.full_action_spec[key].shape), "highway", key)
         return super()._step(tensordict)
 
 

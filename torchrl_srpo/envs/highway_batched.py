@@ -327,6 +327,9 @@ class BatchedHighwayEnv(EnvBase):
         float64 (``SRPOHighwayEnv.step`` maps ``np.asarray(action, float64)``).
         """
         c = self.config
+        if action is None:
+            raise KeyError(f"BatchedHighwayEnv.step: the input tensordict has no 'action' entry (the action to "
+                           f"step with, shape {(*self.batch_size, 2)})")
         if action.shape != (*self.batch_size, 2):
             raise ValueError(
                 f"BatchedHighwayEnv: 'action' must have shape {[*self.batch_size, 2]}, got {list(action.shape)}"
@@ -348,7 +351,7 @@ class BatchedHighwayEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         c = self.config
-        acceleration, steering, commanded_acceleration, commanded_steering = self._commands(tensordict.get("action"))
+        acceleration, steering, commanded_acceleration, commanded_steering = self._commands(tensordict.get("action", None))
         lane_before = self.scenes.lane[:, 0]
         scenes = self._simulate(
             self.scenes,
