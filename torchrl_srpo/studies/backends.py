@@ -36,7 +36,7 @@ import socket
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Hashable, Mapping, Optional, Sequence
+from typing import Any, Callable, Hashable, Mapping, Optional, Sequence
 
 from tqdm import tqdm
 
@@ -54,6 +54,10 @@ BACKEND_OPTIONS = {"backend": "inprocess", "workers": "", "ray.address": "local"
 RAY_EXTRA = "pip install 'torchrl-srpo[ray]' (ray==2.58.0)"
 RAY_CONNECT_TIMEOUT_S = 5.0
 """How long ``ray.address`` may take to answer before the study refuses it."""
+RELEASE_LOCK_TIMEOUT = 600.0
+"""Seconds a local cell waits for its run's lock: the recipe process of a killed study stops at its
+next safe point (the end of its iteration) before it releases the run."""
+
 INTERRUPTED_STATUSES = (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM)
 """Exit statuses of a recipe stopped by SIGINT / SIGTERM (negative: stopped before its handlers were set)."""
 
@@ -251,7 +255,10 @@ class LocalBackend(GridBackend):
         self._write_line = _write_above_bar if prefix_output else None
 
     def start(self, cell: GridCell) -> CellProcess:
-        return CellProcess(cell, self._write_line)
+        # the recipe stops with the study, even a SIGKILLed one; a study started again meanwhile
+        # waits (responsively) for the stopping recipe to release the run
+        return CellProcess(cell, self._write_line, stop_with_parent=True, lock_timeout=RELEASE_LOCK_TIMEOUT,
+                           wait_in_poll=True)
 
     def finished(self, handles: Sequence[CellProcess], timeout: float) -> list[tuple[Hashable, Optional[int], str]]:
         deadline = time.monotonic() + timeout
@@ -437,7 +444,8 @@ def make_backend(options: BackendOptions, cells: Sequence[GridCell]) -> GridBack
     return RayBackend(options, cells)
 
 
-def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, finished: int = 0) -> None:
+def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, finished: int = 0,
+             on_start: Optional[Callable[[], Any]] = None) -> None:
     """Trains every cell on ``backend`` under one progress bar; returns once every cell has finished.
 
     SIGINT / SIGTERM received meanwhile are passed on to the running cells, once per signal
@@ -449,19 +457,26 @@ def run_grid(cells: Sequence[GridCell], backend: GridBackend, description: str, 
         backend: the backend (entered here).
         description: the progress bar's label.
         finished: cells of the grid finished before (the bar starts there).
+        on_start: called once the backend has started (e.g. connected to Ray), before the
+            first cell; not called when the backend refuses to start.
 
     Raises:
         ConfigError: a cell failed (naming its run directory and its status).
         RunInterrupted: a signal stopped the grid (exit status 128 + signal number).
     """
     if not cells:  # every run of the grid has finished: no backend to start
+        if on_start is not None:
+            on_start()
         return
     received: list[int] = []
     previous = _catch_signals(received)
     try:
-        with backend, tqdm(total=finished + len(cells), initial=finished, desc=description, unit="run",
-                           dynamic_ncols=True) as bar:
-            failures = _train_cells(cells, backend, bar, received)
+        with backend:
+            if on_start is not None:
+                on_start()
+            with tqdm(total=finished + len(cells), initial=finished, desc=description, unit="run",
+                      dynamic_ncols=True) as bar:
+                failures = _train_cells(cells, backend, bar, received)
     finally:
         _restore_signals(previous)
     if failures:

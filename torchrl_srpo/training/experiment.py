@@ -27,6 +27,7 @@ The lifecycle never falsifies the run directory:
 """
 from __future__ import annotations
 
+import json
 import signal
 import time
 from pathlib import Path
@@ -49,12 +50,16 @@ from torchrl_srpo.training.run import (
 )
 from torchrl_srpo.training.state import RunState
 
-__all__ = ["RESUMABLE_KEYS", "Experiment", "RunInterrupted", "config_changes", "resume_config"]
+__all__ = ["RESUMABLE_KEYS", "Experiment", "ResumeRefused", "RunInterrupted", "config_changes", "resume_config"]
 
 RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval", "run.label",
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
 _IGNORED_KEYS = ("resume", "print_config")
+
+
+class ResumeRefused(ConfigError):
+    """A resume would change what the run was trained with (the message names the keys and values)."""
 
 
 def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -100,8 +105,9 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
         set to ``path``) and ``{key: [saved, requested]}`` of what the resume changes.
 
     Raises:
-        ConfigError: ``path`` is not a run directory, an override is bad, or it changes
-            what the run was trained with (naming the keys and both values).
+        ResumeRefused: an override changes what the run was trained with (naming the keys
+            and both values).
+        ConfigError: ``path`` is not a run directory, or an override is bad.
     """
     path = Path(path)
     if not (path / RunFiles.CONFIG).is_file():
@@ -114,11 +120,27 @@ def resume_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Reci
     refused = {key: change for key, change in changes.items() if not _is_resumable(key)}
     if refused:
         listed = ", ".join(f"{key}={new!r} (trained with {old!r})" for key, (old, new) in refused.items())
-        raise ConfigError(
+        raise ResumeRefused(
             f"resume: {listed} would change what '{path}' was trained with; a resume may only change "
             f"{', '.join(k + '*' if k.endswith('.') else k for k in RESUMABLE_KEYS)}; "
             "start a new run (another run.name) to train with other values")
     return spec, cfg, changes
+
+
+def _summary_iteration(run: RunDirectory, state: RunState) -> int:
+    """The iteration a run's ``summary.json`` was written at (the checkpoint's where it does not say)."""
+    try:
+        return int(json.loads(run.summary_path.read_text())["iterations"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return state.iteration
+
+
+def _free_path(folder: Path, stem: str, suffix: str = ".json") -> Path:
+    """``folder/stem.json``, or ``stem-2.json``, ... where that name is taken (nothing is overwritten)."""
+    path, index = folder / f"{stem}{suffix}", 2
+    while path.exists():
+        path, index = folder / f"{stem}-{index}{suffix}", index + 1
+    return path
 
 
 def _argv_value(argv: Sequence[str], key: str) -> str | None:
@@ -250,8 +272,9 @@ class Experiment:
                                   f"{state.frames} frames '{path}' has already trained")
             run.truncate_metrics(state.iteration)
             if run.summary_path.is_file() and cfg.collector.total_frames > state.frames:
-                # it describes an earlier end of the run, not the training that follows
-                run.summary_path.rename(run.path / f"summary_at_iteration_{state.iteration}.json")
+                # it describes an earlier end of the run, not the training that follows: kept aside,
+                # named by its own iteration (after a fallback to the previous checkpoint, a later one)
+                run.summary_path.rename(_free_path(run.path, f"summary_at_iteration_{_summary_iteration(run, state)}"))
             run.save_config(cfg)
         except BaseException:
             run.close()
