@@ -111,8 +111,8 @@ def test_the_root_hint_is_given_only_for_a_change_to_what_a_run_was_trained_with
     from omegaconf import OmegaConf
 
     from torchrl_srpo.training.config import load_config
-    from torchrl_srpo.training.recipes import RECIPES
-    from torchrl_srpo.training.studies import STUDIES, plan_runs
+    from torchrl_srpo.training.registry import RECIPES
+    from torchrl_srpo.studies.definitions import STUDIES, plan_runs
 
     acc = STUDIES["acc"]
     run = tmp_path / "ppo-seed0"  # an existing run of the study, with a checkpoint: it is resumed
