@@ -1,29 +1,16 @@
 """Environments: the ACC task (:mod:`~torchrl_srpo.envs.acc`) and the highway task (:mod:`~torchrl_srpo.envs.highway`).
 
-The bottom layer of the package: nothing here imports the rest of torchrl_srpo.
+The bottom layer of the package: nothing here imports the rest of torchrl_srpo. Every public
+name of :mod:`~torchrl_srpo.envs.acc` is re-exported here, with highway's config, batched env
+and highway-env builders.
 """
 from __future__ import annotations
 
 import gymnasium as _gym
 
-from torchrl_srpo.envs.acc import (
-    ACC_GYM_ID,
-    ACCConfig,
-    ACCEnv,
-    ACCGymEnv,
-    ACCParameters,
-    ACCScenario,
-    EpisodeReturns,
-    OracleResult,
-    constant_policy_return,
-    normalized_return,
-    oracle_ratio,
-    oracle_return,
-    policy_return,
-    random_policy_return,
-    sample_scenarios,
-    simulate,
-)
+from torchrl_srpo.envs import acc as _acc
+from torchrl_srpo.envs.acc import *  # noqa: F401,F403  (the ACC task's public names)
+from torchrl_srpo.envs.acc import ACC_GYM_ID
 from torchrl_srpo.envs.highway import BatchedHighwayEnv, HighwayConfig
 
 # highway-env (and pygame) load only when a highway-env builder is first used.
@@ -41,26 +28,4 @@ def __getattr__(name: str):
 if ACC_GYM_ID not in _gym.registry:
     _gym.register(id=ACC_GYM_ID, entry_point="torchrl_srpo.envs.acc.gym_env:ACCGymEnv")
 
-__all__ = [
-    "ACC_GYM_ID",
-    "ACCConfig",
-    "ACCEnv",
-    "ACCGymEnv",
-    "ACCParameters",
-    "ACCScenario",
-    "BatchedHighwayEnv",
-    "EpisodeReturns",
-    "HighwayConfig",
-    "HighwayEnvFactory",
-    "OracleResult",
-    "constant_policy_return",
-    "make_highway_env",
-    "make_highway_parallel_env",
-    "normalized_return",
-    "oracle_ratio",
-    "oracle_return",
-    "policy_return",
-    "random_policy_return",
-    "sample_scenarios",
-    "simulate",
-]
+__all__ = sorted([*_acc.__all__, "BatchedHighwayEnv", "HighwayConfig", *_HIGHWAY_NAMES])
