@@ -119,13 +119,17 @@ def _terminate_with_parent(parent: int) -> Callable[[], None]:
     """Linux: a ``preexec_fn`` by which the child gets SIGTERM (its safe stop) when ``parent`` dies.
 
     The signal is tied to the thread that forks (the caller's, which outlives its cells). A
-    parent that died before the ``prctl`` took effect is caught by the check after it.
+    parent that died before the ``prctl`` took effect is caught by the check after it. The
+    C function is looked up here, in the parent: the child only calls it (no ``dlopen``
+    between fork and exec, where another thread's lock could be held).
     """
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return lambda: None
+
     def preexec() -> None:  # pragma: no cover - runs in the child between fork and exec
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        except (OSError, AttributeError):
-            return
+        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
         if os.getppid() != parent:
             os._exit(128 + signal.SIGTERM)
     return preexec
