@@ -42,4 +42,4 @@ from torchrl_srpo.studies.evaluation import main
 from torchrl_srpo.training.run import run_cli
 
 if __name__ == "__main__":
-    run_cli(main)
+    run_cli(main, usage=__doc__)

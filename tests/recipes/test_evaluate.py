@@ -179,14 +179,18 @@ def test_command_line_error_is_one_line(tmp_path):
 
 @pytest.mark.parametrize("flag", ["--help", "-h"])
 def test_help_prints_the_usage_instead_of_reading_a_run_directory(flag, capsys):
+    import importlib
+
     import study
     import study_report
 
     from torchrl_srpo.training.run import run_cli
 
-    for script in (evaluate, study, study_report, ppo_srpo):
+    evaluate_script = importlib.import_module("evaluate")  # recipes/evaluate.py: its main lives in the library
+    for script, usage in ((evaluate_script, evaluate_script.__doc__), (study, None), (study_report, None),
+                          (ppo_srpo, None)):
         with pytest.raises(SystemExit) as stopped:
-            run_cli(script.main, argv=[flag])
+            run_cli(script.main, argv=[flag], usage=usage)
         assert stopped.value.code == 0
         assert capsys.readouterr().out.strip() == script.__doc__.strip()
 

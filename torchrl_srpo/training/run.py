@@ -441,7 +441,7 @@ def _rows_to_csv(fieldnames: list[str], rows: list[dict]) -> str:
     return buffer.getvalue()
 
 
-def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
+def run_cli(main: Callable[..., Any], *, usage: str | None = None, **kwargs: Any) -> None:
     """Runs a recipe's ``main`` as a command, with one line (no traceback) for expected failures.
 
     A :class:`ConfigError` (a bad config, a damaged checkpoint) exits 1 with ``error: ...``, and
@@ -451,12 +451,14 @@ def run_cli(main: Callable[..., Any], **kwargs: Any) -> None:
     ``128 + signal``; a bare Ctrl-C exits 130. Any other error keeps its traceback. Worker
     processes still alive after ``main`` (it should have closed them) are terminated, so the
     command never hangs on exit. ``-h`` / ``--help`` on the command line prints the script's
-    docstring (its usage) and exits 0, before anything else.
+    docstring (its usage; ``usage``: the script's own, where ``main`` lives in a library) and
+    exits 0, before anything else.
     """
     argv = kwargs.get("argv", sys.argv[1:])
     if argv is not None and any(word in ("-h", "--help") for word in argv):
-        module = sys.modules.get(getattr(main, "__module__", ""), None)
-        print((getattr(module, "__doc__", None) or f"{main.__module__}: no usage documented").strip())
+        if usage is None:
+            usage = getattr(sys.modules.get(getattr(main, "__module__", ""), None), "__doc__", None)
+        print((usage or f"{main.__module__}: no usage documented").strip())
         sys.exit(0)
     code: int | str = 0
     try:
