@@ -1,0 +1,75 @@
+"""Prints the highway_recipe study's tables (docs/highway.md, "A recipe that drives") from its rows.
+
+    python scripts/highway_recipe_table.py docs/results/study_highway_recipe
+
+Reads the folder's ``eval.csv`` (each run judged on highway-env: return, crash rate, episode
+length, Table I metrics) and each run's ``metrics.csv`` (its
+training curve on the batched env), and prints two markdown tables, one row per method: the
+highway-env judgement (mean over seeds, and the seeds' range), and the training return at 50k,
+100k and 150k frames and at the end (mean over seeds of the nearest logged iteration).
+"""
+from __future__ import annotations
+
+import csv
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+JUDGED = (  # (eval.csv column, condition, header, digits)
+    ("crash_rate", "nominal", "crash, nominal", 2),
+    ("crash_rate", "adversarial", "crash, adversarial", 2),
+    ("episode_length_mean", "nominal", "length, nominal", 1),
+    ("return_mean", "nominal", "return, nominal", 1),
+    ("return_mean", "adversarial", "return, adversarial", 1),
+    ("velocity_violation_mean", "adversarial", "velocity violation, adv.", 2),
+)
+CURVE_FRAMES = (50_000, 100_000, 150_000)
+
+
+def _cell(values: list[float], digits: int) -> str:
+    if not values:
+        return "–"
+    mean = statistics.mean(values)
+    return f"{mean:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]" if len(values) > 1 else f"{mean:.{digits}f}"
+
+
+def main(folder: Path) -> None:
+    with open(folder / "eval.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    methods = list(dict.fromkeys(row["method"] for row in rows))
+    judged = defaultdict(list)
+    curves = defaultdict(lambda: defaultdict(list))
+    seeds = defaultdict(set)
+    for row in rows:
+        seeds[row["method"]].add(row["seed"])
+        for column, condition, _, _ in JUDGED:
+            if row["condition"] == condition and row.get(column) not in (None, "", "nan"):
+                judged[row["method"], column, condition].append(float(row[column]))
+    for row in rows:
+        if row["condition"] != "nominal":
+            continue
+        with open(folder / Path(row["run"]).name / "metrics.csv", newline="") as handle:
+            log = [(int(r["frames"]), float(r["episode_return"])) for r in csv.DictReader(handle)]
+        for frames in CURVE_FRAMES:
+            if log[-1][0] >= frames:
+                curves[row["method"]][frames].append(min(log, key=lambda point: abs(point[0] - frames))[1])
+        curves[row["method"]]["end"].append(statistics.mean(value for _, value in log[-5:]))
+    print(f"Judged on highway-env ({folder / 'eval.csv'}); mean over seeds [min, max]\n")
+    print("| method | seeds | " + " | ".join(header for _, _, header, _ in JUDGED) + " |")
+    print("|---|---|" + "---|" * len(JUDGED))
+    for method in methods:
+        cells = [_cell(judged[method, column, condition], digits) for column, condition, _, digits in JUDGED]
+        print(f"| {method} | {len(seeds[method])} | " + " | ".join(cells) + " |")
+    print("\nTraining return on the batched env (nominal; mean over seeds [min, max]; the end: the last 5 iterations)\n")
+    print("| method | " + " | ".join(f"{f // 1000}k" for f in CURVE_FRAMES) + " | end |")
+    print("|---|" + "---|" * (len(CURVE_FRAMES) + 1))
+    for method in methods:
+        print(f"| {method} | " + " | ".join(_cell(curves[method][k], 1) for k in (*CURVE_FRAMES, "end")) + " |")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):
+        print(__doc__)
+        sys.exit(0 if len(sys.argv) == 2 else 2)
+    main(Path(sys.argv[1]))
