@@ -933,8 +933,7 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path) -> list[Path]
     study_dir, out_dir = Path(study_dir), Path(out_dir)
     if not (study_dir / EVAL_FILE).is_file():
         raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} to publish")
-    with open(study_dir / EVAL_FILE, newline="") as handle:
-        runs = list(dict.fromkeys(Path(row[RUN]).name for row in csv.DictReader(handle) if row.get(RUN)))
+    runs = list(dict.fromkeys(Path(row[RUN]).name for row in _read_eval(study_dir)[0]))
     sources = []
     for run in runs:
         run_dir = study_dir / run
