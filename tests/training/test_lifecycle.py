@@ -88,6 +88,18 @@ def test_resume_below_the_trained_frames_is_refused(trained):
     assert run_files(trained) == before
 
 
+def test_resume_of_a_run_killed_between_its_last_checkpoint_and_its_summary_finishes_it(tmp_path):
+    # 550 frames are 3 whole batches (600 frames); the summary never got written
+    ppo_srpo.main(TINY + [f"collector.total_frames={3 * FRAMES_PER_ITERATION - 50}", f"run.root={tmp_path}",
+                          "run.name=run"])
+    run_dir = tmp_path / "run"
+    (run_dir / RunFiles.SUMMARY).unlink()
+    summary = ppo_srpo.main([f"resume={run_dir}", "eval.episodes=2"])
+    assert summary["frames"] == 3 * FRAMES_PER_ITERATION
+    assert [int(r["iteration"]) for r in read_rows(run_dir)] == [1, 2, 3]  # nothing trained twice
+    assert (run_dir / RunFiles.SUMMARY).is_file()
+
+
 def test_resume_from_another_recipe_script_is_refused(trained):
     import rarl
 

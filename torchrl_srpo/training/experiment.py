@@ -267,7 +267,10 @@ class Experiment:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "
                                       f"was trained with at {sorted(mismatch)}; restore it")
             state = RunState.from_checkpoint(checkpoint)
-            if cfg.collector.total_frames < state.frames:
+            # the budget is whole batches: a run killed after its last checkpoint (e.g. 151,040 frames
+            # of 150,000) but before its summary is finished, not asked to shrink
+            budget = FrameBudget.plan(cfg.collector, cfg.env, cfg.env.num_envs)
+            if budget.iterations * budget.frames_per_batch < state.frames:
                 raise ConfigError(f"resume: collector.total_frames={cfg.collector.total_frames} is below the "
                                   f"{state.frames} frames '{path}' has already trained")
             run.truncate_metrics(state.iteration)
