@@ -27,7 +27,13 @@ Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no orac
 ``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
 planner), ``seed`` (10000, of the evaluation
 scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
-``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``).
+``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``),
+``workers`` (1: highway-env episodes of that many runs at once, one process each).
+
+highway-env steps one scene at a time, so highway evaluation is the slow part (about a minute
+per run for 50 + 50 episodes): each finished (run, env) is kept in ``<out>_progress.jsonl``,
+keyed by the policy's weights and the settings, and the same command run again after an
+interruption evaluates only what is missing.
 
 ``render_episodes=N`` draws the first N evaluation episodes of every run into
 ``<run dir>/episodes/``: on ACC one PNG per condition and episode, the policy beside the

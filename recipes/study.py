@@ -16,7 +16,8 @@ skipped, an interrupted one resumes from its checkpoint, so rerunning the same c
 the study (each resume gets the command's overrides again: a larger ``collector.total_frames``
 extends finished runs, and a change to what a run was trained with is refused before training).
 Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed, ``eval.csv``
-and ``eval_summary.csv`` written). Then the first seed of every method is
+and ``eval_summary.csv`` written; with ``backend=pool``, highway-env scores ``workers`` runs at
+once, and an interrupted evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
 method (the adversarial test env). Last, the statistics report goes to ``report/``
@@ -51,6 +52,7 @@ runs in training at their next safe point, each with a checkpoint; the same comm
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -106,6 +108,13 @@ def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, Any], list[str]
     return names[0], options, extra
 
 
+def evaluation_workers(grid) -> int:
+    """How many runs the evaluation scores at once: the pool's ``workers`` (its CPUs by default), else 1."""
+    if grid.backend != "pool":
+        return 1
+    return grid.workers or os.cpu_count() or 1
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     argv = sys.argv[1:] if argv is None else argv
     name, options, extra = parse_arguments(argv)
@@ -113,7 +122,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     root = Path(options["root"]) / name
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     cells = grid_cells(study, plans, options["grid"])  # every config is checked before any training starts
-    evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}", *study.evaluation]
+    evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}",
+                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
     if drawing_options["render_episodes"] > 0 and study.env == "highway":

@@ -90,17 +90,23 @@ def test_condition_subset_and_no_oracle(runs, tmp_path):
     assert "normalized" not in rows[0]
 
 
-def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
+def untrained_highway_run(path: Path, seed: int = 3) -> Path:
+    """A highway run directory holding an untrained actor (2 s episodes)."""
     cfg = load_config(PPOTrainConfig, CONFIGS_DIR / "ppo_srpo.yaml",
-                      ["env.name=highway", "env.num_envs=1", "env.highway.duration=2", "seed=3"])
-    env = builders.make_env(cfg.env, seed=0, num_envs=1)
+                      ["env.name=highway", "env.num_envs=1", "env.highway.duration=2", f"seed={seed}"])
+    env = builders.make_env(cfg.env, seed=seed, num_envs=1)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo, encoder=make_observation_encoder(cfg.env))
     env.close()
-    run = RunDirectory.create(tmp_path / "highway-run")
+    run = RunDirectory.create(path)
     run.save_config(cfg)
     run.save_checkpoint({"state": {"actor": actor.state_dict()}, "run_state": {"iteration": 0, "frames": 0}})
     run.close()
-    rows = evaluate.main([str(run.path), "highway_episodes=1", "progress=false", f"out={tmp_path / 'hw.csv'}"])
+    return path
+
+
+def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
+    run = untrained_highway_run(tmp_path / "highway-run")
+    rows = evaluate.main([str(run), "highway_episodes=1", "progress=false", f"out={tmp_path / 'hw.csv'}"])
     assert [r["condition"] for r in rows] == ["nominal", "adversarial"]
     for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
         assert rows[0][f"{metric}_mean"] >= 0
@@ -112,9 +118,39 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
         planner, random, ours = row["planner_mean"], row["planner_random_mean"], row["planner_policy_mean"]
         assert planner > random  # 2 s episodes: the planner survives them, random driving does not
         assert row["normalized"] == pytest.approx((ours - random) / (planner - random))
-    quiet = evaluate.main([str(run.path), "highway_episodes=1", "planner_episodes=0", "progress=false",
+    quiet = evaluate.main([str(run), "highway_episodes=1", "planner_episodes=0", "progress=false",
                            f"out={tmp_path / 'hw0.csv'}"])
     assert "planner_mean" not in quiet[0]
+
+
+def test_an_interrupted_highway_evaluation_continues_from_its_progress_file(tmp_path, monkeypatch):
+    runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]
+    options = ["highway_episodes=1", "planner_episodes=0", "progress=false", f"out={tmp_path / 'hw.csv'}"]
+    first = evaluate.main(runs + options)
+    progress = tmp_path / "hw_progress.jsonl"
+    assert len(progress.read_text().splitlines()) == 4  # 2 runs x (nominal, adversarial)
+
+    import torchrl_srpo.eval.highway as highway_eval
+
+    calls = []
+    real = highway_eval.evaluate_highway
+    monkeypatch.setattr(highway_eval, "evaluate_highway", lambda *a, **k: calls.append(k) or real(*a, **k))
+    assert evaluate.main(runs + options) == first and calls == []  # nothing evaluated twice
+    lines = progress.read_text().splitlines()
+    progress.write_text("\n".join(lines[:3]) + "\n" + lines[3][: len(lines[3]) // 2])  # a kill cut the last line
+    assert evaluate.main(runs + options) == first and len(calls) == 1
+    # other settings are other jobs: nothing is taken from the file for them
+    evaluate.main(runs + options + ["seed=7"])
+    assert len(calls) == 5
+
+
+@pytest.mark.slow
+def test_highway_workers_give_the_rows_of_one_process(tmp_path):
+    runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]
+    options = ["highway_episodes=2", "planner_episodes=0", "progress=false"]
+    serial = evaluate.main(runs + options + [f"out={tmp_path / 'one.csv'}"])
+    parallel = evaluate.main(runs + options + ["workers=2", f"out={tmp_path / 'two.csv'}"])
+    assert parallel == serial
 
 
 def test_errors_name_the_file_before_any_work(runs, tmp_path):

@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
+import json
 import math
+import os
 import statistics
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+import torch
 from tqdm import tqdm
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
@@ -36,6 +40,7 @@ OPTIONS: dict[str, Any] = {
     "progress": True,
     "render_episodes": 0,
     "video_format": "mp4",
+    "workers": 1,
 }
 CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
 HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
@@ -55,7 +60,7 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     run_dirs = [Path(word) for word in words]
     if not run_dirs:
         raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
-    for key in ("episodes", "highway_episodes"):
+    for key in ("episodes", "highway_episodes", "workers"):
         if options[key] < 1:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
     for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes"):
@@ -99,20 +104,96 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
     return rows
 
 
-def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
-    """Rows of every highway run on the nominal and the adversarial test env (Table I metrics)."""
-    from torchrl_srpo.eval.highway import evaluate_highway
+def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
+                          done: Path | None = None) -> list[dict]:
+    """Rows of every highway run on the nominal and the adversarial test env (Table I metrics).
 
-    rows = []
-    jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
-    for run, adversarial in tqdm(jobs, desc="highway: evaluating runs", unit="env", disable=not progress,
-                                 dynamic_ncols=True):
-        metrics = evaluate_highway(run.actor, to_dataclass(run.cfg.env.highway), episodes=options["highway_episodes"],
-                                   adversarial=adversarial, seed=options["seed"])
-        rows.append({**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **metrics})
+    highway-env steps one scene at a time, so this is the long part of a highway study: with
+    ``options["workers"] > 1`` the (run, env) jobs run in that many processes at once. Each
+    finished job is appended to ``done`` (a JSON-lines file, when given), keyed by the policy's
+    weights and the evaluation's settings; a rerun takes what it finds there instead of
+    evaluating again, so an interrupted evaluation continues where it stopped.
+    """
+    settings = {"highway_episodes": options["highway_episodes"], "seed": options["seed"]}
+    finished = _read_done(done)
+    jobs = [(run, adversarial, _job_key(run, adversarial, settings)) for run in runs for adversarial in (False, True)]
+    results = {key: finished[key] for _, _, key in jobs if key in finished}
+    todo = [(run, adversarial, key) for run, adversarial, key in jobs if key not in results]
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="highway: evaluating runs", unit="env",
+              disable=not progress, dynamic_ncols=True) as bar:
+        for key, metrics in _highway_jobs(todo, settings, options["workers"]):
+            results[key] = metrics
+            _append_done(done, key, metrics)
+            bar.update(1)
+    rows = [{**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **results[key]}
+            for run, adversarial, key in jobs]
     if options["planner_episodes"] > 0:
         add_planner_scores(rows, runs, options, progress)
     return rows
+
+
+def _highway_jobs(todo: list[tuple], settings: dict, workers: int):
+    """Yields ``(key, metrics)`` of every job as it finishes (in this process when ``workers`` is 1)."""
+    if workers <= 1 or len(todo) <= 1:
+        for run, adversarial, key in todo:
+            yield key, _evaluate_highway_job(run.actor, run.cfg, adversarial, settings)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: a forked torch with threads running is not safe; each worker runs one torch thread
+    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        futures = {pool.submit(_evaluate_highway_run_dir, str(run.path), adversarial, settings): key
+                   for run, adversarial, key in todo}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+
+
+def _evaluate_highway_job(actor: Any, cfg: Any, adversarial: bool, settings: dict) -> dict:
+    from torchrl_srpo.eval.highway import evaluate_highway
+
+    return evaluate_highway(actor, to_dataclass(cfg.env.highway), episodes=settings["highway_episodes"],
+                            adversarial=adversarial, seed=settings["seed"])
+
+
+def _evaluate_highway_run_dir(run_dir: str, adversarial: bool, settings: dict) -> dict:
+    run = load_run(Path(run_dir))
+    return _evaluate_highway_job(run.actor, run.cfg, adversarial, settings)
+
+
+def _job_key(run: LoadedRun, adversarial: bool, settings: dict) -> str:
+    """What a highway evaluation depends on: the policy's weights, its task and the settings."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted({**dict(run.actor.named_parameters()), **dict(run.actor.named_buffers())}.items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    task = json.dumps(dataclasses.asdict(to_dataclass(run.cfg.env.highway)), sort_keys=True, default=str)
+    digest.update(json.dumps({"task": task, "adversarial": adversarial, **settings}, sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def _read_done(path: Path | None) -> dict[str, dict]:
+    if path is None or not path.is_file():
+        return {}
+    finished = {}
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+            finished[entry["key"]] = entry["metrics"]
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by a kill: that job is evaluated again
+    return finished
+
+
+def _append_done(path: Path | None, key: str, metrics: dict) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:  # one write per line: a kill cuts at most the last line
+        handle.write(json.dumps({"key": key, "metrics": metrics}) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, progress: bool) -> None:
@@ -369,7 +450,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if acc_runs:
         rows += evaluate_acc_runs(acc_runs, options, progress)
     if highway_runs:
-        rows += evaluate_highway_runs(highway_runs, options, progress)
+        out = Path(options["out"])
+        rows += evaluate_highway_runs(highway_runs, options, progress, done=out.with_name(f"{out.stem}_progress.jsonl"))
     out = Path(options["out"])
     write_csv(out, rows)
     tables = summary_tables(rows)
