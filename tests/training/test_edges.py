@@ -111,6 +111,7 @@ def test_highway_config_checks_its_fields(kwargs, match):
 @pytest.mark.parametrize("override, key", [
     ("env.highway.lanes_count=2.5", "env.highway.lanes_count"),
     ("env.highway.vehicles_density=0", "env.highway.vehicles_density"),
+    ("env.highway.reward.min_speed=40", "env.highway.reward.min_speed"),  # a key two levels down
     ("seed=-1", "seed"),
     ("device=tpu", "device"),
     ("device=cuda:99", "device"),

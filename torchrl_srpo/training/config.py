@@ -396,8 +396,25 @@ def _check_dataclass(node: Any, key: str) -> None:
         if hasattr(obj, "validate"):
             obj.validate()
     except (ValueError, TypeError) as err:
-        field_name = re.match(r"^[A-Za-z]+Config\.(\w+) ", str(err))  # e.g. "HighwayConfig.lanes_count must ..."
-        raise ConfigError(f"config key '{key}{'.' + field_name.group(1) if field_name else ''}': {err}") from None
+        found = re.match(r"^([A-Za-z]+Config)\.(\w+) ", str(err))  # e.g. "HighwayRewardConfig.min_speed must ..."
+        where = f"{_nested_path(node, found.group(1))}.{found.group(2)}" if found else ""
+        raise ConfigError(f"config key '{key}{where}': {err}") from None
+
+
+def _nested_path(node: Any, class_name: str) -> str:
+    """Where, below the config ``node``, the node of the dataclass ``class_name`` sits
+    (``".reward"``; ``""``: ``node`` itself or not found)."""
+    if not isinstance(node, DictConfig) or OmegaConf.get_type(node).__name__ == class_name:
+        return ""
+    for name in node:
+        child = node._get_node(name)
+        if isinstance(child, DictConfig):
+            if OmegaConf.get_type(child).__name__ == class_name:
+                return f".{name}"
+            below = _nested_path(child, class_name)
+            if below:
+                return f".{name}{below}"
+    return ""
 
 
 def validate_config(cfg: Any, check_device: bool = True) -> None:
