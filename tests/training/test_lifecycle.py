@@ -131,7 +131,7 @@ def test_fresh_run_into_a_run_is_refused(trained):
 def test_one_writer_per_run_directory(trained):
     holder = RunDirectory.open(trained)
     try:
-        with pytest.raises(ConfigError, match="is in use by another process"):
+        with pytest.raises(ConfigError, match=rf"is in use by another process \(pid {os.getpid()} on "):
             ppo_srpo.main([f"resume={trained}"])
     finally:
         holder.close()

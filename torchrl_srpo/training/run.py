@@ -23,9 +23,10 @@ import fcntl
 import hashlib
 import io
 import json
-import os
 import multiprocessing
+import os
 import shutil
+import socket
 import sys
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -279,8 +280,15 @@ class RunDirectory:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
+            handle.seek(0)
+            holder = handle.read().strip()  # written by the holder once it had the lock
             handle.close()
-            raise ConfigError(f"run directory '{self.path}' is in use by another process") from None
+            raise ConfigError(f"run directory '{self.path}' is in use by another process"
+                              f"{f' ({holder})' if holder else ''}") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        handle.flush()
         self._lock = handle
 
     def _remove_temp_files(self) -> None:
