@@ -34,6 +34,10 @@ def test_ppo_srpo_smoke(tmp_path):
     assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)  # the shaping was applied
     saved = json.loads((run_dir / "summary.json").read_text())
     assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO"
+    # the summary states SRPO's strength and what it measured: mean |lambda g w| over mean |A|
+    shaping = sum(float(r["srpo_shaping_abs"]) for r in rows) / sum(float(r["advantage_abs"]) for r in rows)
+    assert saved["srpo"]["lam"] == 1.0 and saved["srpo"]["lam_units"] == "reward"
+    assert saved["srpo"]["shaping_scale"] == pytest.approx(shaping)
     assert "normalized" in summary["final_eval"]
     checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
     assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference", "shaping"}
@@ -42,7 +46,7 @@ def test_ppo_srpo_smoke(tmp_path):
 def test_ppo_baseline_has_no_shaping(tmp_path):
     summary = ppo_srpo.main(
         TINY + ["collector.total_frames=200", f"run.root={tmp_path}", "run.name=ppo", "recipe=ppo"])
-    assert summary["method"] == "PPO"
+    assert summary["method"] == "PPO" and "srpo" not in summary
     rows = read_rows(tmp_path / "ppo")
     assert "srpo_shaping_abs" not in rows[0]
 

@@ -63,6 +63,7 @@ from torchrl_srpo.studies.statistics import (
     task_estimates,
 )
 from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.reporting import ADVANTAGE_KEY, SHAPING_KEY
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = [
@@ -387,7 +388,6 @@ def _training_curves(logs: Mapping[str, list[list[dict[str, str]]]]) -> dict[str
     return curves
 
 
-SHAPING_KEY, ADVANTAGE_KEY = "srpo_shaping_abs", "advantage_abs"  # metrics.csv: mean |lambda g w|, mean |A|
 SHAPING_NEGLIGIBLE = 0.05  # below this fraction of |A| a run's shaping is "too small to matter"
 
 

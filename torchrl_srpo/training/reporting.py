@@ -122,6 +122,32 @@ def _simulator(cfg: Any) -> str:
     return f"{trained} (evaluated on highway-env)"
 
 
+SHAPING_KEY, ADVANTAGE_KEY = "srpo_shaping_abs", "advantage_abs"  # metrics.csv: mean |lambda g w|, mean |A|
+
+
+def srpo_setting(cfg: Any, rows: list[Mapping[str, str]]) -> dict | None:
+    """SRPO's strength in a run: ``lam``, ``lam_units`` and the measured ``shaping_scale``, the
+    mean per-step ``|lambda g w|`` over training divided by the mean per-step ``|A|`` (from the
+    logged rows); ``None`` for a run without SRPO.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
+        >>> cfg = load_config(PPOTrainConfig)
+        >>> rows = [{"srpo_shaping_abs": "0.1", "advantage_abs": "2.0"}, {"srpo_shaping_abs": "0.3", "advantage_abs": "2.0"}]
+        >>> srpo_setting(cfg, rows)["shaping_scale"]
+        0.1
+    """
+    srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
+    if srpo is None or not srpo.enabled:
+        return None
+    shaping = [float(r[SHAPING_KEY]) for r in rows if r.get(SHAPING_KEY) not in (None, "")]
+    advantage = [float(r[ADVANTAGE_KEY]) for r in rows if r.get(ADVANTAGE_KEY) not in (None, "")]
+    scale = None
+    if shaping and advantage and sum(advantage) > 0:
+        scale = (sum(shaping) / len(shaping)) / (sum(advantage) / len(advantage))
+    return {"lam": float(srpo.lam), "lam_units": str(srpo.lam_units), "shaping_scale": scale}
+
+
 def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module | None = None) -> dict:
     """Final evaluation, learning curve, ``summary.json`` and the printed summary of a trained run.
 
@@ -154,6 +180,9 @@ def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module
         "run_dir": str(run.path),
         "config": config_dict(cfg),
     }
+    srpo = srpo_setting(cfg, run.read_metrics())
+    if srpo is not None:
+        summary["srpo"] = srpo
     if adversary is not None:
         summary["adversarial_eval"] = evaluate_against_adversary(actor, adversary, cfg)
     run.write_summary(summary)
@@ -201,5 +230,10 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         for name, row in (("without adversary", without), ("with adversary", with_)):
             collisions = f", collisions {100 * row['collision_rate']:.0f} %" if "collision_rate" in row else ""
             lines.append(f"    {name:18s} {row['return_mean']:9.2f}  (std {row['return_std']:.2f}{collisions})")
+    if summary.get("srpo"):
+        srpo = summary["srpo"]
+        units = "sigma_J" if srpo["lam_units"] == "sigma" else "reward units"
+        scale = "not logged" if srpo["shaping_scale"] is None else f"{100 * srpo['shaping_scale']:.2f} % of |A|"
+        lines.append(f"  SRPO: lambda = {srpo['lam']:g} in {units}; shaping |lambda g w| over training: {scale}")
     lines.append(f"  run directory: {summary['run_dir']}")
     return "\n".join(lines)
