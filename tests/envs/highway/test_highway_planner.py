@@ -60,6 +60,50 @@ def test_planned_actions_replayed_on_highway_env_reproduce_the_returns(normalize
         env.close()
 
 
+def recording(policy, seen: list):
+    """``policy``, appending every observation it is given to ``seen``."""
+
+    def wrapped(td: TensorDictBase) -> TensorDictBase:
+        seen.append(td["observation"].clone())
+        return policy(td)
+
+    return wrapped
+
+
+def test_a_policy_sees_highway_envs_observations_from_the_first_step():
+    from torchrl_srpo.envs.highway.controllers import idm_policy
+
+    config = HighwayConfig(duration=4)
+    envs = [SRPOHighwayEnv(highway_env_config(config)) for _ in range(3)]
+    expected = [[env.reset(seed=200 + k)[0]] for k, env in enumerate(envs)]
+    scenario = sample_highway_scenarios(config, scenes=scenes_from_highway_envs(envs), seed=0)
+    seen: list[torch.Tensor] = []
+    episodes = policy_episodes(recording(idm_policy(config), seen), scenario)
+    assert (episodes.lengths == 4).all() and not episodes.crashed.any()
+    for k, env in enumerate(envs):
+        for action in episodes.actions[k, :-1].numpy():
+            expected[k].append(env.step(action)[0])
+        env.close()
+    # the observation of step t, the reset's (t = 0) included, is highway-env's of the same scene
+    for t, observation in enumerate(seen):
+        theirs = np.stack([expected[k][t] for k in range(len(envs))]).astype(np.float64)
+        np.testing.assert_allclose(observation.double().numpy(), theirs, rtol=1e-6, atol=1e-4, err_msg=f"step {t}")
+
+
+@pytest.mark.parametrize("adversarial", [False, True])
+def test_the_first_observation_is_the_sampled_scenes(adversarial):
+    config = HighwayConfig(duration=2)
+    scenario = sample_highway_scenarios(config, episodes=3, adversarial=adversarial, seed=10_000)
+    seen: list[torch.Tensor] = []
+    policy_episodes(recording(random_policy(0), seen), scenario)
+    s = scenario.scenes
+    ego = torch.stack((s.x[:, 0], s.y[:, 0], s.speed[:, 0] * torch.cos(s.heading[:, 0]),
+                       s.speed[:, 0] * torch.sin(s.heading[:, 0])), -1)
+    torch.testing.assert_close(seen[0].view(3, config.observed_vehicles, 4)[:, 0].double(), ego, rtol=1e-6, atol=1e-4)
+    # the other rows are the nearest vehicles: none of them is a missing (zero) row on a full road
+    assert (seen[0].view(3, config.observed_vehicles, 4)[:, 1:].abs().sum(-1) > 0).all()
+
+
 def test_known_noise_plans_are_reproduced_on_the_adversarial_scenario():
     config = HighwayConfig(duration=8)
     scenario = sample_highway_scenarios(config, episodes=3, adversarial=True, seed=4)

@@ -208,7 +208,11 @@ def _run(scenario: HighwayScenario, act: Callable[[BatchedHighwayEnv, TensorDict
     crashed = torch.zeros(episodes, dtype=torch.bool)
     actions = torch.zeros(episodes, steps, 2)
     term_sums = {name: torch.zeros(episodes, dtype=torch.float64) for name in REWARD_TERM_NAMES}
-    observation = env.reset(TensorDict({"_reset": torch.zeros(episodes, 1, dtype=torch.bool)}, [episodes]))
+    # The scenes' own observation, from the env's _reset with nothing to reset (it keeps the scenes).
+    # Not through TorchRL's reset(): with an all-False "_reset" it keeps every row of its input
+    # tensordict, which holds no observation, and pads it with zeros: the policy's first step
+    # would see an empty road with the ego at x = y = 0, standing still.
+    observation = env._reset(TensorDict({"_reset": torch.zeros(episodes, 1, dtype=torch.bool)}, [episodes]))
     for step in range(steps):
         action = act(env, observation, step, alive.clone()).to(torch.float32).reshape(episodes, 2)
         out = env.step(observation.set("action", action))["next"]
