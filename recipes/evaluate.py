@@ -12,7 +12,8 @@ deterministic and every run is scored on the same scenarios (``seed=``), so colu
 comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
 ``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
 ``oracle_episodes`` scenarios per condition. Highway returns likewise as a fraction of the
-planner's (:mod:`torchrl_srpo.envs.highway.planner`, 0 = random, 1 = planner), on
+planner's (:mod:`torchrl_srpo.envs.highway.planner`, 0 = random, 1 = planner; the lane-keeping
+IDM controller's return is printed beside them), on
 ``planner_episodes`` scenarios per env (initial scenes and adversarial noise fixed, run on the
 batched simulator, which is step-exact with highway-env), under the run's reward (raw or
 ``env.highway.reward.normalize``); NaN (``-`` in the table) where the planner does not beat

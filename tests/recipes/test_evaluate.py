@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -114,9 +115,11 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     assert "impulsivity (adversarial)" in printed
     # the planner reference: the same 4 scenarios per env for the planner, the random policy and the run
     assert "fraction of the planner's" in printed and "normalised score (adversarial)" in printed
+    assert "IDM (lane keeping) (nominal)" in printed
     for row in rows:
         planner, random, ours = row["planner_mean"], row["planner_random_mean"], row["planner_policy_mean"]
         assert planner > random  # 2 s episodes: the planner survives them, random driving does not
+        assert math.isfinite(row["planner_idm_mean"]) and row["planner_idm_mean"] != random
         assert row["normalized"] == pytest.approx((ours - random) / (planner - random))
     quiet = evaluate.main([str(run), "highway_episodes=1", "planner_episodes=0", "progress=false",
                            f"out={tmp_path / 'hw0.csv'}"])

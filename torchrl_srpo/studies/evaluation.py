@@ -197,9 +197,11 @@ def _append_done(path: Path | None, key: str, metrics: dict) -> None:
 
 
 def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, progress: bool) -> None:
-    """Adds ``planner_mean``, ``planner_random_mean``, ``planner_policy_mean`` and ``normalized`` to
-    the highway rows: returns on ``planner_episodes`` fixed scenarios per env, the planner solved
-    once per distinct task."""
+    """Adds ``planner_mean``, ``planner_random_mean``, ``planner_idm_mean``, ``planner_policy_mean``
+    and ``normalized`` to the highway rows: returns on ``planner_episodes`` fixed scenarios per env
+    of the planner (solved once per distinct task), the random policy, the lane-keeping IDM
+    controller and the run's policy."""
+    from torchrl_srpo.envs.highway.controllers import idm_policy
     from torchrl_srpo.envs.highway.planner import (
         HighwayPlanner,
         normalized_score,
@@ -208,7 +210,7 @@ def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, p
         sample_highway_scenarios,
     )
 
-    references: dict[tuple, tuple] = {}  # (task, adversarial) -> (scenario, planner returns, random returns)
+    references: dict[tuple, tuple] = {}  # (task, adversarial) -> (scenario, planner, random, IDM returns)
     jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
     for run, adversarial in tqdm(jobs, desc="highway: planner and scores", unit="env", disable=not progress,
                                  dynamic_ncols=True):
@@ -218,13 +220,14 @@ def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, p
             scenario = sample_highway_scenarios(config, options["planner_episodes"], adversarial=adversarial,
                                                 seed=options["seed"])
             references[key] = (scenario, HighwayPlanner(config, seed=options["seed"]).run(scenario).returns,
-                               policy_episodes(random_policy(options["seed"]), scenario).returns)
-        scenario, planner, random = references[key]
+                               policy_episodes(random_policy(options["seed"]), scenario).returns,
+                               policy_episodes(idm_policy(config), scenario).returns)
+        scenario, planner, random, idm = references[key]
         ours = policy_episodes(run.actor, scenario).returns
         condition = "adversarial" if adversarial else "nominal"
         row = next(r for r in rows if r["run"] == str(run.path) and r["condition"] == condition)
         row.update(planner_mean=float(planner.mean()), planner_random_mean=float(random.mean()),
-                   planner_policy_mean=float(ours.mean()), normalized=normalized_score(ours, planner, random))
+                   planner_idm_mean=float(idm.mean()), planner_policy_mean=float(ours.mean()), normalized=normalized_score(ours, planner, random))
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -385,6 +388,7 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
         if any("planner_mean" in r for r in rows if r["env"] == "highway"):
             body = []
             for label, key, digits in (("return", "planner_policy_mean", 2), ("planner", "planner_mean", 2),
+                                       ("IDM (lane keeping)", "planner_idm_mean", 2),
                                        ("random policy", "planner_random_mean", 2),
                                        ("normalised score", "normalized", 3)):
                 for c in highway_conditions:
