@@ -1,12 +1,14 @@
-"""Prints the highway_recipe study's tables (docs/highway.md, "A recipe that drives") from its rows.
+"""Prints a highway study's tables from its committed rows: the highway-env judgement and the training curve.
 
-    python scripts/highway_recipe_table.py docs/results/study_highway_recipe
+    python scripts/highway_study_table.py docs/results/study_highway_recipe
+    python scripts/highway_study_table.py docs/results/study_highway --scores
 
 Reads the folder's ``eval.csv`` (each run judged on highway-env: return, crash rate, episode
-length, Table I metrics) and each run's ``metrics.csv`` (its
-training curve on the batched env), and prints two markdown tables, one row per method: the
-highway-env judgement (mean over seeds, and the seeds' range), and the training return at 50k,
-100k and 150k frames and at the end (mean over seeds of the nearest logged iteration).
+length, Table I metrics and, with ``--scores``, the normalised score against the planner) and
+each run's ``metrics.csv`` (its training curve on the batched env), and prints two markdown
+tables, one row per method: the highway-env judgement (mean over seeds, and the seeds' range),
+and the training return at 50k, 100k and 150k frames and at the end (mean over seeds of the
+nearest logged iteration).
 """
 from __future__ import annotations
 
@@ -24,6 +26,10 @@ JUDGED = (  # (eval.csv column, condition, header, digits)
     ("return_mean", "adversarial", "return, adversarial", 1),
     ("velocity_violation_mean", "adversarial", "velocity violation, adv.", 2),
 )
+SCORED = (  # --scores: the evaluation ran the planner (planner_episodes > 0)
+    ("normalized", "nominal", "score vs planner, nominal", 3),
+    ("normalized", "adversarial", "score vs planner, adv.", 3),
+)
 CURVE_FRAMES = (50_000, 100_000, 150_000)
 
 
@@ -34,16 +40,19 @@ def _cell(values: list[float], digits: int) -> str:
     return f"{mean:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]" if len(values) > 1 else f"{mean:.{digits}f}"
 
 
-def main(folder: Path) -> None:
+def main(folder: Path, scores: bool = False) -> None:
     with open(folder / "eval.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     methods = list(dict.fromkeys(row["method"] for row in rows))
+    if scores and not any(row.get("normalized") not in (None, "") for row in rows):
+        sys.exit(f"error: --scores: {folder / 'eval.csv'} has no 'normalized' column (evaluated with planner_episodes=0)")
+    columns = JUDGED + (SCORED if scores else ())
     judged = defaultdict(list)
     curves = defaultdict(lambda: defaultdict(list))
     seeds = defaultdict(set)
     for row in rows:
         seeds[row["method"]].add(row["seed"])
-        for column, condition, _, _ in JUDGED:
+        for column, condition, _, _ in columns:
             if row["condition"] == condition and row.get(column) not in (None, "", "nan"):
                 judged[row["method"], column, condition].append(float(row[column]))
     for row in rows:
@@ -56,10 +65,10 @@ def main(folder: Path) -> None:
                 curves[row["method"]][frames].append(min(log, key=lambda point: abs(point[0] - frames))[1])
         curves[row["method"]]["end"].append(statistics.mean(value for _, value in log[-5:]))
     print(f"Judged on highway-env ({folder / 'eval.csv'}); mean over seeds [min, max]\n")
-    print("| method | seeds | " + " | ".join(header for _, _, header, _ in JUDGED) + " |")
-    print("|---|---|" + "---|" * len(JUDGED))
+    print("| method | seeds | " + " | ".join(header for _, _, header, _ in columns) + " |")
+    print("|---|---|" + "---|" * len(columns))
     for method in methods:
-        cells = [_cell(judged[method, column, condition], digits) for column, condition, _, digits in JUDGED]
+        cells = [_cell(judged[method, column, condition], digits) for column, condition, _, digits in columns]
         print(f"| {method} | {len(seeds[method])} | " + " | ".join(cells) + " |")
     print("\nTraining return on the batched env (nominal; mean over seeds [min, max]; the end: the last 5 iterations)\n")
     print("| method | " + " | ".join(f"{f // 1000}k" for f in CURVE_FRAMES) + " | end |")
@@ -69,7 +78,8 @@ def main(folder: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):
+    args = [a for a in sys.argv[1:] if a != "--scores"]
+    if len(args) != 1 or args[0] in ("-h", "--help"):
         print(__doc__)
-        sys.exit(0 if len(sys.argv) == 2 else 2)
-    main(Path(sys.argv[1]))
+        sys.exit(0 if len(args) == 1 else 2)
+    main(Path(args[0]), scores="--scores" in sys.argv[1:])
