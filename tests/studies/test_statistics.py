@@ -332,12 +332,15 @@ def test_shaping_scale_compares_the_shaping_with_the_advantage(tmp_path):
         write_rows(folder / f"srpo-seed{seed}" / "metrics.csv", [
             {"iteration": i, "frames": 1000 * i, "episode_return": -50.0, "srpo_shaping_abs": shaping,
              "advantage_abs": 1.0} for i in range(1, 5)])
+        (folder / f"srpo-seed{seed}" / "config.yaml").write_text(
+            "srpo:\n  enabled: true\n  lam: 10.0\n  lam_units: sigma\n")
     write_study_report(folder, reps=20)
     rows = read_stats(folder / "report" / "shaping_scale.csv")
     assert [r["method"] for r in rows] == ["PPO+SRPO"]  # PPO and SAC log no shaping
     assert float(rows[0]["ratio_median"]) == pytest.approx(0.02) and float(rows[0]["ratio_max"]) == pytest.approx(0.03)
     section = (folder / "report" / "report.md").read_text().split("## Shaping scale")[1]
-    assert "| PPO+SRPO | 2 | 0.0200 | [0.0100, 0.0300] | yes |" in section
+    assert "| PPO+SRPO | 10 (σ_J) | 2 | 0.0200 | [0.0100, 0.0300] | yes |" in section  # the setting from config.yaml
+    assert rows[0]["lam"] == "10 (σ_J)"
 
 
 # ---------------------------------------------------------------------------------------- incomplete inputs

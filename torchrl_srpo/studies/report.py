@@ -378,6 +378,23 @@ def _run_metrics(study_dir: Path, rows: list[dict[str, str]], env: str,
     return logs
 
 
+def _srpo_settings(study_dir: Path, rows: list[dict[str, str]], env: str, methods: list[str]) -> dict[str, str]:
+    """Each SRPO method's ``lambda`` and its units, from its runs' ``config.yaml`` (``"mixed"`` if they differ)."""
+    from omegaconf import OmegaConf
+
+    settings: dict[str, set[str]] = {}
+    for method in methods:
+        for run in sorted({r[RUN] for r in rows if r[METHOD] == method and r[ENV] == env}):
+            candidates = [study_dir / Path(run).name / RunFiles.CONFIG, Path(run) / RunFiles.CONFIG]
+            path = next((p for p in candidates if p.is_file()), None)
+            srpo = OmegaConf.load(path).get("srpo") if path is not None else None
+            if srpo is not None and srpo.get("enabled", False):
+                units = "σ_J" if srpo.get("lam_units", "reward") == "sigma" else "reward units"
+                settings.setdefault(method, set()).add(f"{float(srpo.lam):g} ({units})")
+    return {method: values.pop() if len(values) == 1 else "mixed: " + ", ".join(sorted(values))
+            for method, values in settings.items()}
+
+
 def _training_curves(logs: Mapping[str, list[list[dict[str, str]]]]) -> dict[str, list[tuple[list[float], list[float]]]]:
     curves: dict[str, list[tuple[list[float], list[float]]]] = {}
     for method, runs in logs.items():
@@ -409,13 +426,14 @@ def _shaping_scale(logs: Mapping[str, list[list[dict[str, str]]]]) -> list[dict[
 
 
 def _shaping_section(scale: list[dict[str, Any]]) -> list[str]:
-    body = [[r["method"], str(r["runs"]), _fmt(r["ratio_median"]), f"[{_fmt(r['ratio_min'])}, {_fmt(r['ratio_max'])}]",
+    body = [[r["method"], r.get("lam", "–"), str(r["runs"]), _fmt(r["ratio_median"]),
+             f"[{_fmt(r['ratio_min'])}, {_fmt(r['ratio_max'])}]",
              "yes" if r["ratio_max"] < SHAPING_NEGLIGIBLE else "no"] for r in scale]
     return ["## Shaping scale: per-step |λ g w| against the per-step advantage |A|", "",
             f"Per run: the mean over training of `{SHAPING_KEY}` (mean |shaped − env reward| per step) divided by "
             f"the mean of `{ADVANTAGE_KEY}` (mean |A| per step, before PPO's normalisation), from `metrics.csv`. "
             f"'Negligible' = below {SHAPING_NEGLIGIBLE:.0%} of |A| in every run.", "",
-            *_markdown_table(["method", "runs", "median ratio", "[min, max]", "negligible"], body), ""]
+            *_markdown_table(["method", "λ", "runs", "median ratio", "[min, max]", "negligible"], body), ""]
 
 
 # ---------------------------------------------------------------------------------------- statistics
@@ -857,6 +875,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         logs = _run_metrics(study_dir, rows, env, methods)
         run_curves = _training_curves(logs)
         scale = _shaping_scale(logs)
+        lams = _srpo_settings(study_dir, rows, env, methods)
+        for entry in scale:
+            entry["lam"] = lams.get(entry["method"], "–")
         curves = sample_efficiency(run_curves, estimator=CURVE_ESTIMATOR, reps=reps, seed=seed) if run_curves else {}
         sections += [f"## {CURVE_SOURCE[env]} — {env}: training episode return", "", provenance, ""]
         if curves:
