@@ -121,7 +121,9 @@ STUDIES: dict[str, Study] = {
         env="highway",
         # trained on the batched highway-v0 with each recipe's highway defaults
         # (torchrl_srpo/training/configs/highway/), evaluated on highway-env
-        evaluation=("highway_episodes=50",),  # >= 50 highway-env episodes per policy and test env
+        # 20 highway-env episodes per policy and test env, 200 per method over the 10 seeds: highway-env
+        # steps one scene at a time (about 1.3 s a nominal, 3.6 s an adversarial episode on one core)
+        evaluation=("highway_episodes=20",),
     ),
     "acc_sensitivity": Study(
         "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
@@ -147,7 +149,7 @@ STUDIES: dict[str, Study] = {
         "evaluated on highway-env",
         env="highway",
         methods=sensitivity_methods(),
-        evaluation=("highway_episodes=50",),
+        evaluation=("highway_episodes=20",),  # as the highway study's
         seeds=tuple(range(5)),
     ),
 }
