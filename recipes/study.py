@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if drawn:
         print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
     # the study's reference method, when it was evaluated (methods= may leave it out): the report's default else
-    reference = study.reference if study.reference in {row["method"] for row in rows} else None
+    reference = study.reference_label(rows)
     written = write_study_report(root, root / "report", reps=options["report_reps"], reference=reference,
                                  command=f"written by `{command}` after its evaluation",
                                  run_dirs=[plan.run_dir for plan in plans])

@@ -127,3 +127,16 @@ def test_the_root_hint_is_given_only_for_a_change_to_what_a_run_was_trained_with
     assert str(bad_value.value) == "config key 'ppo.lr' = -1.0: must be > 0"  # no hint: another root would not help
     with pytest.raises(ConfigError, match=r"ppo.lr=0.1 \(trained with 0.0003\).*pass another root= to train them"):
         plan_runs(acc, tmp_path, [0], ["ppo"], ["ppo.lr=0.1"])
+
+
+def test_the_reference_is_a_method_of_the_study_and_its_label_is_read_from_the_rows():
+    from torchrl_srpo.studies.definitions import METHODS, STUDIES, Study
+
+    rows = [{"run": "studies/acc/ppo-seed0", "method": "PPO"},
+            {"run": "studies/acc/srpo-seed0", "method": "PPO+SRPO (lambda=10 sigma_J)"},
+            {"run": "studies/acc/srpo-lam10sigma-seed0", "method": "other"}]
+    assert STUDIES["acc"].reference_label(rows) == "PPO+SRPO (lambda=10 sigma_J)"
+    assert STUDIES["acc_sensitivity"].reference_label(rows) == "PPO"
+    assert STUDIES["acc"].reference_label(rows[:1]) is None  # not evaluated: the report's default
+    with pytest.raises(ValueError, match="Study.reference = 'dqn': not one of its methods"):
+        Study("x", env="acc", methods=dict(METHODS), reference="dqn")

@@ -71,7 +71,7 @@ class Study:
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
         evaluation: options of ``recipes/evaluate.py``.
         seeds: the seeds a study runs unless told otherwise (``seeds=`` on the command line).
-        reference: the method (its reported label) the report compares with every other one.
+        reference: the method (its name in ``methods``) the report compares with every other one.
     """
 
     description: str
@@ -80,7 +80,23 @@ class Study:
     overrides: tuple[str, ...] = ()
     evaluation: tuple[str, ...] = ()
     seeds: tuple[int, ...] = tuple(range(10))
-    reference: str = "PPO+SRPO"
+    reference: str = "srpo"
+
+    def __post_init__(self) -> None:
+        if self.reference not in self.methods:
+            raise ValueError(f"Study.reference = {self.reference!r}: not one of its methods {list(self.methods)}")
+
+    def reference_label(self, rows: Sequence[Mapping[str, Any]]) -> str | None:
+        """The label the reference method's runs were reported under in ``rows`` (evaluation rows,
+        whose ``run`` is ``<root>/<method>-seed<k>``), or ``None`` when it was not evaluated.
+
+        The label is the runs' own (:func:`~torchrl_srpo.training.registry.method_label`): it
+        names a non-default setting, so it is read from the rows, not assumed.
+        """
+        prefix = f"{self.reference}-seed"
+        return next((str(row["method"]) for row in rows
+                     if Path(str(row["run"])).name.startswith(prefix)
+                     and Path(str(row["run"])).name[len(prefix):].isdigit()), None)
 
 
 def highway_recipe_methods() -> dict[str, MethodSpec]:
@@ -133,6 +149,7 @@ STUDIES: dict[str, Study] = {
         overrides=("collector.total_frames=150000",),
         evaluation=("conditions=all",),
         seeds=tuple(range(5)),
+        reference="ppo",  # every setting against PPO
     ),
     "highway_recipe": Study(
         "What makes PPO and SAC drive on highway-v0: the initial action spread, the frame budget, "
@@ -142,7 +159,7 @@ STUDIES: dict[str, Study] = {
         methods=highway_recipe_methods(),
         evaluation=("highway_episodes=30",),
         seeds=tuple(range(3)),
-        reference="PPO base",
+        reference="ppo-base",
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "
@@ -151,6 +168,7 @@ STUDIES: dict[str, Study] = {
         methods=sensitivity_methods(),
         evaluation=("highway_episodes=20",),  # as the highway study's
         seeds=tuple(range(5)),
+        reference="ppo",  # every setting against PPO
     ),
 }
 
