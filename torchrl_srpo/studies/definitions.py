@@ -166,7 +166,7 @@ STUDIES: dict[str, Study] = {
         "evaluated on highway-env",
         env="highway",
         methods=sensitivity_methods(),
-        evaluation=("highway_episodes=20",),  # as the highway study's
+        evaluation=("highway_episodes=10",),  # a screen: 50 episodes per setting and env over the 5 seeds
         seeds=tuple(range(5)),
         reference="ppo",  # every setting against PPO
     ),
