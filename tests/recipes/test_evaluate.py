@@ -29,6 +29,7 @@ TINY = TINY_COMMON + [
     "eval.oracle_episodes=0",
     "collector.total_frames=200",
 ]
+DEFAULT_SRPO = "PPO+SRPO (lambda=10 sigma_J)"  # the recipe's default setting is named in the label
 FAST = ["episodes=4", "oracle_episodes=2", "oracle_iterations=3", "progress=false"]
 
 
@@ -49,7 +50,7 @@ def read_csv(path: Path) -> list[dict]:
 
 def test_load_run_rebuilds_the_trained_actor(runs):
     run = load_run(runs["srpo0"])
-    assert run.method == "PPO+SRPO" and run.seed == 0 and run.env_name == "acc"
+    assert run.method == DEFAULT_SRPO and run.seed == 0 and run.env_name == "acc"
     assert run.state.frames == 200
     # The recipe's own final evaluation (same scenarios: seed 10_000 + seed) is reproduced exactly.
     summary = json.loads((runs["srpo0"] / "summary.json").read_text())
@@ -75,11 +76,11 @@ def test_acc_table_one_column_per_method(runs, tmp_path, capsys):
     assert nominal["normalized"] == pytest.approx(expected)
     assert nominal["oracle_ratio"] == pytest.approx(nominal["oracle_mean"] / nominal["oracle_policy_mean"])
     printed = capsys.readouterr().out
-    assert "PPO+SRPO (2 runs)" in printed and "fraction of the oracle's return" in printed
+    assert f"{DEFAULT_SRPO} (2 runs)" in printed and "fraction of the oracle's return" in printed
     summary = (tmp_path / "eval_summary.csv").read_text()
-    assert "PPO+SRPO (2 runs)" in summary and "noise_var_4" in summary
+    assert f"{DEFAULT_SRPO} (2 runs)" in summary and "noise_var_4" in summary
     # Mean over the two seeds, in the table.
-    srpo = [r for r in rows if r["method"] == "PPO+SRPO" and r["condition"] == "noise_var_4"]
+    srpo = [r for r in rows if r["method"] == DEFAULT_SRPO and r["condition"] == "noise_var_4"]
     mean = sum(r["return_mean"] for r in srpo) / 2
     assert f"{mean:.2f} ±" in printed
 

@@ -430,3 +430,12 @@ def test_publishing_refuses_a_run_without_its_training_curve(tmp_path):
     with pytest.raises(ConfigError, match="run 'ppo-seed1' of .* has no .*metrics.csv"):
         study_report.main([str(folder), f"out={tmp_path / 'out'}", "reps=20"])
     assert not (tmp_path / "out").exists()  # nothing copied before the check
+
+
+def test_an_srpo_setting_in_brackets_is_set_beside_the_papers_srpo(tmp_path):
+    methods = {"srpo": "PPO+SRPO (lambda=10 sigma_J)", "ppo": "PPO"}
+    folder = fake_study(tmp_path / "highway", env="highway", seeds=(0, 1, 2), methods=methods, curves=False)
+    write_study_report(folder, tmp_path / "out", reps=20, reference="PPO+SRPO (lambda=10 sigma_J)")
+    rows = read_stats(tmp_path / "out" / "stats_highway_table1.csv")
+    ours = [r for r in rows if r["method"] == "PPO+SRPO (lambda=10 sigma_J)" and r["cell"] == "velocity_violation"][0]
+    assert ours["paper_mean"] == "0.0332"  # the paper's SRPO (it gives no lambda)

@@ -46,16 +46,20 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
+PAPER_LAMBDA = ("srpo.lam=1.0", "srpo.lam_units=reward")  # the paper's: lambda = 1 in reward units
+
+
 def sensitivity_methods() -> dict[str, MethodSpec]:
-    """PPO against PPO+SRPO at a decade either side of the default ``lambda`` (in reward and in
-    ``sigma_J`` units) and with each rank proxy: the sensitivity grid."""
-    settings = {"ppo": METHODS["ppo"], "srpo": METHODS["srpo"]}
+    """PPO against PPO+SRPO at a decade either side of the paper's ``lambda`` (1, in reward units),
+    in reward and in ``sigma_J`` units, and with each rank proxy at the paper's ``lambda``: the
+    sensitivity grid. Every setting is pinned, so the grid does not move with the recipe's default."""
+    settings = {"ppo": METHODS["ppo"], "srpo": MethodSpec("ppo_srpo", PAPER_LAMBDA)}
     for units in ("reward", "sigma"):
         for lam in (0.1, 1.0, 10.0):
-            if (units, lam) != ("reward", 1.0):  # the default: "srpo"
+            if (units, lam) != ("reward", 1.0):  # the paper's: "srpo"
                 settings[f"srpo-lam{lam:g}{units}"] = MethodSpec("ppo_srpo", (f"srpo.lam={lam}", f"srpo.lam_units={units}"))
     for proxy in ("return_to_go", "advantage"):
-        settings[f"srpo-{proxy}"] = MethodSpec("ppo_srpo", (f"srpo.proxy={proxy}",))
+        settings[f"srpo-{proxy}"] = MethodSpec("ppo_srpo", (*PAPER_LAMBDA, f"srpo.proxy={proxy}"))
     return settings
 
 

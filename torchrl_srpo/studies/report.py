@@ -37,6 +37,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -504,13 +505,19 @@ def _csv_number(value: float | None) -> str:
     return "" if value is None or (isinstance(value, float) and math.isnan(value)) else repr(float(value))
 
 
+def _paper_value(cell: Cell, method: str) -> tuple[float, float] | None:
+    """The paper's value for ``method``: its label, or the label without our settings in brackets
+    (``"PPO+SRPO (lambda=10 sigma_J)"`` is the paper's SRPO; the paper gives no ``lambda``)."""
+    return cell.paper.get(method) or cell.paper.get(re.sub(r" \(.*\)$", "", method))
+
+
 def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
     spec, table = stats.table.spec, stats.table
     rows = []
     for index, cell in enumerate(spec.cells):
         for method, scores in table.scores.items():
             mean, iqm = stats.per_cell[method]["mean"][index], stats.per_cell[method]["iqm"][index]
-            paper = cell.paper.get(method)
+            paper = _paper_value(cell, method)
             row = {"table": spec.name, "cell": cell.label, "condition": cell.condition, "metric": cell.column,
                    "better": "higher" if cell.higher_is_better else "lower", "method": method, "runs": len(scores),
                    "seeds": " ".join(map(str, table.seeds[method])),
@@ -706,8 +713,8 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
             body.append([f"{cell.label} ({_arrow(cell)})"]
                         + [_fmt_interval(stats.per_cell[m][key][index]) for m in methods])
             if paper and cell.paper:
-                body.append([f"{cell.label}: paper"] + [_fmt_paper(*cell.paper[m]) if m in cell.paper else "—"
-                                                        for m in methods])
+                body.append([f"{cell.label}: paper"] + [_fmt_paper(*_paper_value(cell, m)) if _paper_value(cell, m)
+                                                        else "—" for m in methods])
         if stats.pooled is not None:
             body.append([f"{ALL_CELLS} conditions"] + [_fmt_interval(stats.pooled[m][key]) for m in methods])
         lines += _markdown_table(header, body) + [""]

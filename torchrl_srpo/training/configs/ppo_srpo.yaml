@@ -14,7 +14,12 @@ ppo:
   minibatch_size: 256
 srpo:
   enabled: true
-  lam: 1.0
+  # lambda = 10 in units of the reference's return dispersion sigma_J: the shaping is then about
+  # 6 % (ACC) and 11 % (highway) of the per-step advantage. On ACC it beat PPO on 10 seeds and
+  # again on 5 fresh ones; the paper's lambda = 1 in reward units (srpo.lam=1
+  # srpo.lam_units=reward) is 0.04 % of it there and cannot be told from PPO (docs/results.md).
+  lam: 10.0
+  lam_units: sigma
   credit: rank
   # Clip lambda g w to this multiple of the running mean |advantage| (paper note iii; SAC has no
   # advantage: the running per-step reward scale). null = off.
