@@ -27,13 +27,14 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     argv = ["acc", f"root={tmp_path}", *TINY]
     rows = study.main(argv)
     root = tmp_path / "acc"
-    assert {row["method"] for row in rows} == {"PPO+SRPO", "PPO"}
+    assert {row["method"] for row in rows} == {"PPO+SRPO (lambda=10 sigma_J)", "PPO"}  # the recipe's default, named
     assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
     for name in ("eval.csv", "eval_summary.csv", "study.json", "report/report.md",
                  "report/stats_acc_noise.csv", "report/sample_efficiency.png"):
         assert (root / name).is_file(), name
     report = (root / "report" / "report.md").read_text()
-    assert "PPO+SRPO vs PPO" in report and f"python recipes/study.py acc root={tmp_path}" in report
+    # the reference is the study's srpo method, under its runs' own label
+    assert "PPO+SRPO (lambda=10 sigma_J) vs PPO" in report and f"python recipes/study.py acc root={tmp_path}" in report
     # one figure per method, the same evaluation episode (nominal task), side by side in episodes/
     assert sorted(p.name for p in (root / "episodes").iterdir()) == [
         "ppo-seed0-acc-noise_var_0-episode0.png", "srpo-seed0-acc-noise_var_0-episode0.png"]
