@@ -15,9 +15,10 @@ ppo:
 srpo:
   enabled: true
   # lambda = 10 in units of the reference's return dispersion sigma_J: the shaping is then about
-  # 6 % (ACC) and 11 % (highway) of the per-step advantage. On ACC it beat PPO on 10 seeds and
-  # again on 5 fresh ones; the paper's lambda = 1 in reward units (srpo.lam=1
-  # srpo.lam_units=reward) is 0.04 % of it there and cannot be told from PPO (docs/results.md).
+  # 6 % (ACC) and 11 % (highway) of the per-step advantage. At 150k frames on ACC it beat PPO on
+  # 10 seeds and again on 5 fresh ones, and on highway on 10 seeds; at the ACC study's 300k frames
+  # it does not (docs/results.md). The paper's lambda = 1 in reward units (srpo.lam=1
+  # srpo.lam_units=reward) is 0.04 % of it on ACC and cannot be told from PPO.
   lam: 10.0
   lam_units: sigma
   credit: rank
