@@ -97,11 +97,13 @@ def test_sensitivity_study_plans_distinct_settings_with_distinct_labels(tmp_path
     grid = STUDIES["acc_sensitivity"]
     plans = plan_runs(grid, tmp_path, [0, 1], list(grid.methods))
     assert len(plans) == 2 * len(grid.methods) == 18 and [p.seed for p in plans[:9]] == [0] * 9
+    acc_srpo = next(p for p in plan_runs(STUDIES["acc"], tmp_path / "acc", [0], ["srpo"]))
+    acc_budget = load_config(RECIPES["ppo_srpo"].schema, RECIPES["ppo_srpo"].defaults, acc_srpo.argv).collector.total_frames
     labels = set()
     for plan in plans[:9]:
         recipe = RECIPES[grid.methods[plan.method].recipe]
         cfg = load_config(recipe.schema, recipe.defaults, plan.argv)
-        assert cfg.collector.total_frames == 150_000
+        assert cfg.collector.total_frames == acc_budget == 300_000  # the ACC study's budget
         labels.add(method_label(cfg))
     assert len(labels) == 9 and "PPO+SRPO (lambda=10 sigma_J)" in labels and "PPO+SRPO (proxy=advantage)" in labels
     with pytest.raises(ConfigError, match="study 'acc' has"):

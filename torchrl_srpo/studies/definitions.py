@@ -150,7 +150,8 @@ STUDIES: dict[str, Study] = {
         "rank proxy (reward / return-to-go / advantage), against PPO (nominal task and the noise/OOD tests)",
         env="acc",
         methods=sensitivity_methods(),
-        overrides=("collector.total_frames=150000",),
+        # at the ACC study's and the main job's budget (the recipes' 300k frames): a setting chosen at a
+        # smaller budget did not carry over to it
         evaluation=("conditions=all",),
         seeds=tuple(range(5)),
         reference="ppo",  # every setting against PPO
