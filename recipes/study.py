@@ -15,7 +15,8 @@ its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a 
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues
 the study (each resume gets the command's overrides again: a larger ``collector.total_frames``
 extends finished runs, and a change to what a run was trained with is refused before training).
-Then ``recipes/evaluate.py`` scores every run on the same scenarios (tables printed, ``eval.csv``
+Then ``recipes/evaluate.py`` scores these runs, and every run of the study an earlier invocation finished
+in the same root (so ``eval.csv`` covers the folder), on the same scenarios (tables printed, ``eval.csv``
 and ``eval_summary.csv`` written; with ``backend=pool``, highway-env scores ``workers`` runs at
 once, and an interrupted evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
@@ -63,7 +64,7 @@ from torchrl_srpo.studies.report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.studies.definitions import STUDIES, plan_runs
+from torchrl_srpo.studies.definitions import STUDIES, finished_runs, plan_runs
 from torchrl_srpo.studies.backends import (
     BACKEND_OPTIONS,
     grid_cells,
@@ -136,7 +137,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells),
              on_start=lambda: record_invocation(root, command))
 
-    rows = evaluate.main([str(p.run_dir) for p in plans] + [f"out={root / 'eval.csv'}", *evaluation])
+    planned = [plan.run_dir for plan in plans]
+    earlier = [run_dir for run_dir in finished_runs(study, root) if run_dir not in planned]
+    if earlier:
+        print(f"evaluated with them, so that eval.csv covers {root}: {len(earlier)} earlier finished run(s) "
+              + ", ".join(run_dir.name for run_dir in earlier))
+    rows = evaluate.main([str(d) for d in [*planned, *earlier]] + [f"out={root / 'eval.csv'}", *evaluation])
     first_seeds = [load_run(plan.run_dir) for plan in plans if plan.seed == options["seeds"][0]]
     drawn = evaluate.render_runs(first_seeds, drawing_options, out_dir=root / "episodes",
                                  conditions=[RENDERED_CONDITION[study.env]])
@@ -146,7 +152,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     reference = study.reference_label(rows)
     written = write_study_report(root, root / "report", reps=options["report_reps"], reference=reference,
                                  command=f"written by `{command}` after its evaluation",
-                                 run_dirs=[plan.run_dir for plan in plans])
+                                 run_dirs=[*planned, *earlier])
     print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
           f"rewrite it with python recipes/study_report.py {root})")
     return rows

@@ -1,6 +1,7 @@
 """recipes/study.py: every method and seed trained, skipped when done, resumed, then evaluated."""
 from __future__ import annotations
 
+import csv
 import json
 
 import pytest
@@ -62,6 +63,12 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     study.main(more)
     assert "srpo-seed0 (skip)" in capsys.readouterr().out
+
+    # an invocation naming fewer methods adds to eval.csv: the earlier run is evaluated with it
+    study.main([a.replace("methods=srpo,ppo", "methods=ppo") for a in more])
+    assert "1 earlier finished run(s) srpo-seed0" in capsys.readouterr().out
+    with open(root / "eval.csv") as handle:
+        assert {row["method"] for row in csv.DictReader(handle)} == {"PPO+SRPO (lambda=10 sigma_J)", "PPO"}
 
     # a change to what was trained is refused before anything is written, naming the run and the key
     changed = [a.replace("env.num_envs=4", "env.num_envs=8") for a in more]
@@ -143,3 +150,14 @@ def test_the_reference_is_a_method_of_the_study_and_its_label_is_read_from_the_r
     assert STUDIES["acc"].reference_label(rows[:1]) is None  # not evaluated: the report's default
     with pytest.raises(ValueError, match="Study.reference = 'dqn': not one of its methods"):
         Study("x", env="acc", methods=dict(METHODS), reference="dqn")
+
+
+def test_finished_runs_are_the_studys_folders_with_a_summary_in_plan_order(tmp_path):
+    from torchrl_srpo.studies.definitions import STUDIES, finished_runs
+
+    for name in ("ppo-seed1", "srpo-seed1", "srpo-seed0", "ppo-seed0", "dqn-seed0", "ppo-seedx", "sac-seed2"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text("{}")
+    (tmp_path / "rarl-seed0").mkdir()  # interrupted: no summary
+    assert [p.name for p in finished_runs(STUDIES["acc"], tmp_path)] == [
+        "srpo-seed0", "ppo-seed0", "srpo-seed1", "ppo-seed1", "sac-seed2"]

@@ -16,7 +16,7 @@ from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.registry import get_recipe
 
 __all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
-           "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
+           "finished_runs", "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
 
 
 @dataclass(frozen=True)
@@ -254,6 +254,22 @@ def plan_runs(
                 ]
                 plans.append(RunPlan(method, seed, run_dir, "train", argv, overrides))
     return plans
+
+
+def finished_runs(study: Study, root: Path) -> list[Path]:
+    """Every finished run of ``study`` in ``root``: the ``<method>-seed<k>`` folders of its methods
+    that hold a ``summary.json``, seed-major as :func:`plan_runs` orders them.
+
+    The study evaluates all of them, not only those one invocation names, so that ``eval.csv``
+    and the report always cover the whole folder: a later invocation with fewer seeds or
+    methods adds to the results instead of replacing them.
+    """
+    found = []
+    for path in root.glob("*-seed*/summary.json"):
+        method, _, seed = path.parent.name.rpartition("-seed")
+        if method in study.methods and seed.isdigit():
+            found.append((int(seed), list(study.methods).index(method), path.parent))
+    return [run_dir for *_, run_dir in sorted(found)]
 
 
 def resume_argv(run_dir: Path, overrides: Sequence[str] = ()) -> list[str]:
