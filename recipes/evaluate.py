@@ -29,7 +29,9 @@ Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no orac
 planner), ``seed`` (10000, of the evaluation
 scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
 ``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``),
-``workers`` (1: highway-env episodes of that many runs at once, one process each).
+``workers`` (1: highway-env episodes of that many runs at once, one process each),
+``planner_only`` (false; true: rewrite only the planner columns of the runs' rows already in
+``out``, e.g. after a change to the planner, without stepping highway-env again).
 
 highway-env steps one scene at a time, so highway evaluation is the slow part (about a minute
 per run for 50 + 50 episodes): each finished (run, env) is kept in ``<out>_progress.jsonl``,

@@ -148,6 +148,36 @@ def test_an_interrupted_highway_evaluation_continues_from_its_progress_file(tmp_
     assert len(calls) == 5
 
 
+def test_planner_only_rescores_the_planner_columns_and_keeps_the_rest(tmp_path, monkeypatch):
+    run = str(untrained_highway_run(tmp_path / "run3"))
+    out = tmp_path / "hw.csv"
+    scored = evaluate.main([run, "highway_episodes=1", "planner_episodes=2", "progress=false", f"out={out}"])
+    other = {"run": "elsewhere/ppo-seed9", "method": "PPO", "seed": 9, "env": "highway", "condition": "nominal",
+             "return_mean": 1.5}
+    with open(out, "a", newline="") as handle:  # a row of another run: kept as it is
+        csv.writer(handle).writerow([other.get(key, "") for key in read_csv(out)[0]])
+    stale = read_csv(out)
+    for row in stale[:2]:
+        row.update(planner_mean="-1.0", normalized="0.5")
+    evaluate.write_csv(out, stale)
+
+    import torchrl_srpo.eval.highway as highway_eval
+
+    monkeypatch.setattr(highway_eval, "evaluate_highway", lambda *a, **k: pytest.fail("highway-env evaluated again"))
+    rows = evaluate.main([run, "planner_only=true", "planner_episodes=2", "progress=false", f"out={out}"])
+    assert len(rows) == 3 and rows[2]["run"] == "elsewhere/ppo-seed9" and rows[2]["return_mean"] == 1.5
+    for before, after in zip(scored, rows[:2]):
+        assert after["planner_mean"] == pytest.approx(before["planner_mean"]) != -1.0
+        assert after["normalized"] == pytest.approx(before["normalized"])
+        assert after["return_mean"] == pytest.approx(before["return_mean"])  # highway-env's columns untouched
+    assert read_csv(out)[2]["run"] == "elsewhere/ppo-seed9"
+
+    with pytest.raises(ConfigError, match="0 nominal rows of run 'run4'"):
+        evaluate.main([str(untrained_highway_run(tmp_path / "run4", 4)), "planner_only=true", f"out={out}"])
+    with pytest.raises(ConfigError, match="'out' = '.*none.csv': no such file"):
+        evaluate.main([run, "planner_only=true", f"out={tmp_path / 'none.csv'}"])
+
+
 @pytest.mark.slow
 def test_highway_workers_give_the_rows_of_one_process(tmp_path):
     runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]

@@ -41,6 +41,7 @@ OPTIONS: dict[str, Any] = {
     "render_episodes": 0,
     "video_format": "mp4",
     "workers": 1,
+    "planner_only": False,
 }
 CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
 HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
@@ -71,6 +72,9 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     if options["render_episodes"] > options["episodes"]:
         raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
                           f"so at most 'episodes' = {options['episodes']}")
+    if options["planner_only"] and options["render_episodes"] > 0:
+        raise ConfigError("option 'planner_only' = true rescores the rows in 'out' only: it draws nothing "
+                          "(render_episodes=0)")
     if options["video_format"] not in VIDEO_FORMATS:
         raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
     return run_dirs, options
@@ -228,6 +232,78 @@ def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, p
         row = next(r for r in rows if r["run"] == str(run.path) and r["condition"] == condition)
         row.update(planner_mean=float(planner.mean()), planner_random_mean=float(random.mean()),
                    planner_idm_mean=float(idm.mean()), planner_policy_mean=float(ours.mean()), normalized=normalized_score(ours, planner, random))
+
+
+def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
+    """Recomputes the planner columns of the highway rows ``options["out"]`` already holds for
+    ``runs`` (``planner_only=true``), keeps every other column and row, and rewrites the file
+    atomically; returns all its rows.
+
+    highway-env's evaluation is the long part and does not depend on the planner: this redoes
+    only the scores (the planner, random and IDM references and the policy on their scenarios).
+
+    Raises:
+        ConfigError: a run that is not a highway run, ``out`` missing or unreadable, or a run
+            without its nominal and adversarial rows there (each named), before any work.
+    """
+    out = Path(options["out"])
+    not_highway = [str(run.path) for run in runs if run.env_name != "highway"]
+    if not_highway:
+        raise ConfigError(f"option 'planner_only' rescores highway runs; not highway: {not_highway}")
+    if options["planner_episodes"] < 1:
+        raise ConfigError("option 'planner_only' = true needs 'planner_episodes' >= 1")
+    if not out.is_file():
+        raise ConfigError(f"option 'planner_only' = true rescores the rows of 'out' = '{out}': no such file")
+    rows = read_rows(out)
+    names = [run.path.name for run in runs]
+    if len(set(names)) < len(names):
+        raise ConfigError(f"option 'planner_only' = true matches runs to the rows of '{out}' by folder name: "
+                          f"names repeat in {names}")
+    rescored = []
+    for run in runs:
+        for condition in ("nominal", "adversarial"):
+            found = [row for row in rows if Path(str(row.get("run", ""))).name == run.path.name
+                     and row.get("condition") == condition]
+            if len(found) != 1:
+                raise ConfigError(f"'{out}' holds {len(found)} {condition} rows of run '{run.path.name}' (needs "
+                                  "one): evaluate it first, without planner_only")
+            rescored.append((found[0], {**found[0], "run": str(run.path)}))
+    add_planner_scores([copy for _, copy in rescored], runs, options, progress)
+    for row, copy in rescored:
+        row.update({key: value for key, value in copy.items() if key != "run"})
+    write_csv(out, rows)
+    tables = summary_tables(rows)
+    write_summary_csv(out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}"), tables)
+    print(f"planner scores of {len(runs)} run(s) rewritten in {out}\n")
+    print("\n\n".join(format_table(*table) for table in tables))
+    return rows
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of an ``eval.csv``, numbers as numbers (blank cells dropped).
+
+    Raises:
+        ConfigError: the file cannot be read as CSV, naming it.
+    """
+    try:
+        with open(path, newline="") as handle:
+            raw = list(csv.DictReader(handle))
+    except (OSError, csv.Error, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read '{path}' as eval.csv rows ({err})") from None
+    return [{key: _number(key, value) for key, value in row.items() if key is not None and value not in ("", None)}
+            for row in raw]
+
+
+def _number(key: str, value: str) -> Any:
+    if key in ("run", "method", "env", "condition"):
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        try:
+            return float(value)
+        except ValueError:
+            return value
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -407,12 +483,15 @@ def format_table(title: str, header: list[str], body: list[list[str]]) -> str:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    """Writes ``rows`` to ``path`` through a temporary file and a rename: a kill leaves the old file whole."""
     columns = list(dict.fromkeys(key for row in rows for key in row))
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as handle:
+    partial = path.with_name(f".{path.name}.partial")
+    with open(partial, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns, restval="")
         writer.writeheader()
         writer.writerows(rows)
+    os.replace(partial, path)
 
 
 def write_summary_csv(path: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:
@@ -448,6 +527,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                               f"so at most 'highway_episodes' = {options['highway_episodes']} on highway")
         check_encoder(options["video_format"])
     progress = bool(options["progress"])
+    if options["planner_only"]:
+        return rescore_planner(runs, options, progress)
     acc_runs = [run for run in runs if run.env_name == "acc"]
     highway_runs = [run for run in runs if run.env_name == "highway"]
     rows = []
