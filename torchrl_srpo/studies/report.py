@@ -64,7 +64,7 @@ from torchrl_srpo.studies.statistics import (
     task_estimates,
 )
 from torchrl_srpo.training.config import ConfigError
-from torchrl_srpo.training.reporting import ADVANTAGE_KEY, SHAPING_KEY
+from torchrl_srpo.training.reporting import ADVANTAGE_KEY, SHAPING_KEY, shaping_scale
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = [
@@ -416,9 +416,8 @@ def _shaping_scale(logs: Mapping[str, list[list[dict[str, str]]]]) -> list[dict[
         ratios = []
         for logged in runs:
             if logged and SHAPING_KEY in logged[0] and ADVANTAGE_KEY in logged[0]:
-                shaping = np.nanmean([_value(r, SHAPING_KEY) for r in logged])
-                advantage = np.nanmean([_value(r, ADVANTAGE_KEY) for r in logged])
-                ratios.append(shaping / advantage if advantage > 0 else float("nan"))
+                ratio = shaping_scale(logged)
+                ratios.append(float("nan") if ratio is None else ratio)
         if ratios:
             ratios = np.asarray(ratios)
             out.append({"method": method, "runs": len(ratios), "ratio_median": float(np.nanmedian(ratios)),

@@ -1,6 +1,8 @@
 """What the recipes log and print: batch metrics, the initial and final evaluation, the summary."""
 from __future__ import annotations
 
+import math
+
 from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
@@ -24,6 +26,8 @@ __all__ = [
     "evaluate_policy",
     "finish_run",
     "format_summary",
+    "shaping_scale",
+    "srpo_setting",
 ]
 
 def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = None) -> dict[str, float]:
@@ -140,12 +144,26 @@ def srpo_setting(cfg: Any, rows: list[Mapping[str, str]]) -> dict | None:
     srpo = cfg.get("srpo") if hasattr(cfg, "get") else None
     if srpo is None or not srpo.enabled:
         return None
-    shaping = [float(r[SHAPING_KEY]) for r in rows if r.get(SHAPING_KEY) not in (None, "")]
-    advantage = [float(r[ADVANTAGE_KEY]) for r in rows if r.get(ADVANTAGE_KEY) not in (None, "")]
-    scale = None
-    if shaping and advantage and sum(advantage) > 0:
-        scale = (sum(shaping) / len(shaping)) / (sum(advantage) / len(advantage))
-    return {"lam": float(srpo.lam), "lam_units": str(srpo.lam_units), "shaping_scale": scale}
+    return {"lam": float(srpo.lam), "lam_units": str(srpo.lam_units), "shaping_scale": shaping_scale(rows)}
+
+
+def shaping_scale(rows: list[Mapping[str, str]]) -> float | None:
+    """The mean over logged rows of the per-step ``|lambda g w|`` divided by that of the per-step
+    ``|A|``; blank and NaN cells are left out. ``None`` where either is never logged or ``|A|`` is 0.
+
+    Examples:
+        >>> shaping_scale([{"srpo_shaping_abs": "0.1", "advantage_abs": "2.0"}, {"srpo_shaping_abs": "nan", "advantage_abs": ""}])
+        0.05
+    """
+    def mean(key: str) -> float | None:
+        values = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+        values = [v for v in values if not math.isnan(v)]
+        return sum(values) / len(values) if values else None
+
+    shaping, advantage = mean(SHAPING_KEY), mean(ADVANTAGE_KEY)
+    if shaping is None or advantage is None or advantage <= 0:
+        return None
+    return shaping / advantage
 
 
 def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module | None = None) -> dict:
