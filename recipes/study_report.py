@@ -19,8 +19,9 @@ that ``out`` rebuilds it alone.
 
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
-``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default
-``PPO+SRPO``, e.g. ``reference=PPO`` for a sensitivity study), ``seeds`` (a comma list: report only
+``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default:
+the reference of the study ``study.json`` names, under its runs' label, e.g. ``PPO`` in a sensitivity
+study and ``PPO+SRPO (lambda=10 sigma_J)`` in the ACC study at that default; else ``PPO+SRPO``), ``seeds`` (a comma list: report only
 those seeds' runs, e.g. a replication on fresh seeds; default all), ``partial`` (``true``: write the
 report even from an incomplete ``eval.csv``, naming what is missing; default ``false``: an
 ``eval.csv`` cut short, or lacking a score of some method, seed or condition, is refused with one
@@ -33,11 +34,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
-from torchrl_srpo.studies.report import REFERENCE_METHOD, REPORT_FILE, publish_study_rows, write_study_report
+from torchrl_srpo.studies.report import REPORT_FILE, publish_study_rows, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
-OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": REFERENCE_METHOD, "seeds": "",
+OPTIONS: dict[str, Any] = {"out": "", "reps": DEFAULT_REPS, "seed": 0, "reference": "", "seeds": "",
                            "partial": False}
 USAGE = ("python recipes/study_report.py <study folder> [out=<folder>] [reps=N] [seed=N] [reference=<method>] "
          "[seeds=a,b,...] [partial=true]")
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         folder = Path(options["out"])
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
                                  command=f"`python recipes/study_report.py {' '.join(argv)}`",
-                                 reference=None if options["reference"] == REFERENCE_METHOD else options["reference"],
+                                 reference=options["reference"] or None,
                                  seeds=options["seeds"], partial=options["partial"])
     report = next(path for path in written if path.name == REPORT_FILE)
     print(f"study report: {report} ({len(written) - 1} tables and figures beside it)")

@@ -200,20 +200,20 @@ def fake_study(folder, env="acc", seeds=(0, 1, 2, 3), methods=ACC_METHODS, curve
             run.mkdir(parents=True)
             if curves:
                 write_rows(run / "metrics.csv", [
-                    {"iteration": i, "frames": 1000 * i + seed, "episode_return": -100 + 10 * i + offsets[key]}
+                    {"iteration": i, "frames": 1000 * i + seed, "episode_return": -100 + 10 * i + offsets.get(key, 0.0)}
                     for i in range(1, 9 + seed % 2)])
             base = {"run": f"/elsewhere/{run.name}", "method": method, "seed": seed, "env": env, "frames": 8000}
             if env == "acc":
                 for condition in ACC_CONDITIONS:
-                    value = -20.0 + offsets[key] + rng.normal()
+                    value = -20.0 + offsets.get(key, 0.0) + rng.normal()
                     rows.append({**base, "condition": condition, "return_mean": value,
                                  "normalized": 0.9 + value / 1000})
             else:
                 for condition in ("nominal", "adversarial"):
-                    row = {**base, "condition": condition, "return_mean": 10.0 + offsets[key] + rng.normal(),
-                           "crash_rate": 0.1 - offsets[key] / 100}
+                    row = {**base, "condition": condition, "return_mean": 10.0 + offsets.get(key, 0.0) + rng.normal(),
+                           "crash_rate": 0.1 - offsets.get(key, 0.0) / 100}
                     for metric in HIGHWAY_METRIC_TERMS:
-                        row[f"{metric}_mean"] = 0.05 - offsets[key] / 1000 + 0.001 * rng.normal()
+                        row[f"{metric}_mean"] = 0.05 - offsets.get(key, 0.0) / 1000 + 0.001 * rng.normal()
                     rows.append(row)
     write_rows(folder / "eval.csv", rows)
     return folder
@@ -439,3 +439,22 @@ def test_an_srpo_setting_in_brackets_is_set_beside_the_papers_srpo(tmp_path):
     rows = read_stats(tmp_path / "out" / "stats_highway_table1.csv")
     ours = [r for r in rows if r["method"] == "PPO+SRPO (lambda=10 sigma_J)" and r["cell"] == "velocity_violation"][0]
     assert ours["paper_mean"] == "0.0332"  # the paper's SRPO (it gives no lambda)
+
+
+def test_the_default_reference_is_the_study_commands_own(tmp_path):
+    from torchrl_srpo.studies.report import record_invocation
+
+    methods = {"srpo": "PPO+SRPO (lambda=10 sigma_J)", "ppo": "PPO"}
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1, 2), methods=methods, curves=False)
+    write_study_report(folder, tmp_path / "none", reps=20)  # no study.json: the paper's SRPO, absent here
+    assert "No PPO+SRPO runs in this table: no comparisons" in (tmp_path / "none" / "report.md").read_text()
+    record_invocation(folder, "python recipes/study.py acc backend=pool workers=2 root=studies")
+    write_study_report(folder, tmp_path / "acc_report", reps=20)  # the ACC study's srpo, under its label
+    assert {r["reference"] for r in read_stats(tmp_path / "acc_report" / "stats_acc_noise.csv")
+            if r.get("reference")} == {"PPO+SRPO (lambda=10 sigma_J)"}
+    sensitivity = fake_study(tmp_path / "sens" / "acc_sensitivity", seeds=(0, 1, 2), curves=False,
+                             methods={"srpo-lam10sigma": "PPO+SRPO (lambda=10 sigma_J)", "ppo": "PPO"})
+    record_invocation(sensitivity, "python recipes/study.py acc_sensitivity seeds=0,1,2")
+    write_study_report(sensitivity, tmp_path / "sens_report", reps=20)  # a sensitivity study's: PPO
+    assert {r["reference"] for r in read_stats(tmp_path / "sens_report" / "stats_acc_noise.csv")
+            if r.get("reference")} == {"PPO"}

@@ -237,6 +237,25 @@ def record_invocation(study_dir: Path, command: str) -> Path:
     return path
 
 
+def _default_reference(study_dir: Path, rows: Sequence[Mapping[str, Any]]) -> str:
+    """The reference of the study that made ``study_dir`` (named by the commands in its
+    ``study.json``), under the label its runs carry in ``rows``; else :data:`REFERENCE_METHOD`."""
+    from torchrl_srpo.studies.definitions import STUDIES
+
+    try:
+        commands = [str(entry["command"]) for entry in json.loads((study_dir / STUDY_FILE).read_text())["invocations"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        commands = []
+    for command in commands:
+        words = command.split()
+        if "recipes/study.py" in words:
+            name = next((w for w in words[words.index("recipes/study.py") + 1:] if "=" not in w), None)
+            label = STUDIES[name].reference_label(rows) if name in STUDIES else None
+            if label is not None:
+                return label
+    return REFERENCE_METHOD
+
+
 # ---------------------------------------------------------------------------------------- reading
 PARTIAL_HINT = "pass partial=true to write a report of what is there, with the gaps named"
 MAX_GAPS_NAMED = 8  # per table, in the one-line error
@@ -795,8 +814,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         seed: seed of the bootstrap and the permutations.
         command: how this report was asked for, written into it.
         reference: the method compared with every other one (its ``eval.csv`` label, e.g.
-            ``"PPO"`` in a sensitivity study); default :data:`REFERENCE_METHOD` where the study
-            has it (else no comparisons).
+            ``"PPO"``); default: the reference of the study named in ``study.json`` (a
+            sensitivity study's PPO, the ACC study's SRPO under its runs' label), else
+            :data:`REFERENCE_METHOD` where the study has it (else no comparisons).
         seeds: report only the runs of these seeds (e.g. a replication on fresh seeds);
             default: every run in ``eval.csv``.
         partial: write the report even where ``eval.csv`` is incomplete (rows cut short, or
@@ -860,7 +880,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     methods = list(dict.fromkeys(r[METHOD] for r in rows))
     if reference is not None and reference not in methods:
         raise ConfigError(f"reference = {reference!r}: no such method in {study_dir / EVAL_FILE}; it has {methods}")
-    reference = REFERENCE_METHOD if reference is None else reference
+    reference = _default_reference(study_dir, rows) if reference is None else reference
     if reference in methods:  # the reference first
         methods.insert(0, methods.pop(methods.index(reference)))
     colors = _colors(methods)
