@@ -21,7 +21,7 @@ Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
 ``reference`` (the method compared with every other one, as ``eval.csv`` labels it; default:
 the reference of the study ``study.json`` names, under its runs' label, e.g. ``PPO`` in a sensitivity
-study and ``PPO+SRPO (lambda=10 sigma_J)`` in the ACC study at that default; else ``PPO+SRPO``), ``seeds`` (a comma list: report only
+study and ``PPO+SRPO (lambda=10 sigma_J)`` in the highway study at its highway default; else ``PPO+SRPO``), ``seeds`` (a comma list: report only
 those seeds' runs, e.g. a replication on fresh seeds; default all), ``partial`` (``true``: write the
 report even from an incomplete ``eval.csv``, naming what is missing; default ``false``: an
 ``eval.csv`` cut short, or lacking a score of some method, seed or condition, is refused with one

@@ -61,7 +61,7 @@ def test_quickstart_executes(tmp_path, monkeypatch):
     text = "".join(out.get("text", "") for cell in code_cells for out in cell.outputs)
     assert "weights sum to one per trajectory: True" in text
     assert "total shaping per trajectory = lambda g_i: True" in text
-    assert "PPO+SRPO (lambda=10 sigma_J) on acc: 32,000 frames" in text  # the recipe's default, named
+    assert "PPO+SRPO on acc: 32,000 frames" in text  # the recipe's ACC default
     assert "fraction of the oracle's return" in text
     if elapsed > NOTEBOOK_BUDGET_S:
         pytest.fail(f"the notebook took {elapsed:.0f} s (budget {NOTEBOOK_BUDGET_S} s)")

@@ -45,5 +45,5 @@ def test_an_installed_wheel_runs_the_main_job(tmp_path):
          "eval.oracle_episodes=0", "run.progress=false", f"run.root={tmp_path / 'runs'}"],
         cwd=elsewhere, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "PPO+SRPO (lambda=10 sigma_J) on acc: 400 frames, 1 iterations" in result.stdout
+    assert "PPO+SRPO on acc: 400 frames, 1 iterations" in result.stdout
     assert len(list((tmp_path / "runs").glob("ppo_srpo-acc-seed0-*/checkpoint.pt"))) == 1

@@ -29,7 +29,7 @@ TINY = TINY_COMMON + [
     "eval.oracle_episodes=0",
     "collector.total_frames=200",
 ]
-DEFAULT_SRPO = "PPO+SRPO (lambda=10 sigma_J)"  # the recipe's default setting is named in the label
+DEFAULT_SRPO = "PPO+SRPO"  # the recipe's ACC default: the paper's lambda, the plain label
 FAST = ["episodes=4", "oracle_episodes=2", "oracle_iterations=3", "progress=false"]
 
 

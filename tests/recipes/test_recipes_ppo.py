@@ -33,10 +33,10 @@ def test_ppo_srpo_smoke(tmp_path):
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
     assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)  # the shaping was applied
     saved = json.loads((run_dir / "summary.json").read_text())
-    assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO (lambda=10 sigma_J)"  # the default, named
+    assert saved["frames"] == 600 and saved["method"] == "PPO+SRPO"  # ACC's default: the paper's lambda
     # the summary states SRPO's strength and what it measured: mean |lambda g w| over mean |A|
     shaping = sum(float(r["srpo_shaping_abs"]) for r in rows) / sum(float(r["advantage_abs"]) for r in rows)
-    assert saved["srpo"]["lam"] == 10.0 and saved["srpo"]["lam_units"] == "sigma"
+    assert saved["srpo"]["lam"] == 1.0 and saved["srpo"]["lam_units"] == "reward"
     assert saved["srpo"]["shaping_scale"] == pytest.approx(shaping)
     assert "normalized" in summary["final_eval"]
     checkpoint = read_checkpoint(run_dir / "checkpoint.pt")

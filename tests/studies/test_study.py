@@ -28,14 +28,14 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     argv = ["acc", f"root={tmp_path}", *TINY]
     rows = study.main(argv)
     root = tmp_path / "acc"
-    assert {row["method"] for row in rows} == {"PPO+SRPO (lambda=10 sigma_J)", "PPO"}  # the recipe's default, named
+    assert {row["method"] for row in rows} == {"PPO+SRPO", "PPO"}  # the recipe's ACC default
     assert len({row["condition"] for row in rows}) == 7  # noise 0/1/2/4 + three OOD settings
     for name in ("eval.csv", "eval_summary.csv", "study.json", "report/report.md",
                  "report/stats_acc_noise.csv", "report/sample_efficiency.png"):
         assert (root / name).is_file(), name
     report = (root / "report" / "report.md").read_text()
     # the reference is the study's srpo method, under its runs' own label
-    assert "PPO+SRPO (lambda=10 sigma_J) vs PPO" in report and f"python recipes/study.py acc root={tmp_path}" in report
+    assert "PPO+SRPO vs PPO" in report and f"python recipes/study.py acc root={tmp_path}" in report
     # one figure per method, the same evaluation episode (nominal task), side by side in episodes/
     assert sorted(p.name for p in (root / "episodes").iterdir()) == [
         "ppo-seed0-acc-noise_var_0-episode0.png", "srpo-seed0-acc-noise_var_0-episode0.png"]
@@ -68,7 +68,7 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     study.main([a.replace("methods=srpo,ppo", "methods=ppo") for a in more])
     assert "1 earlier finished run(s) srpo-seed0" in capsys.readouterr().out
     with open(root / "eval.csv") as handle:
-        assert {row["method"] for row in csv.DictReader(handle)} == {"PPO+SRPO (lambda=10 sigma_J)", "PPO"}
+        assert {row["method"] for row in csv.DictReader(handle)} == {"PPO+SRPO", "PPO"}
 
     # a change to what was trained is refused before anything is written, naming the run and the key
     changed = [a.replace("env.num_envs=4", "env.num_envs=8") for a in more]

@@ -64,7 +64,10 @@ def test_baseline_commands_run_their_recipe():
 
 
 @pytest.mark.parametrize("recipe, expected", [
-    ("ppo_srpo", {"collector.total_frames": 150_000, "ppo.init_log_std": -1.5}),
+    ("ppo_srpo", {"collector.total_frames": 150_000, "ppo.init_log_std": -1.5, "srpo.lam": 10.0,
+                  "srpo.lam_units": "sigma"}),  # SRPO's strength on highway: its own file
+    ("ppo", {"collector.total_frames": 150_000, "ppo.init_log_std": -1.5, "srpo.enabled": False,
+             "srpo.lam": 1.0}),  # not the ppo_srpo recipe's highway file
     ("sac", {"collector.total_frames": 60_000}),
     ("rarl", {"collector.total_frames": 150_000, "ppo.minibatch_size": 256, "rarl.disturbance_scale": 0.2}),
 ])
@@ -84,4 +87,5 @@ def test_highway_runs_take_the_tasks_defaults_and_the_command_line_wins(recipe, 
         assert OmegaConf.select(highway, key) == value, key
     acc = printed()
     assert acc.env.name == "acc" and acc.collector.total_frames != expected["collector.total_frames"]
+    assert (acc.srpo.lam, acc.srpo.lam_units) == (1.0, "reward")  # ACC's: the paper's lambda
     assert printed("env.name=highway", "collector.total_frames=5000").collector.total_frames == 5000

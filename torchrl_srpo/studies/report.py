@@ -815,7 +815,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         command: how this report was asked for, written into it.
         reference: the method compared with every other one (its ``eval.csv`` label, e.g.
             ``"PPO"``); default: the reference of the study named in ``study.json`` (a
-            sensitivity study's PPO, the ACC study's SRPO under its runs' label), else
+            sensitivity study's PPO, the ACC or highway study's SRPO under its runs' label), else
             :data:`REFERENCE_METHOD` where the study has it (else no comparisons).
         seeds: report only the runs of these seeds (e.g. a replication on fresh seeds);
             default: every run in ``eval.csv``.

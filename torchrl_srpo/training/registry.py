@@ -85,11 +85,14 @@ class Recipe:
         return CONFIGS_DIR / f"{self.name}.yaml"
 
     def defaults_files(self, env_name: str) -> list[Path]:
-        """Its YAML defaults for task ``env_name``: the recipe's file, then the task's file for its
-        algorithm where there is one (``torchrl_srpo/training/configs/<env>/<algorithm>.yaml``, e.g.
-        highway's budget and reward convention), which overrides it."""
-        task_file = CONFIGS_DIR / str(env_name) / f"{self.algorithm.lower()}.yaml"
-        return [self.defaults, *([task_file] if task_file.is_file() else [])]
+        """Its YAML defaults for task ``env_name``, each overriding the one before: the recipe's
+        file, the task's file for its algorithm where there is one
+        (``torchrl_srpo/training/configs/<env>/<algorithm>.yaml``, e.g. highway's budget and reward
+        convention), then the task's file for the recipe itself where there is one
+        (``torchrl_srpo/training/configs/<env>/<recipe>.yaml``, e.g. SRPO's strength on that task)."""
+        task_dir = CONFIGS_DIR / str(env_name)
+        files = [task_dir / f"{self.algorithm.lower()}.yaml", task_dir / f"{self.name}.yaml"]
+        return [self.defaults, *dict.fromkeys(path for path in files if path.is_file())]
 
     @property
     def script_path(self) -> Path:

@@ -14,13 +14,13 @@ ppo:
   minibatch_size: 256
 srpo:
   enabled: true
-  # lambda = 10 in units of the reference's return dispersion sigma_J: the shaping is then about
-  # 6 % (ACC) and 11 % (highway) of the per-step advantage. At 150k frames on ACC it beat PPO on
-  # 10 seeds and again on 5 fresh ones, and on highway on 10 seeds; at the ACC study's 300k frames
-  # it does not (docs/results.md). The paper's lambda = 1 in reward units (srpo.lam=1
-  # srpo.lam_units=reward) is 0.04 % of it on ACC and cannot be told from PPO.
-  lam: 10.0
-  lam_units: sigma
+  # The paper's lambda = 1 in reward units on ACC. At this budget no strength tried beats PPO on
+  # ACC (lambda = 0.1 / 1 / 10 in reward and in sigma_J units, 5 seeds; the best, 0.1 sigma_J,
+  # did not replicate on 5 fresh seeds), and lambda >= 1 sigma_J raises the collision rate from
+  # 0.3 % to about 2 % (docs/results.md, "Choosing SRPO's default strength"). On highway the
+  # default is lambda = 10 sigma_J (configs/highway/ppo_srpo.yaml).
+  lam: 1.0
+  lam_units: reward
   credit: rank
   # Clip lambda g w to this multiple of the running mean |advantage| (paper note iii; SAC has no
   # advantage: the running per-step reward scale). null = off.
