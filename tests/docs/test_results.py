@@ -1,0 +1,50 @@
+"""The published studies (docs/results/study_*): each holds the per-run rows its tables are computed from."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+
+RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
+STUDIES = sorted(path for path in RESULTS.glob("study_*") if path.is_dir())
+
+
+def read(path: Path) -> list[dict]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_there_are_published_studies():
+    assert {"study_acc", "study_highway", "study_acc_sensitivity", "study_highway_sensitivity"} <= {p.name for p in STUDIES}
+
+
+@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: p.name)
+def test_a_published_study_holds_every_runs_rows(folder):
+    assert (folder / "study.json").is_file() and (folder / "report.md").is_file()
+    rows = read(folder / "eval.csv")
+    runs = {Path(row["run"]).name for row in rows}
+    assert runs, folder
+    for run in runs:  # the training curve, config and summary of every evaluated run sit beside the rows
+        for name in ("metrics.csv", "config.yaml", "summary.json"):
+            assert (folder / run / name).is_file(), f"{folder.name}/{run}/{name}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: p.name)
+def test_a_published_report_is_recomputed_from_its_rows(folder, tmp_path):
+    from torchrl_srpo.studies.report import write_study_report
+
+    committed = {path.name: read(path) for path in folder.glob("stats_*.csv")}
+    assert committed, folder
+    write_study_report(folder, tmp_path, reps=20)  # the means do not depend on the bootstrap
+    for name, rows in committed.items():
+        rebuilt = {(r["cell"], r["method"]): r for r in read(tmp_path / name)}
+        for row in rows:
+            again = rebuilt[row["cell"], row["method"]]
+            assert again["runs"] == row["runs"] and again["reference"] == row["reference"], (name, row["method"])
+            if row["mean"] in ("", "nan"):  # a cell without scores (e.g. the paper's only)
+                assert again["mean"] == row["mean"], (name, row)
+            else:
+                assert math.isclose(float(again["mean"]), float(row["mean"]), rel_tol=1e-9, abs_tol=1e-12), (name, row)
