@@ -458,3 +458,20 @@ def test_the_default_reference_is_the_study_commands_own(tmp_path):
     write_study_report(sensitivity, tmp_path / "sens_report", reps=20)  # a sensitivity study's: PPO
     assert {r["reference"] for r in read_stats(tmp_path / "sens_report" / "stats_acc_noise.csv")
             if r.get("reference")} == {"PPO"}
+
+
+def test_acc_collision_rates_get_their_table_lower_is_better(tmp_path):
+    folder = fake_study(tmp_path / "acc", curves=False)
+    rows = read_stats(folder / "eval.csv")
+    for row in rows:  # PPO collides on every condition, the others never
+        row["collision_rate"] = "0.25" if row["method"] == "PPO" else "0.0"
+    write_rows(folder / "eval.csv", rows)
+    write_study_report(folder, tmp_path / "out", reps=50)
+    stats = read_stats(tmp_path / "out" / "stats_acc_collisions.csv")
+    assert {r["better"] for r in stats if r["cell"] != "all"} == {"lower"} and len({r["cell"] for r in stats}) == 7 + 1  # + pooled
+    ppo = [r for r in stats if r["method"] == "PPO" and r["cell"] == "noise_var_4"][0]
+    assert float(ppo["mean"]) == 0.25 and float(ppo["p_reference_better"]) == 1.0  # SRPO collides less: better
+    assert "ACC: collision rate" in (tmp_path / "out" / "report.md").read_text()
+    bare = fake_study(tmp_path / "bare" / "acc", curves=False)  # evaluated without collision rates: no table
+    write_study_report(bare, tmp_path / "bare_out", reps=20)
+    assert not (tmp_path / "bare_out" / "stats_acc_collisions.csv").exists()

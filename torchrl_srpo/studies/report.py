@@ -175,6 +175,10 @@ TABLES: dict[str, tuple[TableSpec, ...]] = {  # env -> its tables
                   "R_random), 0 = random policy, 1 = oracle, on every condition", "acc",
                   tuple(Cell(c, c, "normalized") for c in ACC_CONDITIONS), pooled=True,
                   paper_note="Ours only: the paper has no oracle."),
+        TableSpec("acc_collisions", "beside Fig. 6 + Table II", "ACC: collision rate (the fraction of evaluation "
+                  "episodes that end in a collision; lower is better) on every condition", "acc",
+                  tuple(Cell(c, c, "collision_rate", higher_is_better=False) for c in ACC_CONDITIONS), pooled=True,
+                  paper_note="The paper gives no collision rates."),
     ),
     "highway": (
         TableSpec("highway_table1", "Table I", "highway: per-step violation metrics on the adversarial test env "

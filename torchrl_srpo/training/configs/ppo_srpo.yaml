@@ -16,8 +16,8 @@ srpo:
   enabled: true
   # The paper's lambda = 1 in reward units on ACC. At this budget no strength tried beats PPO on
   # ACC (lambda = 0.1 / 1 / 10 in reward and in sigma_J units, 5 seeds; the best, 0.1 sigma_J,
-  # did not replicate on 5 fresh seeds), and lambda >= 1 sigma_J raises the collision rate from
-  # 0.3 % to about 2 % (docs/results.md, "Choosing SRPO's default strength"). On highway the
+  # did not replicate on 5 fresh seeds), and lambda >= 1 sigma_J collides more on some seeds
+  # (docs/results.md, "Choosing SRPO's default strength"). On highway the
   # default is lambda = 10 sigma_J (configs/highway/ppo_srpo.yaml).
   lam: 1.0
   lam_units: reward
