@@ -14,8 +14,8 @@ smallest difference these seeds can detect at 80 % power.
 
 A report written elsewhere (``out=``) carries the rows it is computed from: ``eval.csv``,
 ``eval_summary.csv``, ``study.json`` and each run's ``metrics.csv``, ``config.yaml`` and
-``summary.json`` are copied into ``out`` first, and the report is computed from the copies, so
-that ``out`` rebuilds it alone.
+``summary.json`` are copied into ``out`` first (with ``seeds``, only those seeds' rows and runs),
+and the report is computed from the copies, so that ``out`` rebuilds it alone.
 
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     folder, options = parse_arguments(argv)
     if options["out"] and Path(options["out"]).resolve() != folder.resolve():
         # a report published elsewhere carries its rows, and is computed from the copies
-        copied = publish_study_rows(folder, options["out"])
+        copied = publish_study_rows(folder, options["out"], seeds=options["seeds"])
         print(f"per-run rows: {len(copied)} files copied into {options['out']}")
         folder = Path(options["out"])
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
-STUDIES = sorted(path for path in RESULTS.glob("study_*") if path.is_dir())
+STUDIES = sorted(path for pattern in ("study_*", "study_*/replication_*") for path in RESULTS.glob(pattern)
+                 if path.is_dir())  # a replication on fresh seeds holds its own seeds' rows
 
 
 def read(path: Path) -> list[dict]:
@@ -20,7 +21,7 @@ def test_there_are_published_studies():
     assert {"study_acc", "study_highway", "study_acc_sensitivity", "study_highway_sensitivity"} <= {p.name for p in STUDIES}
 
 
-@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: p.name)
+@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: str(p.relative_to(RESULTS)))
 def test_a_published_study_holds_every_runs_rows(folder):
     assert (folder / "study.json").is_file() and (folder / "report.md").is_file()
     rows = read(folder / "eval.csv")
@@ -32,7 +33,7 @@ def test_a_published_study_holds_every_runs_rows(folder):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: p.name)
+@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: str(p.relative_to(RESULTS)))
 def test_a_published_report_is_recomputed_from_its_rows(folder, tmp_path):
     from torchrl_srpo.studies.report import write_study_report
 

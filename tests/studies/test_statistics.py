@@ -424,6 +424,22 @@ def test_a_published_report_carries_its_rows_and_rebuilds_from_them(tmp_path):
     assert read_stats(published / "stats_acc_normalized.csv") == first
 
 
+def test_a_report_of_some_seeds_publishes_only_their_rows_and_rebuilds_from_them(tmp_path):
+    folder = fake_study(tmp_path / "studies" / "acc", seeds=(0, 1, 2, 3), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
+    published = tmp_path / "docs" / "replication"
+    study_report.main([str(folder), f"out={published}", "reps=20", "seeds=2,3"])
+    assert sorted(p.name for p in published.glob("*-seed*")) == ["ppo-seed2", "ppo-seed3", "srpo-seed2", "srpo-seed3"]
+    assert {row["seed"] for row in read_stats(published / "eval.csv")} == {"2", "3"}
+    assert not (published / "eval_summary.csv").exists()  # a table over every seed: not these rows'
+    first = read_stats(published / "stats_acc_normalized.csv")
+    assert {r["seeds"] for r in first} == {"2 3"}
+    shutil.rmtree(tmp_path / "studies")
+    study_report.main([str(published), f"out={published}", "reps=20"])  # no seeds= needed: it holds only theirs
+    assert read_stats(published / "stats_acc_normalized.csv") == first
+    with pytest.raises(ConfigError, match=r"no runs of seed\(s\) \[7\]"):
+        study_report.main([str(published), f"out={tmp_path / 'other'}", "seeds=2,7"])
+
+
 def test_publishing_refuses_a_run_without_its_training_curve(tmp_path):
     folder = fake_study(tmp_path / "acc", seeds=(0, 1), methods={"srpo": "PPO+SRPO", "ppo": "PPO"})
     (folder / "ppo-seed1" / "metrics.csv").unlink()

@@ -961,17 +961,20 @@ PUBLISHED_RUN_FILES = (RunFiles.METRICS, RunFiles.CONFIG, RunFiles.SUMMARY)
 """What of each run directory it carries: the training curve, the config, the run's summary."""
 
 
-def publish_study_rows(study_dir: str | Path, out_dir: str | Path) -> list[Path]:
+def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequence[int] | None = None) -> list[Path]:
     """Copies into ``out_dir`` the rows a study's report is computed from; returns the files written.
 
     ``eval.csv`` (one row per run and condition), ``eval_summary.csv``, ``study.json`` and, for
     every run ``eval.csv`` names, its ``metrics.csv``, ``config.yaml`` and ``summary.json`` (as
     ``<out_dir>/<run>/``): small text files, so that a committed report is rebuilt from what is
     committed beside it (``python recipes/study_report.py <out_dir> out=<out_dir>``). Checkpoints
-    stay behind.
+    stay behind. With ``seeds`` (a report of some seeds, e.g. a replication), only those seeds'
+    rows and runs: ``eval.csv`` holds just their rows, and ``eval_summary.csv``, a table over
+    every seed, stays behind.
 
     Raises:
-        ConfigError: the study folder has no ``eval.csv``, or a run it names has no ``metrics.csv``.
+        ConfigError: the study folder has no ``eval.csv``, a run it names has no ``metrics.csv``,
+            or it has no run of one of ``seeds``.
 
     Examples:
         >>> publish_study_rows("studies/none", "docs/results/none")
@@ -984,18 +987,33 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path) -> list[Path]
     study_dir, out_dir = Path(study_dir), Path(out_dir)
     if not (study_dir / EVAL_FILE).is_file():
         raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} to publish")
-    runs = list(dict.fromkeys(Path(row[RUN]).name for row in _read_eval(study_dir)[0]))
+    rows = _read_eval(study_dir)[0]
+    if seeds is not None:
+        missing = sorted(set(seeds) - {int(row[SEED]) for row in rows})
+        if missing:
+            raise ConfigError(f"seeds = {list(seeds)}: no runs of seed(s) {missing} in {study_dir / EVAL_FILE}")
+        rows = [row for row in rows if int(row[SEED]) in set(seeds)]
+    runs = list(dict.fromkeys(Path(row[RUN]).name for row in rows))
     sources = []
     for run in runs:
         run_dir = study_dir / run
         if not (run_dir / RunFiles.METRICS).is_file():
             raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE} has no {run_dir / RunFiles.METRICS}")
         sources += [(run_dir / name, out_dir / run / name) for name in PUBLISHED_RUN_FILES if (run_dir / name).is_file()]
-    sources = [(study_dir / name, out_dir / name) for name in PUBLISHED_STUDY_FILES
-               if (study_dir / name).is_file()] + sources
+    copied_whole = [name for name in PUBLISHED_STUDY_FILES if seeds is None or name == STUDY_FILE]
+    sources = [(study_dir / name, out_dir / name) for name in copied_whole if (study_dir / name).is_file()] + sources
     written = []
     for source, target in sources:  # everything was checked before the first copy
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source, target)
         written.append(target)
+    if seeds is not None:  # only these seeds' rows, through a temporary file
+        out_dir.mkdir(parents=True, exist_ok=True)
+        partial = out_dir / f".{EVAL_FILE}.partial"
+        with open(partial, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(partial, out_dir / EVAL_FILE)
+        written.append(out_dir / EVAL_FILE)
     return written
