@@ -48,6 +48,7 @@ import numpy as np
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.studies.evaluation import write_csv
 from torchrl_srpo.studies.statistics import (
     ALPHA,
     CONFIDENCE,
@@ -1007,13 +1008,7 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source, target)
         written.append(target)
-    if seeds is not None:  # only these seeds' rows, through a temporary file
-        out_dir.mkdir(parents=True, exist_ok=True)
-        partial = out_dir / f".{EVAL_FILE}.partial"
-        with open(partial, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(partial, out_dir / EVAL_FILE)
+    if seeds is not None:  # only these seeds' rows
+        write_csv(out_dir / EVAL_FILE, rows)
         written.append(out_dir / EVAL_FILE)
     return written
