@@ -16,6 +16,10 @@ __all__ = ["ReferencePolicy"]
 MODES = ("hard", "ema")
 
 
+def _uninitialised_parameters(module: nn.Module) -> list[str]:
+    return [name for name, param in module.named_parameters() if isinstance(param, nn.parameter.UninitializedParameter)]
+
+
 class ReferencePolicy(nn.Module):
     """A slowly moving copy of the actor, with the return estimate ``J_ref`` and dispersion ``sigma_J``.
 
@@ -75,13 +79,17 @@ class ReferencePolicy(nn.Module):
         True
     """
 
+    DEFAULT_UPDATE_INTERVAL = 5
+    DEFAULT_BETA = 0.95
+    DEFAULT_SIGMA_BETA = 0.9
+
     def __init__(
         self,
         actor: nn.Module,
         mode: str = "hard",
-        update_interval: int = 10,
-        beta: float = 0.99,
-        sigma_beta: float = 0.9,
+        update_interval: int = DEFAULT_UPDATE_INTERVAL,
+        beta: float = DEFAULT_BETA,
+        sigma_beta: float = DEFAULT_SIGMA_BETA,
         window: int = 256,
         min_sigma: float = 1e-3,
         buffer_size: int = 256,
@@ -110,6 +118,13 @@ class ReferencePolicy(nn.Module):
             )
         if eval_episodes < 0:
             raise ValueError(f"ReferencePolicy: eval_episodes must be >= 0, got {eval_episodes}.")
+        lazy = _uninitialised_parameters(actor)
+        if lazy:
+            raise ValueError(
+                f"ReferencePolicy: the actor's parameters {lazy[:3]} are not initialised yet (a lazy module, e.g. "
+                "LazyLinear): run the actor once on a batch (e.g. `actor(env.reset())`) before building the "
+                "reference, which copies its weights."
+            )
         self.__dict__["actor"] = actor
         self.module = copy.deepcopy(actor).requires_grad_(False)
         self.mode = mode

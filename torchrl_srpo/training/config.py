@@ -28,6 +28,7 @@ from torchrl_srpo.envs.acc.dynamics import ACCConfig
 from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
+from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES
 
 __all__ = [
@@ -204,11 +205,37 @@ class SRPOConfig:
     max_shaping_advantage_multiple: Optional[float] = None
     advantage_scale_beta: float = 0.9
     reference_mode: str = "hard"
-    update_interval: int = 5
-    beta: float = 0.95
-    sigma_beta: float = 0.9
+    update_interval: int = ReferencePolicy.DEFAULT_UPDATE_INTERVAL
+    beta: float = ReferencePolicy.DEFAULT_BETA
+    sigma_beta: float = ReferencePolicy.DEFAULT_SIGMA_BETA
     probe_episodes: int = 0
     probe_interval: Optional[int] = None
+
+    def build(self, actor: Any, gamma: float, *, advantage_estimator: Any = None, **options: Any) -> Any:
+        """The :class:`~torchrl_srpo.SRPO` object of these settings, for ``actor`` and discount ``gamma``.
+
+        Args:
+            actor: the online policy.
+            gamma: the discount of the returns (the loss's).
+            advantage_estimator: the value estimator of ``proxy="advantage"`` (e.g. GAE with the critic).
+            **options: further :class:`~torchrl_srpo.SRPO` arguments (e.g. ``min_shaping_ratio``).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict.nn import TensorDictModule
+            >>> actor = TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["action"])
+            >>> SRPOConfig(lam=10.0, lam_units="sigma").build(actor, gamma=0.99).lam
+            10.0
+        """
+        from torchrl_srpo.modules.srpo import SRPO
+
+        return SRPO(
+            actor, gamma, lam=self.lam, lam_units=self.lam_units, g_max=self.g_max, eps=self.eps,
+            credit=self.credit, proxy=self.proxy, power=self.power, reference_mode=self.reference_mode,
+            update_interval=self.update_interval, beta=self.beta, sigma_beta=self.sigma_beta,
+            max_shaping=self.max_shaping, max_shaping_advantage_multiple=self.max_shaping_advantage_multiple,
+            advantage_scale_beta=self.advantage_scale_beta, advantage_estimator=advantage_estimator, **options,
+        )
 
 
 @dataclass

@@ -166,10 +166,15 @@ class TrajectoryBatchTransform(TensorKeysTransform):
     step never sees. Like torchrl's :class:`~torchrl.envs.transforms.Reward2GoTransform`, these
     transforms therefore refuse to be appended to an environment. They run
 
-    * called directly on a collected batch, before the advantage is computed;
+    * called directly on a collected batch (``t(batch)`` or ``t.inv(batch)``), before the
+      advantage is computed, or as a collector's ``postproc``;
     * inside a :class:`~torchrl.envs.transforms.Compose`;
-    * at replay-buffer write time, with ``rb.append_transform(t, invert=True)`` (the forward
-      pass then runs in ``extend``, and sampling leaves the stored values untouched).
+    * in a replay buffer, ``rb.append_transform(t)`` or ``ReplayBuffer(transform=t)``: with
+      ``Reward2GoTransform``'s direction, the inverse pass runs when data is written
+      (``extend``) and shapes it; the forward pass of sampling leaves the stored values as they
+      are (a replay buffer puts its transforms in eval mode, and in eval mode the forward pass
+      is the identity). ``append_transform(t, invert=True)`` would shape sampled minibatches,
+      which hold no whole trajectory: it is refused at the first ``extend``.
 
     Their keys, those of the trajectory segmentation (``done``, ``traj_ids``, ``mask``) included,
     are set with :meth:`set_keys`. Subclasses implement :meth:`_apply_batch`, extend this
@@ -201,7 +206,12 @@ class TrajectoryBatchTransform(TensorKeysTransform):
     ENV_ERR = (
         "{name} works on batches of whole trajectories and cannot be appended to an environment. "
         "Call it on the collected batch (or inside Compose), or add it to a replay buffer with "
-        "`rb.append_transform(transform, invert=True)` so that it runs when data is written."
+        "`rb.append_transform(transform)` so that it runs when data is written."
+    )
+    INVERTED_ERR = (
+        "{name} was appended to a replay buffer with invert=True, which would run it on sampled minibatches "
+        "(they hold no whole trajectory). Append it without invert, `rb.append_transform(transform)`: like "
+        "torchrl's Reward2GoTransform, it works when data is written and sampling passes the stored values through."
     )
 
     @property
@@ -229,22 +239,25 @@ class TrajectoryBatchTransform(TensorKeysTransform):
         super().set_container(container)
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # Reached from an env step (refused) or, through torchrl's inverted-transform wrapper,
-        # from a replay buffer's write path (a batch).
+        # Reached from an env step, or from a replay buffer's write path through torchrl's
+        # inverting wrapper (append_transform(t, invert=True)): both refused.
         if self.parent is not None:
             raise self._env_error()
-        return self._apply_batch(tensordict)
+        raise ValueError(self.INVERTED_ERR.format(name=type(self).__name__))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         raise self._env_error()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._apply_batch(tensordict)
+        if self.training:  # a direct call on a batch, a collector's postproc, a Compose of one's own
+            return self._apply_batch(tensordict)
+        # Eval mode, as a replay buffer sets its transforms: this is its sampling pass, and the
+        # stored values were computed when the data was written.
+        return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # Identity on the inverse path: with `append_transform(..., invert=True)` the replay
-        # buffer calls `forward` at write time and this at sample time.
-        return tensordict
+        # The write pass of a replay buffer (`extend`), `t.inv(batch)`, or `postproc=t.inv`.
+        return self._apply_batch(tensordict)
 
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError

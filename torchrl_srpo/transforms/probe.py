@@ -240,6 +240,11 @@ class ProbeScoreShaping(CreditShapingTransform):
         write_step_tensor(tensordict, self.negative_weight_key, torch.where(shaped_steps, negative, zero), like=self.reward_key)
         return tensordict
 
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Sampling is this transform's forward work (the probe's score changes between samples),
+        # in a replay buffer's eval mode too.
+        return self._apply_batch(tensordict)
+
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Sample time (rb.sample / rb[index]): r + lam g_probe w, per transition.
         rewards = read_step_tensor(tensordict, self.reward_key)

@@ -482,6 +482,17 @@ class RankCreditAssignment(CreditShapingTransform):
         bound = (self.max_shaping_advantage_multiple * scale).to(shaping)
         return torch.maximum(torch.minimum(shaping, bound), -bound)
 
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.score_key not in tensordict.keys(True):
+            # torchrl runs a chain's inverse passes (a replay buffer's writes) from last to first.
+            raise KeyError(
+                f"RankCreditAssignment: the batch has no score {self.score_key!r} to spread. In a replay buffer, "
+                "torchrl runs the transforms' write passes last to first, so Compose(SelfReflectionScore, "
+                "RankCreditAssignment) would run the credit first: append torchrl_srpo.SRPO, which holds both, or "
+                "append RankCreditAssignment before SelfReflectionScore."
+            )
+        return super()._inv_call(tensordict)
+
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         rewards = read_step_tensor(tensordict, self.reward_key)
         scores = read_step_tensor(tensordict, self.score_key).to(rewards.dtype)

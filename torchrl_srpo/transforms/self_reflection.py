@@ -59,8 +59,11 @@ class SelfReflectionScore(TrajectoryBatchTransform):
     they are left unshaped. Call :meth:`reset_trajectory_memory` when switching data streams.
 
     ``J_ref`` and ``sigma_J`` are read from ``reference`` and held fixed within the call, as the
-    paper prescribes. The transform does not update them unless ``update_reference=True``; if the
-    reference reports ``initialized=False`` it is initialised from this batch's returns first.
+    paper prescribes. After scoring, the batch's complete returns are passed to
+    ``reference.observe`` (when the reference has one, as :class:`~torchrl_srpo.ReferencePolicy`
+    does): they move ``sigma_J`` and become the next hard copy's ``J_ref``. With
+    ``update_reference=False`` they do not, and ``J_ref`` stays at the first batch's estimate. If
+    the reference reports ``initialized=False`` it is initialised from this batch's returns first.
 
     Its keys are set as a torchrl loss's are, with :meth:`set_keys` (the names are the fields of
     ``_AcceptedKeys``); the key arguments below do the same at construction.
@@ -80,8 +83,9 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         mask_key: valid-step mask of padded trajectory batches; padding is never scored.
             Defaults to ``("collector", "mask")``.
         init_key: the episode-start flag written by ``InitTracker``; used when present.
-        update_reference: if ``True``, call ``reference.observe(returns)`` with the returns of
-            this batch's complete trajectories after scoring.
+        update_reference: call ``reference.observe(returns)`` with the returns of this batch's
+            complete trajectories after scoring (default; skipped for a reference without
+            ``observe``). ``False`` freezes ``sigma_J`` and ``J_ref`` at their first estimate.
         track_open_trajectories: remember trajectories cut by the batch end (see above).
 
     Examples:
@@ -155,7 +159,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         mask_key: NestedKey | None = ("collector", "mask"),
         init_key: NestedKey | None = "is_init",
-        update_reference: bool = False,
+        update_reference: bool = True,
         track_open_trajectories: bool = True,
     ) -> None:
         if not 0.0 <= gamma <= 1.0:
@@ -268,7 +272,7 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         sigma_j = torch.as_tensor(reference.sigma_j, dtype=returns.dtype, device=returns.device)
         scores = ((returns - j_ref) / (sigma_j + self.eps)).clamp(-self.g_max, self.g_max)
         scores = torch.where(complete, scores, torch.zeros_like(scores))
-        if self.update_reference and not observed and complete_returns.numel() > 0:
+        if self.update_reference and not observed and complete_returns.numel() > 0 and hasattr(reference, "observe"):
             reference.observe(complete_returns)
 
         write_step_tensor(tensordict, self.return_key, segments.broadcast(returns), like=self.reward_key)
