@@ -8,13 +8,13 @@
     python recipes/ppo_srpo.py print_config=true                # show the resolved config
     python recipes/ppo_srpo.py resume=runs/<run dir>            # continue from the last checkpoint
 
-Algorithm 1 of the paper, with stock TorchRL pieces:
-  1. pi_ref <- pi_0; J_ref from the first batch (done by SelfReflectionScore on first use)
+Algorithm 1 of the paper, with stock TorchRL pieces and the SRPO object:
+  1. pi_ref <- pi_0; J_ref from the first batch (SRPO does it on first use)
   2. for each iteration: collect a batch of whole trajectories with pi
-  3.   score each trajectory against J_ref (Eqs. 2-4) and spread the score over its steps by
-       rank (Eqs. 6-8): ("next", "shaped_reward") = r + lambda g w
-  4.   GAE + clipped PPO on the shaped reward
-  5.   every K iterations: pi_ref <- pi, J_ref <- returns of the batch that made it
+  3.   srpo(data): score each trajectory against J_ref (Eqs. 2-4) and spread the score over its
+       steps by rank (Eqs. 6-8): ("next", "shaped_reward") = r + lambda g w
+  4.   GAE on the shaped reward (srpo.wire(loss) points the loss's GAE at it), clipped PPO epochs
+  5.   srpo.step(data): every K iterations pi_ref <- pi, J_ref <- returns of the batch that made it
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ import torch
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
+from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
 from torchrl_srpo.training.run import run_cli
@@ -40,13 +41,15 @@ def main(argv: list[str] | None = None) -> dict | None:
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
         actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device,
                                                       encoder=make_observation_encoder(cfg.env))
-        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma, critic=critic,
-                                                gae_lambda=cfg.ppo.gae_lambda)
-        loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
+        loss = builders.make_ppo_loss(actor, critic, cfg.ppo)  # ClipPPOLoss with its GAE
+        srpo = None  # recipe=ppo: the baseline
+        if cfg.srpo.enabled:
+            srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda,
+                                                min_shaping_ratio=None)  # the run's summary reports its scale
+            srpo.wire(loss)  # the loss and its GAE read ("next", "shaped_reward")
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
         train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
-        experiment.track(actor=actor, critic=critic, optimizer=optimizer, reference=reference,
-                         shaping=shaping)  # resume loads them; shaping: the relative clip's running scales
+        experiment.track(actor=actor, critic=critic, optimizer=optimizer, srpo=srpo)  # resume loads them
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -55,14 +58,14 @@ def main(argv: list[str] | None = None) -> dict | None:
 
         for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
             t0 = time.perf_counter()
-            if shaping is not None:
-                data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-            losses = updates.ppo_update(train_loss, optimizer, data, cfg.ppo)
-            if shaping is not None:
-                shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
-            if reference is not None:
-                reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch
-            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference), **losses,
+            if srpo is not None:
+                data = srpo(data)  # score, rank credit: ("next", "shaped_reward"); the env reward is untouched
+            with torch.no_grad():
+                loss.value_estimator(data)  # GAE: "advantage" and "value_target"
+            losses = updates.ppo_epochs(train_loss, optimizer, data, cfg.ppo)  # clipped PPO, minibatch epochs
+            if srpo is not None:
+                srpo.step(data)  # pi_ref: hard copy every K iterations (or EMA); running |A|
+            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, srpo), **losses,
                                           "update_s": time.perf_counter() - t0})
         return finish_run(experiment, actor)
 

@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictSequential
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
+from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
 from torchrl_srpo.training.run import run_cli
@@ -45,19 +46,21 @@ def main(argv: list[str] | None = None) -> dict | None:
         actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device, encoder=encoder)
         adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device,
                                                                            encoder=encoder)
-        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma, critic=critic,
-                                                gae_lambda=cfg.ppo.gae_lambda)
         players = {
-            "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None),
-            "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, shaped=False,
-                                               keys=builders.ADVERSARY_KEYS),
+            "protagonist": builders.make_ppo_loss(actor, critic, cfg.ppo),
+            "adversary": builders.make_ppo_loss(adversary, adversary_critic, cfg.ppo, keys=builders.ADVERSARY_KEYS),
         }
+        srpo = None  # srpo.enabled=false: plain RARL
+        if cfg.srpo.enabled:  # the protagonist learns from the SRPO-shaped reward
+            srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda,
+                                                min_shaping_ratio=None)
+            srpo.wire(players["protagonist"])
         optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
                       for name, loss in players.items()}
         train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
         experiment.track(actor=actor, critic=critic, adversary=adversary, adversary_critic=adversary_critic,
                          optimizer=optimizers["protagonist"], adversary_optimizer=optimizers["adversary"],
-                         reference=reference, shaping=shaping)  # resume loads them
+                         srpo=srpo)  # resume loads them
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -68,14 +71,15 @@ def main(argv: list[str] | None = None) -> dict | None:
         for data in experiment.batches(env, collector):  # seeded, resumable, stops at SIGINT / SIGTERM
             t0 = time.perf_counter()
             player = builders.rarl_player(state.iteration, cfg.rarl)
-            if player == "protagonist" and shaping is not None:
-                data = shaping(data)  # writes ("next", "shaped_reward"); the env reward is untouched
-            losses = updates.ppo_update(train_losses[player], optimizers[player], data, cfg.ppo)
-            if player == "protagonist" and shaping is not None:
-                shaping[-1].observe_advantage(data)  # running |A| of srpo.max_shaping_advantage_multiple
-            if player == "protagonist" and reference is not None:
-                reference.step()
-            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, reference),
+            shaped = player == "protagonist" and srpo is not None
+            if shaped:
+                data = srpo(data)  # ("next", "shaped_reward"); the env reward (and the adversary's) untouched
+            with torch.no_grad():
+                players[player].value_estimator(data)  # this player's GAE
+            losses = updates.ppo_epochs(train_losses[player], optimizers[player], data, cfg.ppo)
+            if shaped:
+                srpo.step(data)  # pi_ref moves with the protagonist's updates only
+            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, srpo if shaped else None),
                                           "adversary_turn": int(player == "adversary"), **losses,
                                           "update_s": time.perf_counter() - t0}, turn=player)
         return finish_run(experiment, actor, adversary=adversary)

@@ -12,7 +12,7 @@ Algorithm 1 of the paper with an off-policy learner; by default each trajectory 
 on-policy, when it is written to the replay buffer:
   1. pi_ref <- pi_0; J_ref from the first batch (done by SelfReflectionScore on first use)
   2. for each iteration: collect a batch of whole trajectories with the stochastic policy pi
-  3.   write it to the replay buffer; the SRPO chain runs at write time, on these on-policy
+  3.   write it to the replay buffer; SRPO (appended to it) runs at write time, on these on-policy
        trajectories: ("next", "shaped_reward") = r + lambda g w is stored with each transition
        and never recomputed on replayed minibatches
   4.   utd_ratio x frames SAC gradient steps on uniform minibatches, on the stored shaped reward
@@ -41,6 +41,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
+from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.probes import OnPolicyProbes
 from torchrl_srpo.training.reporting import batch_metrics, evaluate_policy, finish_run
@@ -57,7 +58,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
         actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device,
                                                       encoder=make_observation_encoder(cfg.env))
-        probes = None
+        loss = builders.make_sac_loss(actor, qvalue, cfg.sac)  # twin-Q SACLoss with its TD(0) target
+        probes, srpo, reference = None, None, None
         if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:  # scores from on-policy probes, shaping at sample time
             score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)
             batched = cfg.env.name == "acc" or cfg.env.highway.backend == "batched"  # else: highway-env processes
@@ -66,14 +68,17 @@ def main(argv: list[str] | None = None) -> dict | None:
             probes = OnPolicyProbes(probe_env, score, shaping, episodes=cfg.srpo.probe_episodes,
                                     steps=builders.episode_steps(cfg.env),
                                     interval=cfg.srpo.probe_interval or cfg.srpo.update_interval, seed=cfg.seed)
-        else:  # shaping runs when data is written
-            shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
-        replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
-        loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
+            loss.set_keys(reward=shaping.shaped_reward_key[-1])
+        elif cfg.srpo.enabled:  # each trajectory scored when it is written to the replay buffer
+            shaping = srpo = to_dataclass(cfg.srpo).build(actor, cfg.sac.gamma, min_shaping_ratio=None)
+            srpo.wire(loss)  # the TD target reads ("next", "shaped_reward")
+        else:
+            shaping = None
+        replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)  # shapes at write time
         target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # one kernel for all parameters
         experiment.track(actor=actor, loss=loss, optimizer=optimizer, replay_buffer=replay_buffer,
-                         reference=reference)  # resume loads them
+                         reference=reference)  # resume loads them (SRPO's state is the replay buffer's)
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -98,11 +103,14 @@ def main(argv: list[str] | None = None) -> dict | None:
                 "probe_score": float(shaping.probe_score),
                 "probe_return_discounted": float(score.last_returns.mean()) if probed else float("nan"),
                 "srpo_shaping_abs": float((stored["next", "shaped_reward"] - stored["next", "reward"]).abs().mean()),
+                "j_ref": float(reference.j_ref), "sigma_j": float(reference.sigma_j),
             }
-            if reference is not None:
-                reference.step()  # hard copy every K iterations (or EMA), J_ref from the batch (or the probe)
+            if srpo is not None:
+                srpo.step()  # hard copy every K iterations (or EMA), J_ref from the batch
+            elif reference is not None:
+                reference.step()  # the probes' reference
             experiment.log(data.numel() + probe_frames, {
-                **batch_metrics(stored, cfg.sac.gamma, reference), **losses, **probe_row,
+                **batch_metrics(stored, cfg.sac.gamma, srpo), **losses, **probe_row,
                 "gradient_steps": gradient_steps, "update_s": time.perf_counter() - t0})
         return finish_run(experiment, actor)
 

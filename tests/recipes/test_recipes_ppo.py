@@ -40,7 +40,7 @@ def test_ppo_srpo_smoke(tmp_path):
     assert saved["srpo"]["shaping_scale"] == pytest.approx(shaping)
     assert "normalized" in summary["final_eval"]
     checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
-    assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "reference", "shaping"}
+    assert set(checkpoint["state"]) == {"actor", "critic", "optimizer", "srpo"}
 
 
 def test_ppo_baseline_has_no_shaping(tmp_path):
@@ -166,8 +166,8 @@ def test_ppo_srpo_on_highway_smoke(tmp_path, backend, num_envs):
 def test_advantage_relative_clip_in_the_recipe(tmp_path):
     ppo_srpo.main(TINY + ["collector.total_frames=400", "srpo.lam=100", "srpo.max_shaping_advantage_multiple=0.05",
                           f"run.root={tmp_path}", "run.name=clip"])
-    state = read_checkpoint(tmp_path / "clip" / "checkpoint.pt")["state"]["shaping"]
-    credit = {key.rsplit(".", 1)[-1]: value for key, value in state.items()}
+    state = read_checkpoint(tmp_path / "clip" / "checkpoint.pt")["state"]["srpo"]
+    credit = {key.rsplit(".", 1)[-1]: value for key, value in state.items() if key.startswith("credit.")}
     assert int(credit["advantage_scale_count"]) == 2 and float(credit["advantage_scale"]) > 0  # fed after GAE
     rows = read_rows(tmp_path / "clip")
     # batch 2 is clipped to 0.05 x |A| of batch 1, which is <= (running |A| after batch 2) / 0.9
@@ -183,7 +183,7 @@ def test_advantage_proxy_ranks_by_the_env_reward_advantage(tmp_path):
     rows = read_rows(tmp_path / "advantage")
     assert all(float(r["srpo_shaping_abs"]) > 0 for r in rows)
     state = read_checkpoint(tmp_path / "advantage" / "checkpoint.pt")["state"]
-    assert not any("value" in key or "estimator" in key for key in state["shaping"])  # the critic is saved once
+    assert not any("value" in key or "estimator" in key for key in state["srpo"])  # the critic is saved once
     assert any(v.dim() == 2 for v in state["critic"].values())
 
 

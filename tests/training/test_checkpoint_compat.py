@@ -44,7 +44,12 @@ def test_an_old_run_resumes(tmp_path):
     assert old_optimizer[0]["exp_avg"].shape == (1,)  # log_std came first in the old parameter order
     resumed = read_checkpoint(run_dir / "checkpoint.pt")["state"]
     assert any(key.endswith("state_independent_scale") for key in resumed["actor"])  # saved in the new format
-    assert any(key.endswith("state_independent_scale") for key in resumed["reference"])
+    srpo = resumed["srpo"]  # the reference and the shaping chain, saved apart then, are one SRPO state now
+    assert "reference" not in resumed and "shaping" not in resumed
+    assert any(key.startswith("reference.") and key.endswith("state_independent_scale") for key in srpo)
+    old_states = read_checkpoint(OLD_RUN / "checkpoint.pt", upgrade=False)["state"]
+    assert bool(srpo["reference._initialized"]) and bool(old_states["reference"]["_initialized"])
+    assert int(srpo["credit.reward_scale_count"]) >= int(old_states["shaping"]["transforms.1.reward_scale_count"])
 
 
 def test_optimizer_state_of_the_wrong_shape_is_refused(tmp_path):

@@ -305,6 +305,15 @@ class SRPO(TrajectoryBatchTransform):
             keys.shaped_reward: Unbounded(shape=shape, dtype=dtype, device=device),
         }, device=device)
 
+    _MEASURED = ("shaping_abs_sum", "reward_abs_sum", "shaped_steps", "unshaped_steps", "advantage_abs_sum",
+                 "advantage_steps", "num_batches")
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # A state saved before the running sums existed restores everything else; the sums start at zero.
+        for name in self._MEASURED:
+            state_dict.setdefault(prefix + name, getattr(self, name).clone())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     # ------------------------------------------------------------------ the shaping
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.advantage_estimate is not None:

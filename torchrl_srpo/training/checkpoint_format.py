@@ -77,6 +77,38 @@ def _rotate_optimizer_run(optimizer_state: dict, shapes: list[tuple]) -> None:
                 return
 
 
+def _upgrade_srpo_state(checkpoint: dict) -> None:
+    """SRPO's state, before it was one object: the reference policy and the shaping chain apart.
+
+    A run then saved ``reference`` (the :class:`~torchrl_srpo.ReferencePolicy`) and ``shaping``
+    (``Compose([AdvantageEstimate,] SelfReflectionScore, RankCreditAssignment)``, whose last
+    transform holds the relative clip's running scales), or, off-policy, that chain inverted in
+    the replay buffer's transforms; :class:`~torchrl_srpo.SRPO` holds them as ``reference.*`` and
+    ``credit.*`` of one state: ``srpo``, or the replay buffer's first transform. Its own running
+    sums (the measured shaping scale) start from zero where the old run had none.
+    """
+    states = checkpoint.get("state", {})
+    if "srpo" in states or "reference" not in states:
+        return
+    inverted = "transforms.0.transform."  # the off-policy chain, appended inverted to the replay buffer
+    buffer_transforms = states.get("replay_buffer", {}).get("_transforms", {})
+    if "shaping" in states:
+        states["srpo"] = _srpo_state(states.pop("reference"), states.pop("shaping"), "transforms.")
+    elif any(key.startswith(inverted) for key in buffer_transforms):
+        chain = {key[len(inverted):]: value for key, value in buffer_transforms.items() if key.startswith(inverted)}
+        srpo = _srpo_state(states.pop("reference"), chain, "transforms.")
+        states["replay_buffer"]["_transforms"] = {f"transforms.0.{key}": value for key, value in srpo.items()}
+
+
+def _srpo_state(reference: dict, chain: dict, prefix: str) -> dict:
+    """``reference.*`` from the reference policy's state, ``credit.*`` from the chain's last transform."""
+    state = {f"reference.{key}": value for key, value in reference.items()}
+    last = max((int(key[len(prefix):].split(".")[0]) for key in chain if key.startswith(prefix)), default=0)
+    credit = f"{prefix}{last}."
+    state.update({f"credit.{key[len(credit):]}": value for key, value in chain.items() if key.startswith(credit)})
+    return state
+
+
 def upgrade_checkpoint(checkpoint: dict) -> dict:
     """``checkpoint`` (a loaded checkpoint dict) in the current format; returns it.
 
@@ -86,4 +118,5 @@ def upgrade_checkpoint(checkpoint: dict) -> dict:
         ['m.0.0.weight', 'm.1.state_independent_scale']
     """
     _upgrade_policy_scale(checkpoint)
+    _upgrade_srpo_state(checkpoint)
     return checkpoint

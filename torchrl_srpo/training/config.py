@@ -211,14 +211,19 @@ class SRPOConfig:
     probe_episodes: int = 0
     probe_interval: Optional[int] = None
 
-    def build(self, actor: Any, gamma: float, *, advantage_estimator: Any = None, **options: Any) -> Any:
+    def build(self, actor: Any, gamma: float, *, critic: Any = None, gae_lambda: float = 0.95, **options: Any) -> Any:
         """The :class:`~torchrl_srpo.SRPO` object of these settings, for ``actor`` and discount ``gamma``.
 
         Args:
             actor: the online policy.
             gamma: the discount of the returns (the loss's).
-            advantage_estimator: the value estimator of ``proxy="advantage"`` (e.g. GAE with the critic).
+            critic: the state-value network; ``proxy=advantage`` ranks steps by its GAE
+                (``gae_lambda``) of the environment's reward, and needs it.
+            gae_lambda: the lambda of that GAE.
             **options: further :class:`~torchrl_srpo.SRPO` arguments (e.g. ``min_shaping_ratio``).
+
+        Raises:
+            ConfigError: ``proxy=advantage`` without a critic.
 
         Examples:
             >>> import torch
@@ -227,8 +232,15 @@ class SRPOConfig:
             >>> SRPOConfig(lam=10.0, lam_units="sigma").build(actor, gamma=0.99).lam
             10.0
         """
+        from torchrl.objectives.value import GAE
+
         from torchrl_srpo.modules.srpo import SRPO
 
+        advantage_estimator = None
+        if self.proxy == "advantage":
+            if critic is None:
+                raise ConfigError("srpo.proxy=advantage ranks steps by an advantage: SRPOConfig.build needs the critic")
+            advantage_estimator = GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic)
         return SRPO(
             actor, gamma, lam=self.lam, lam_units=self.lam_units, g_max=self.g_max, eps=self.eps,
             credit=self.credit, proxy=self.proxy, power=self.power, reference_mode=self.reference_mode,

@@ -30,8 +30,9 @@ __all__ = [
     "srpo_setting",
 ]
 
-def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = None) -> dict[str, float]:
-    """Training metrics of one collected batch (complete episodes only)."""
+def batch_metrics(data: TensorDictBase, gamma: float, srpo: Any | None = None) -> dict[str, float]:
+    """Training metrics of one collected batch (complete episodes only), with what ``srpo`` (an
+    :class:`~torchrl_srpo.SRPO` that shaped it) did to it."""
     returns, discounted, lengths = complete_episode_returns(data, gamma=gamma)
     nan = float("nan")
     row = {
@@ -42,13 +43,8 @@ def batch_metrics(data: TensorDictBase, gamma: float, reference: Any | None = No
     }
     if ("next", "collision") in data.keys(True):
         row["collision_rate"] = float(data["next", "collision"].float().sum() / max(returns.numel(), 1))
-    if reference is not None:
-        row["j_ref"] = float(reference.j_ref)
-        row["sigma_j"] = float(reference.sigma_j)
-    if "srpo_score" in data.keys():
-        valid = data["srpo_valid"]
-        row["srpo_score_mean"] = float(data["srpo_score"][valid].mean()) if valid.any() else nan
-        row["srpo_shaping_abs"] = float((data["next", "shaped_reward"] - data["next", "reward"]).abs().mean())
+    if srpo is not None:
+        row.update(srpo.batch_metrics(data))
     return row
 
 

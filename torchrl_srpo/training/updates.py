@@ -1,4 +1,4 @@
-"""The update steps of Algorithm 1: a PPO update on a collected batch, SAC gradient steps on the replay buffer."""
+"""The update steps of Algorithm 1: PPO epochs on a collected batch, SAC gradient steps on the replay buffer."""
 from __future__ import annotations
 
 from typing import Any
@@ -9,25 +9,15 @@ from tensordict.utils import NestedKey
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 
-__all__ = ["PPO_LOGGED_TERMS", "ppo_minibatch_keys", "ppo_update", "sac_update"]
+__all__ = ["PPO_LOGGED_TERMS", "ppo_epochs", "ppo_minibatch_keys", "sac_update"]
 
 PPO_LOGGED_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
-
-
-def _estimate_advantage(loss: ClipPPOLoss, data: TensorDictBase) -> None:
-    """Writes the loss's value estimator's advantage and value target into ``data``, without gradients."""
-    with torch.no_grad():
-        if loss.functional:
-            loss.value_estimator(data, params=loss.critic_network_params,
-                                 target_params=loss.target_critic_network_params)
-        else:
-            loss.value_estimator(data)
 
 
 def ppo_minibatch_keys(loss: ClipPPOLoss) -> list[NestedKey]:
     """The entries of a batch that ``loss`` reads once the advantage is computed.
 
-    Minibatches of only these entries are what :func:`ppo_update` indexes each step: the
+    Minibatches of only these entries are what :func:`ppo_epochs` indexes each step: the
     collector's batch holds ~3x more (rewards, done flags, ``"next"``, SRPO's entries).
     """
     keys = loss.tensor_keys
@@ -39,13 +29,13 @@ def ppo_minibatch_keys(loss: ClipPPOLoss) -> list[NestedKey]:
     return list(dict.fromkeys(wanted))  # ordered, without duplicates
 
 
-def ppo_update(
+def ppo_epochs(
     loss: ClipPPOLoss,
     optimizer: torch.optim.Optimizer,
     data: TensorDictBase,
     ppo_cfg: Any,
 ) -> dict[str, float]:
-    """GAE on the batch, then ``epochs`` passes of shuffled minibatches of the clipped objective.
+    """``epochs`` passes of shuffled minibatches of the clipped objective, on a batch whose advantage is computed.
 
     Each epoch gathers the batch (only the entries the loss reads) in one random permutation and
     walks it in contiguous ``minibatch_size`` slices (views, not copies). The loss terms are
@@ -55,12 +45,15 @@ def ppo_update(
         loss: a ``ClipPPOLoss`` (:func:`~torchrl_srpo.training.builders.make_ppo_loss`), or its ``torch.compile``'d module
             (:func:`~torchrl_srpo.training.builders.maybe_compile`): attributes are read through it, ``forward`` runs compiled.
         optimizer: the optimizer of ``loss.parameters()``.
-        data: the collected batch; the advantage and value target are written into it.
+        data: the collected batch, holding the advantage and value target (``loss.value_estimator(data)``).
         ppo_cfg: the ``ppo`` config node (``epochs``, ``minibatch_size``, ``max_grad_norm``).
 
     Returns:
         Mean of each loss term over the update, and the mean and mean absolute advantage before
         normalisation.
+
+    Raises:
+        KeyError: the batch has no advantage yet.
 
     Examples:
         >>> from torchrl.envs import InitTracker, TransformedEnv
@@ -70,15 +63,20 @@ def ppo_update(
         >>> cfg = PPOConfig(epochs=2, minibatch_size=40)
         >>> env = TransformedEnv(ACCEnv(batch_size=4, seed=0), InitTracker())
         >>> actor, critic = make_ppo_actor_critic(env, cfg)
-        >>> loss = make_ppo_loss(actor, critic, cfg, shaped=False)
+        >>> loss = make_ppo_loss(actor, critic, cfg)
         >>> optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
         >>> with torch.no_grad():
         ...     data = env.rollout(20, actor)  # [4, 20], like a collector batch
-        >>> stats = ppo_update(loss, optimizer, data, cfg)
+        ...     _ = loss.value_estimator(data)  # GAE
+        >>> stats = ppo_epochs(loss, optimizer, data, cfg)
         >>> sorted(stats)
         ['advantage_abs', 'advantage_mean', 'clip_fraction', 'entropy', 'kl_approx', 'loss_critic', 'loss_entropy', 'loss_objective']
     """
-    _estimate_advantage(loss, data)
+    if loss.tensor_keys.advantage not in data.keys(True):
+        raise KeyError(
+            f"ppo_epochs: the batch has no {loss.tensor_keys.advantage!r}: compute it first, "
+            "`with torch.no_grad(): loss.value_estimator(data)`."
+        )
     flat = data.select(*ppo_minibatch_keys(loss)).reshape(-1)
     num_steps = flat.numel()
     minibatch = min(int(ppo_cfg.minibatch_size), num_steps)

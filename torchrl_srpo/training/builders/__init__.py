@@ -1,7 +1,7 @@
 """Builders shared by the recipes, one category a module: each builds one stock TorchRL piece from a config node.
 
 :mod:`~.runtime` (seeding, threads, compile), :mod:`~.envs` (the task, the RARL adversary),
-:mod:`~.models` (actors and critics), :mod:`~.srpo` (the shaping chains and the reference policy),
+:mod:`~.models` (actors and critics), :mod:`~.srpo` (off-policy SRPO scored by probes),
 :mod:`~.losses` (``ClipPPOLoss``, ``SACLoss``), :mod:`~.collectors` (collector, replay buffer),
 :mod:`~.rarl` (the players' keys and turns). The update steps live in
 :mod:`torchrl_srpo.training.updates`. A recipe reads top to bottom like its algorithm (see
@@ -15,8 +15,8 @@ from torchrl_srpo.training.builders.losses import make_ppo_loss, make_sac_loss
 from torchrl_srpo.training.builders.models import make_adversary_actor_critic, make_ppo_actor_critic, make_sac_actor_critic
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys, rarl_player
 from torchrl_srpo.training.builders.runtime import maybe_compile, setup_torch
-from torchrl_srpo.training.builders.srpo import SHAPED_REWARD_KEY, make_probe_srpo, make_srpo
-from torchrl_srpo.training.updates import ppo_minibatch_keys, ppo_update, sac_update
+from torchrl_srpo.training.builders.srpo import SHAPED_REWARD_KEY, make_probe_srpo
+from torchrl_srpo.training.updates import ppo_epochs, ppo_minibatch_keys, sac_update
 
 __all__ = [
     "ADVERSARY_KEYS",
@@ -34,10 +34,9 @@ __all__ = [
     "make_replay_buffer",
     "make_sac_actor_critic",
     "make_sac_loss",
-    "make_srpo",
     "maybe_compile",
+    "ppo_epochs",
     "ppo_minibatch_keys",
-    "ppo_update",
     "rarl_player",
     "sac_update",
     "setup_torch",

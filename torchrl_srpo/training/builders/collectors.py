@@ -79,22 +79,22 @@ def make_collector(
     )
 
 
-def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None, *, invert: bool = True) -> TensorDictReplayBuffer:
+def make_replay_buffer(sac_cfg: Any, shaping: Transform | None = None) -> TensorDictReplayBuffer:
     """A uniform replay buffer of ``sac.buffer_size`` transitions, sampling ``sac.batch_size``.
 
-    With ``shaping`` (the SRPO chain of :func:`make_srpo`), the chain runs when a batch is
-    *written* (``append_transform(..., invert=True)``): it scores the whole on-policy
-    trajectories just collected, and the stored ``("next", "shaped_reward")`` is never
-    recomputed on sampled minibatches (scores of on-policy data only, never of replayed data). Extend it with whole
-    trajectories: a flattened ``[num_envs * rollout_steps]`` collector batch.
-
-    ``invert=False`` appends ``shaping`` as is: a :class:`~torchrl_srpo.ProbeScoreShaping`
-    then stores rank weights at write time and shapes with the latest probe score at sample time.
+    ``shaping`` is appended as torchrl's ``Reward2GoTransform`` is, to work when data is
+    written: an :class:`~torchrl_srpo.SRPO` scores the whole on-policy trajectories just
+    collected, and the stored ``("next", "shaped_reward")`` is never recomputed on sampled
+    minibatches (scores of on-policy data only, never of replayed data); a
+    :class:`~torchrl_srpo.ProbeScoreShaping` stores rank weights then and shapes with the latest
+    probe score at sample time. Extend it with whole trajectories: a flattened
+    ``[num_envs * rollout_steps]`` collector batch. The buffer's ``state_dict`` holds the
+    shaping's.
     """
     replay_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(int(sac_cfg.buffer_size)),
         batch_size=int(sac_cfg.batch_size),
     )
     if shaping is not None:
-        replay_buffer.append_transform(shaping, invert=invert)
+        replay_buffer.append_transform(shaping)
     return replay_buffer

@@ -7,15 +7,12 @@ from torch import nn
 from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo.training.builders.rarl import PlayerKeys
-from torchrl_srpo.training.builders.srpo import SHAPED_REWARD_KEY
 
 __all__ = ["make_ppo_loss", "make_sac_loss"]
 
 
-def make_ppo_loss(
-    actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, shaped: bool, keys: PlayerKeys | None = None
-) -> ClipPPOLoss:
-    """``ClipPPOLoss`` with GAE; with ``shaped=True`` GAE reads ``("next", "shaped_reward")``.
+def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, keys: PlayerKeys | None = None) -> ClipPPOLoss:
+    """``ClipPPOLoss`` with GAE, reading the environment's reward (``SRPO.wire(loss)`` points it at the shaped one).
 
     The loss is not functional (``functional=False``: PPO has no target networks, so there are
     no parameter copies to swap into the modules at each call) and does not compute the
@@ -38,14 +35,12 @@ def make_ppo_loss(
     if keys is not None:
         loss.set_keys(action=keys.action, sample_log_prob=keys.log_prob, reward=keys.reward, value=keys.value,
                       advantage=keys.advantage, value_target=keys.value_target)
-    if shaped:
-        loss.set_keys(reward=SHAPED_REWARD_KEY)
     loss.make_value_estimator(gamma=ppo_cfg.gamma, lmbda=ppo_cfg.gae_lambda)
     return loss
 
 
-def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any, *, shaped: bool) -> SACLoss:
-    """``SACLoss`` (v2, twin Q, learned temperature); ``shaped=True`` reads ``("next", "shaped_reward")``.
+def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any) -> SACLoss:
+    """``SACLoss`` (v2, twin Q, learned temperature) on the environment's reward (``SRPO.wire(loss)``: the shaped one).
 
     The twin critics run one after the other (``deactivate_vmap=True``): on CPU a ``vmap``'d
     pair of small MLPs costs about twice two plain calls (batched matmuls), and the result is
@@ -53,7 +48,5 @@ def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any, *, shaped: 
     """
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=sac_cfg.alpha_init, loss_function="l2",
                    deactivate_vmap=True)
-    if shaped:
-        loss.set_keys(reward=SHAPED_REWARD_KEY)
     loss.make_value_estimator(gamma=sac_cfg.gamma)
     return loss

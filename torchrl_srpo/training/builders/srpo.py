@@ -1,16 +1,17 @@
-"""The SRPO shaping chains (self-reflection score + rank credit assignment) and their reference policy."""
+"""Off-policy SRPO scored by on-policy probes: its score, its replay-buffer shaping and its reference policy.
+
+The on-policy shaping is one object, :class:`~torchrl_srpo.SRPO` (``cfg.srpo.build(actor, gamma)``).
+"""
 from __future__ import annotations
 
 from typing import Any
 
 from torch import nn
-from torchrl.envs import Compose
-from torchrl.objectives.value import GAE
 
 from torchrl_srpo.modules.reference import ReferencePolicy
-from torchrl_srpo.transforms import AdvantageEstimate, ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
+from torchrl_srpo.transforms import ProbeScoreShaping, SelfReflectionScore
 
-__all__ = ["SHAPED_REWARD_KEY", "make_probe_srpo", "make_srpo"]
+__all__ = ["SHAPED_REWARD_KEY", "make_probe_srpo"]
 
 SHAPED_REWARD_KEY = "shaped_reward"
 """Where the shaping writes ``r + lambda g w`` (under ``"next"``), and the losses read it."""
@@ -42,43 +43,6 @@ def _credit_arguments(srpo_cfg: Any, reference: ReferencePolicy, gamma: float) -
         "lam_scale": reference if srpo_cfg.lam_units == "sigma" else None,
         "max_shaping": srpo_cfg.max_shaping,
     }
-
-
-def make_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float, *, critic: nn.Module | None = None,
-              gae_lambda: float = 0.95):
-    """The SRPO shaping chain and its reference policy, or ``(None, None)`` when disabled.
-
-    With ``srpo.proxy=advantage`` the chain starts with an :class:`AdvantageEstimate`: GAE of the
-    env reward under ``critic`` (required then), which the rank proxy reads.
-
-    ``J_ref`` is taken from the batch that made the reference (Algorithm 1); the reference's
-    optional evaluation rollouts (``ReferencePolicy(eval_env=...)``) are not used by the recipes.
-
-    Returns:
-        ``(shaping, reference)``: ``Compose(SelfReflectionScore, RankCreditAssignment)``,
-        which writes ``("next", "shaped_reward")``, and the :class:`ReferencePolicy`. The
-        chain's ``state_dict`` holds the running scales of ``srpo.max_shaping_advantage_multiple``
-        (checkpoint it); ``shaping[-1].observe_advantage(batch)`` after GAE feeds the running
-        ``|A|``.
-    """
-    if not srpo_cfg.enabled:
-        return None, None
-    reference = _make_reference(srpo_cfg, actor, gamma)
-    proxy = []
-    if srpo_cfg.proxy == "advantage":
-        if critic is None:
-            raise ValueError("srpo.proxy=advantage ranks steps by an advantage: make_srpo needs the critic")
-        proxy = [AdvantageEstimate(GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic))]
-    shaping = Compose(
-        *proxy,
-        _make_score(srpo_cfg, reference, gamma),
-        RankCreditAssignment(
-            **_credit_arguments(srpo_cfg, reference, gamma),
-            max_shaping_advantage_multiple=srpo_cfg.max_shaping_advantage_multiple,
-            advantage_scale_beta=srpo_cfg.advantage_scale_beta,
-        ).set_keys(shaped_reward=("next", SHAPED_REWARD_KEY)),
-    )
-    return shaping, reference
 
 
 def make_probe_srpo(srpo_cfg: Any, actor: nn.Module, gamma: float):
