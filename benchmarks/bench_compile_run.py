@@ -34,8 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def train(recipe: str, env: str, compile: bool, root: Path, name: str, overrides: list[str]) -> dict:
     """Trains one run as its own process; returns its wall time and last training return."""
-    script = ROOT / "recipes" / get_recipe(recipe).script
-    command = [sys.executable, str(script), f"recipe={recipe}", f"env.name={env}", f"compile={str(compile).lower()}",
+    command = [*get_recipe(recipe).argv(sys.executable), f"env.name={env}", f"compile={str(compile).lower()}",
                f"run.root={root}", f"run.name={name}", "run.progress=false", *overrides]
     subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
     summary = json.loads((root / name / "summary.json").read_text())

@@ -34,7 +34,7 @@ Usage::
     python benchmarks/bench_learning.py --methods sac_srpo sac_srpo_probe --seeds 0 1 2 3 4 \
         --max-frames 64000 --out benchmarks/results/learning_sac_probe.json   # SRPO's off-policy variants
 
-**SAC+SRPO** (``recipes/sac_srpo.py``'s loop and defaults, one iteration = 16 x 200 frames;
+**SAC+SRPO** (:mod:`torchrl_srpo.recipes.sac_srpo`'s loop and defaults, one iteration = 16 x 200 frames;
 ``sac`` is the same loop without SRPO):
 ``sac_srpo`` shapes each trajectory with its own score when it is written to the replay
 buffer; ``sac_srpo_probe`` (``srpo.probe_episodes=8``) scores the current policy by 8 on-policy
@@ -62,7 +62,6 @@ from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = ROOT / "recipes" / "configs"
 
 from torchrl_srpo.envs.acc.dynamics import ACCConfig  # noqa: E402
 from torchrl_srpo.eval.acc import ACCTestSuite  # noqa: E402
@@ -75,6 +74,7 @@ from torchrl_srpo.training.config import (  # noqa: E402
     to_dataclass,
 )
 from torchrl_srpo.training.probes import OnPolicyProbes  # noqa: E402
+from torchrl_srpo.training.registry import CONFIGS_DIR as CONFIGS  # noqa: E402
 
 METHODS = {"ppo": "PPO (ours)", "ppo_srpo": "PPO+SRPO (ours)", "sb3_ppo": "SB3 PPO",
            "sac": "SAC (ours, no SRPO)", "sac_srpo": "SAC+SRPO, write-time scores (ours)",
@@ -113,7 +113,7 @@ class Evaluator:
 
 
 def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluator, bar: tqdm) -> dict:
-    """PPO or PPO+SRPO built from the recipe's builders (the loop of ``recipes/ppo_srpo.py``) + evaluations."""
+    """PPO or PPO+SRPO built from the recipe's builders (the loop of :mod:`torchrl_srpo.recipes.ppo_srpo`) + evaluations."""
     defaults = CONFIGS / ("ppo_srpo.yaml" if method == "ppo_srpo" else "ppo.yaml")
     cfg = load_config(
         PPOTrainConfig, defaults, [f"seed={seed}", f"collector.total_frames={args.max_frames}", *args.override]
@@ -157,7 +157,7 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
 
 
 def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluator, bar: tqdm) -> dict:
-    """SAC+SRPO, write-time or probe scoring, built from the recipe's builders (the loop of ``recipes/sac_srpo.py``)."""
+    """SAC+SRPO, write-time or probe scoring, built from the recipe's builders (the loop of :mod:`torchrl_srpo.recipes.sac_srpo`)."""
     cfg = load_config(SACTrainConfig, CONFIGS / "sac_srpo.yaml",
                       [f"seed={seed}", f"collector.total_frames={args.max_frames}", *SAC_METHODS[method]])
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -180,7 +180,7 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
     replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
     loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
     target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # as recipes/sac_srpo.py
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # as torchrl_srpo.recipes.sac_srpo
     collector = builders.make_collector(
         env, actor, SimpleNamespace(total_frames=iterations * frames_per_batch, rollout_steps=None), cfg.env, cfg.device)
     curve, frames, probe_frames, iteration, best, reached = [], 0, 0, 0, -math.inf, False

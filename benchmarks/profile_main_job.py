@@ -1,4 +1,4 @@
-"""Where the main job's wall time goes: one run of ``recipes/ppo_srpo.py``, timed by phase.
+"""Where the main job's wall time goes: one run of ``python recipes/ppo_srpo.py`` (:mod:`torchrl_srpo.recipes.ppo_srpo`), timed by phase.
 
 Runs the recipe's ``main`` in this process with the given overrides and wraps the calls it
 makes (wall clock, ``time.perf_counter``), then prints one line per phase:
@@ -29,20 +29,17 @@ START = time.perf_counter()
 
 import argparse  # noqa: E402
 import functools  # noqa: E402
-import importlib.util  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, Callable  # noqa: E402
 
-RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "ppo_srpo.py"
+RECIPE = "torchrl_srpo.recipes.ppo_srpo"
 
 
 def _load_recipe() -> Any:
-    spec = importlib.util.spec_from_file_location("ppo_srpo_recipe", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module(RECIPE)
 
 
 def _timed(seconds: dict[str, float], name: str, fn: Callable) -> Callable:

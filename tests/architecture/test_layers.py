@@ -20,6 +20,7 @@ LAYERS: dict[str, set[str]] = {
     "eval": {"envs", "transforms", "modules"},
     "training": {"eval", "envs", "transforms", "modules"},
     "studies": {"training", "eval", "envs", "transforms", "modules"},
+    "recipes": {"studies", "training", "eval", "envs", "transforms", "modules"},
 }
 
 

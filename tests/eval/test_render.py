@@ -9,9 +9,9 @@ import pytest
 import torch
 from PIL import Image
 
-import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
+from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.envs.acc.dynamics import ACCConfig

@@ -1,7 +1,10 @@
-"""The built wheel is the whole package: installed outside the checkout, it runs the main job."""
+"""The built wheel is the whole package: installed outside the checkout, it runs the main job and a study.
+
+Nothing of the checkout is copied in: the recipes are modules of the package
+(``python -m torchrl_srpo.recipes.<name>``), and a study starts its runs the same way.
+"""
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 import sysconfig
@@ -14,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow
-def test_an_installed_wheel_runs_the_main_job(tmp_path):
+def test_an_installed_wheel_runs_the_main_job_and_a_study(tmp_path):
     dist = tmp_path / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(dist),
                     str(ROOT)], check=True, capture_output=True)
@@ -22,6 +25,8 @@ def test_an_installed_wheel_runs_the_main_job(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert "torchrl_srpo/training/configs/ppo_srpo.yaml" in names
     assert "torchrl_srpo/envs/highway/frame_kernel.cpp" in names
+    assert {f"torchrl_srpo/recipes/{name}.py" for name in ("ppo_srpo", "ppo", "sac_srpo", "sac", "rarl", "evaluate",
+                                                           "study", "study_report")} <= set(names)
 
     # a fresh venv that sees this environment's dependencies (torch, torchrl, ...) but not the checkout
     venv = tmp_path / "venv"
@@ -35,15 +40,30 @@ def test_an_installed_wheel_runs_the_main_job(tmp_path):
 
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    script = shutil.copy(ROOT / "recipes" / "ppo_srpo.py", elsewhere / "ppo_srpo.py")
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    where = subprocess.run([str(python), "-c", "import torchrl_srpo; print(torchrl_srpo.__file__)"], cwd=elsewhere,
-                           env=env, check=True, capture_output=True, text=True).stdout
+
+    def run(*argv, timeout=600):
+        return subprocess.run([str(python), *argv], cwd=elsewhere, env=env, capture_output=True, text=True,
+                              timeout=timeout)
+
+    where = run("-c", "import torchrl_srpo; print(torchrl_srpo.__file__)").stdout
     assert where.startswith(str(site)), where
-    result = subprocess.run(
-        [str(python), str(script), "env.num_envs=2", "collector.total_frames=400", "eval.episodes=2",
-         "eval.oracle_episodes=0", "run.progress=false", f"run.root={tmp_path / 'runs'}"],
-        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=600)
+
+    result = run("-m", "torchrl_srpo.recipes.ppo_srpo", "env.num_envs=2", "collector.total_frames=400",
+                 "eval.episodes=2", "eval.oracle_episodes=0", "run.progress=false", f"run.root={tmp_path / 'runs'}")
     assert result.returncode == 0, result.stderr[-2000:]
     assert "PPO+SRPO on acc: 400 frames, 1 iterations" in result.stdout
     assert len(list((tmp_path / "runs").glob("ppo_srpo-acc-seed0-*/checkpoint.pt"))) == 1
+
+    # a tiny study: each run is its own `python -m torchrl_srpo.recipes.<module>` process, then the
+    # evaluation and the report, all from the installed package
+    result = run("-m", "torchrl_srpo.recipes.study", "acc", f"root={tmp_path / 'studies'}", "seeds=0",
+                 "methods=srpo,ppo", "episodes=2", "oracle_episodes=0", "render_episodes=0", "report_reps=20",
+                 "env.num_envs=2", "env.acc.horizon=50", "collector.total_frames=200", "eval.episodes=2",
+                 "eval.oracle_episodes=0", "run.progress=false")
+    assert result.returncode == 0, result.stderr[-3000:]
+    study = tmp_path / "studies" / "acc"
+    for name in ("srpo-seed0/summary.json", "ppo-seed0/summary.json", "eval.csv", "report/report.md"):
+        assert (study / name).is_file(), name
+    assert "PPO+SRPO vs PPO" in (study / "report" / "report.md").read_text()
+    assert sorted(path.name for path in elsewhere.iterdir()) == []  # no script copied in, nothing left behind

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON
 
+from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.eval.acc import ACCTestSuite
@@ -224,8 +224,8 @@ def test_errors_name_the_file_before_any_work(runs, tmp_path):
 
 
 def test_sac_and_rarl_runs_are_rebuilt_by_their_builders(tmp_path):
-    import rarl
-    import sac_srpo
+    from torchrl_srpo.recipes import rarl
+    from torchrl_srpo.recipes import sac_srpo
 
     sac_srpo.main(["env.num_envs=4", "env.acc.horizon=50", "sac.batch_size=64", "sac.utd_ratio=0.05",
                    "sac.warmup_frames=100", "sac.hidden_sizes=[32,32]", "eval.episodes=2", "eval.oracle_episodes=0",
@@ -249,15 +249,11 @@ def test_command_line_error_is_one_line(tmp_path):
 
 @pytest.mark.parametrize("flag", ["--help", "-h"])
 def test_help_prints_the_usage_instead_of_reading_a_run_directory(flag, capsys):
-    import importlib
-
-    import study
-    import study_report
-
+    from torchrl_srpo.recipes import evaluate as evaluate_recipe, study, study_report
     from torchrl_srpo.training.run import run_cli
 
-    evaluate_script = importlib.import_module("evaluate")  # recipes/evaluate.py: its main lives in the library
-    for script, usage in ((evaluate_script, evaluate_script.__doc__), (study, None), (study_report, None),
+    # torchrl_srpo.recipes.evaluate: its main lives in the library, its usage in the recipe module
+    for script, usage in ((evaluate_recipe, evaluate_recipe.__doc__), (study, None), (study_report, None),
                           (ppo_srpo, None)):
         with pytest.raises(SystemExit) as stopped:
             run_cli(script.main, argv=[flag], usage=usage)
@@ -266,10 +262,14 @@ def test_help_prints_the_usage_instead_of_reading_a_run_directory(flag, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["evaluate.py", "ppo.py"])
-def test_help_on_the_command_line(script):
-    result = subprocess.run([sys.executable, str(ROOT / "recipes" / script), "--help"], capture_output=True,
-                            text=True, timeout=300)
+@pytest.mark.parametrize("name", ["evaluate", "ppo"])
+@pytest.mark.parametrize("form", ["shim", "module"])
+def test_help_on_the_command_line(name, form):
+    """``python recipes/<name>.py --help`` and ``python -m torchrl_srpo.recipes.<name> --help`` print the
+    recipe module's usage (ppo's own, not that of the module it runs)."""
+    command = [str(ROOT / "recipes" / f"{name}.py")] if form == "shim" else ["-m", f"torchrl_srpo.recipes.{name}"]
+    result = subprocess.run([sys.executable, *command, "--help"], capture_output=True, text=True, timeout=300,
+                            cwd=ROOT)
     assert result.returncode == 0 and result.stderr == ""
-    doc = (ROOT / "recipes" / script).read_text().split('"""')[1]
-    assert result.stdout.strip() == doc.strip()  # ppo.py's own usage, not that of the script it runs
+    doc = (ROOT / "torchrl_srpo" / "recipes" / f"{name}.py").read_text().split('"""')[1]
+    assert result.stdout.strip() == doc.strip()

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-import ppo_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
 from torchrl_srpo.training.run import read_checkpoint

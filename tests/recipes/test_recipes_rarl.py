@@ -8,9 +8,9 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 
-import rarl
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.recipes import rarl
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import ConfigError, RARLTrainConfig, load_config

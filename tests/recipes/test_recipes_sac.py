@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import torch
 
-import sac_srpo
 from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 
+from torchrl_srpo.recipes import sac_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import scipy.stats
-import study_report
 from rliable import metrics
 from statsmodels.stats.power import TTestIndPower
 
+from torchrl_srpo.recipes import study_report
 from torchrl_srpo.studies import statistics as st
 from torchrl_srpo.eval.acc import ACC_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS

@@ -5,8 +5,8 @@ import csv
 import json
 
 import pytest
-import study
 
+from torchrl_srpo.recipes import study
 from torchrl_srpo.training.config import ConfigError
 
 TINY = [

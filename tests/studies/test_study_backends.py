@@ -12,8 +12,9 @@ import threading
 import time
 
 import pytest
-import study
+from recipe_helpers import ROOT
 
+from torchrl_srpo.recipes import study
 from torchrl_srpo.studies import cell_process
 from torchrl_srpo.studies.cell_process import GridCell
 from torchrl_srpo.training.config import ConfigError
@@ -248,14 +249,14 @@ def test_a_killed_study_stops_its_recipes_and_a_rerun_continues(tmp_path, backen
     """SIGKILL of recipes/study.py: its recipe process stops (SIGTERM: a checkpoint at its safe point)
     instead of training on orphaned, and the same command, run at once, resumes the run."""
     grid = [a.replace("collector.total_frames=4000", "collector.total_frames=16000") for a in GRID]  # 80 iterations
-    argv = [sys.executable, str(cell_process.Path(study.__file__)), "acc", f"root={tmp_path}", *grid,
+    argv = [sys.executable, str(ROOT / "recipes" / "study.py"), "acc", f"root={tmp_path}", *grid,
             "methods=ppo", f"backend={backend}", "run.progress=false"]
     run_dir = tmp_path / "acc" / "ppo-seed0"
     first = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
     while not (run_dir / RunFiles.CHECKPOINT).is_file() and time.monotonic() < deadline:
         time.sleep(0.05)
-    recipes = _children(first.pid, "recipes/ppo_srpo.py")
+    recipes = _children(first.pid, "-m torchrl_srpo.recipes.ppo_srpo")
     assert len(recipes) == 1 and first.poll() is None, "the recipe did not start training"
     first.kill()
     first.wait()

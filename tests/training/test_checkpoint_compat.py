@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-import ppo_srpo
 from recipe_helpers import read_rows
+from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.run import read_checkpoint
 

@@ -156,7 +156,7 @@ def test_every_float_setting_of_every_recipe_refuses_inf_and_nan(schema):
 
 
 def test_an_infinite_learning_rate_stops_the_recipe_before_its_run_directory(tmp_path):
-    import ppo_srpo
+    from torchrl_srpo.recipes import ppo_srpo
 
     for override in ("ppo.lr=inf", "srpo.lam=inf"):
         with pytest.raises(ConfigError, match=rf"'{re.escape(override.split('=')[0])}' = inf"):
@@ -216,7 +216,7 @@ def test_a_non_finite_ray_resource_is_refused():
 def test_batched_highway_set_scenes_refuses_non_finite_states():
     import dataclasses
 
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway import BatchedHighwayEnv
 
     env = BatchedHighwayEnv(batch_size=4, seed=0, kernel="torch")
     env.reset()
@@ -231,7 +231,7 @@ def test_batched_highway_set_scenes_refuses_non_finite_states():
 
 
 def test_a_step_without_an_action_is_a_key_error_naming_it():
-    from torchrl_srpo.envs.highway_batched import BatchedHighwayEnv
+    from torchrl_srpo.envs.highway import BatchedHighwayEnv
 
     for env, name, shape in ((ACCEnv(ACCConfig(), batch_size=2, seed=0), "ACCEnv", "(2, 1)"),
                              (BatchedHighwayEnv(batch_size=2, seed=0), "BatchedHighwayEnv", "(2, 2)")):

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import torch
 
-import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON, read_rows
 
+from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.run import CheckpointError, RunDirectory, RunFiles, _atomic_write_bytes, read_checkpoint
@@ -101,9 +101,9 @@ def test_resume_of_a_run_killed_between_its_last_checkpoint_and_its_summary_fini
 
 
 def test_resume_from_another_recipe_script_is_refused(trained):
-    import rarl
+    from torchrl_srpo.recipes import rarl
 
-    with pytest.raises(ConfigError, match=r"is a 'ppo_srpo' run: resume it with python recipes/ppo_srpo.py"):
+    with pytest.raises(ConfigError, match=r"is a 'ppo_srpo' run: resume it with python -m torchrl_srpo.recipes.ppo_srpo"):
         rarl.main([f"resume={trained}"])
 
 
@@ -232,7 +232,7 @@ def test_a_signal_stops_at_the_next_iteration_with_a_checkpoint(tmp_path, signum
     assert "Traceback" not in stderr
     last = stderr.strip().splitlines()[-1]
     assert last.startswith(f"{signal.Signals(signum).name}: stopped at iteration")
-    assert last.endswith(f"resume with: python recipes/ppo_srpo.py resume={run_dir}")
+    assert last.endswith(f"resume with: python -m torchrl_srpo.recipes.ppo_srpo resume={run_dir}")
     saved = read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"]
     assert saved == len(read_rows(run_dir)) >= 3  # nothing logged is lost
     assert not list(run_dir.glob(".*.tmp"))
@@ -276,7 +276,7 @@ def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
     assert process.returncode == 130 and "Traceback" not in stderr, stderr
-    assert stderr.strip().splitlines()[-1].endswith(f"resume with: python recipes/ppo_srpo.py resume={run_dir}")
+    assert stderr.strip().splitlines()[-1].endswith(f"resume with: python -m torchrl_srpo.recipes.ppo_srpo resume={run_dir}")
     assert read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"] == len(read_rows(run_dir))
 
 
@@ -351,7 +351,7 @@ def test_a_full_disk_mid_training_is_one_line_and_the_run_resumes(tmp_path, monk
     assert stopped.value.code == (
         f"error: cannot write '{run_dir / ('.' + RunFiles.CHECKPOINT + '.tmp')}': no space left on the device; "
         f"free disk space, then resume from the checkpoint of iteration 1: "
-        f"python recipes/ppo_srpo.py resume={run_dir}")
+        f"python -m torchrl_srpo.recipes.ppo_srpo resume={run_dir}")
     assert read_checkpoint(run_dir / RunFiles.CHECKPOINT)["run_state"]["iteration"] == 1
     assert not list(run_dir.glob(".*.tmp")) and not (run_dir / RunFiles.SUMMARY).exists()
     monkeypatch.undo()

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import ast
+import importlib
+import importlib.util
 import subprocess
 import sys
 
@@ -9,8 +11,10 @@ import pytest
 from omegaconf import OmegaConf
 from recipe_helpers import ROOT
 
+RECIPES_DIR = ROOT / "torchrl_srpo" / "recipes"
+
 from torchrl_srpo.training.config import load_config
-from torchrl_srpo.training.registry import RECIPES, RECIPES_DIR, method_label
+from torchrl_srpo.training.registry import RECIPES, method_label
 from torchrl_srpo.studies.definitions import METHODS
 
 
@@ -26,9 +30,10 @@ def imported_modules(path) -> set[str]:
 
 
 @pytest.mark.parametrize("name", sorted(RECIPES))
-def test_every_recipe_has_its_script_defaults_and_label(name):
+def test_every_recipe_has_its_module_defaults_and_label(name):
     recipe = RECIPES[name]
-    assert recipe.script_path.is_file() and recipe.defaults.is_file()
+    assert importlib.util.find_spec(recipe.module_name) is not None and recipe.defaults.is_file()
+    assert callable(importlib.import_module(recipe.module_name).main)
     assert OmegaConf.load(recipe.defaults).recipe == name  # the YAML names its recipe
     cfg = load_config(recipe.schema, recipe.defaults)
     assert method_label(cfg).startswith(recipe.algorithm)
@@ -39,11 +44,27 @@ def test_study_methods_use_registered_recipes():
 
 
 def test_recipes_do_not_import_each_other():
-    """No recipe imports another: the study trains each recipe as its own process and scores the runs
-    with the library behind ``recipes/evaluate.py`` (:mod:`torchrl_srpo.studies.evaluation`)."""
-    scripts = {path.stem for path in RECIPES_DIR.glob("*.py")}
-    imports = {path.stem: imported_modules(path) & scripts for path in RECIPES_DIR.glob("*.py")}
-    assert imports == {name: set() for name in scripts}
+    """No recipe module imports another, but for a baseline command that runs the module the registry
+    names for it (``ppo`` -> ``ppo_srpo``): the study trains each recipe as its own process and scores
+    the runs with the library behind ``recipes/evaluate.py`` (:mod:`torchrl_srpo.studies.evaluation`)."""
+    modules = {path.stem for path in RECIPES_DIR.glob("*.py") if path.stem != "__init__"}
+    assert modules >= {recipe.module for recipe in RECIPES.values()}
+
+    def recipes_imported(path):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(alias.name.rpartition(".")[2] for alias in node.names
+                             if alias.name.startswith("torchrl_srpo.recipes."))
+            elif isinstance(node, ast.ImportFrom) and node.module == "torchrl_srpo.recipes":
+                names.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("torchrl_srpo.recipes."):
+                names.add(node.module.rpartition(".")[2])
+        return names & modules
+
+    imports = {name: recipes_imported(RECIPES_DIR / f"{name}.py") for name in modules}
+    allowed = {name: {RECIPES[name].module} - {name} if name in RECIPES else set() for name in modules}
+    assert imports == allowed
 
 
 @pytest.mark.slow
@@ -56,8 +77,10 @@ def test_eval_does_not_import_training():
 
 
 @pytest.mark.slow
-def test_baseline_commands_run_their_recipe():
-    result = subprocess.run([sys.executable, str(RECIPES_DIR / "ppo.py"), "print_config=true", "seed=4"],
+@pytest.mark.parametrize("form", ["shim", "module"])
+def test_baseline_commands_run_their_recipe(form):
+    command = [str(ROOT / "recipes" / "ppo.py")] if form == "shim" else ["-m", "torchrl_srpo.recipes.ppo"]
+    result = subprocess.run([sys.executable, *command, "print_config=true", "seed=4"], cwd=ROOT,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "recipe: ppo\n" in result.stdout and "seed: 4" in result.stdout and "enabled: false" in result.stdout

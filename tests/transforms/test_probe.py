@@ -9,10 +9,10 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 
-import sac_srpo
 from recipe_helpers import ROOT, TINY_COMMON, read_rows
 from test_transforms import flat_batch
 
+from torchrl_srpo.recipes import sac_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo import ACCEnv, ProbeScoreShaping, RankCreditAssignment, SelfReflectionScore
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, SACTrainConfig, load_config

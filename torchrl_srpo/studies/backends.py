@@ -2,9 +2,10 @@
 
 ``recipes/study.py`` trains one run per (method, seed), a cell of the study's grid
 (:class:`~torchrl_srpo.studies.cell_process.GridCell`). Every backend runs a cell as the
-recipe's script in its own process, so its env workers and torch threads end with it, an
-interrupted cell resumes from its checkpoint as a run started by hand does, and the run
-directories are the same whichever backend trained them:
+recipe module in its own process (``python -m torchrl_srpo.recipes.<module>``: a source checkout
+or an installed package), so its env workers and torch threads end with it, an interrupted cell
+resumes from its checkpoint as a run started by hand does, and the run directories are the same
+whichever backend trained them:
 
 =============  ==============================================================================
 ``backend``    the cells
@@ -407,7 +408,7 @@ def grid_cells(study: Any, plans: Sequence[Any], options: BackendOptions) -> lis
         recipe = RECIPES[study.methods[plan.method].recipe]
         cfg = load_config(recipe.schema, recipe.defaults, plan.argv) if plan.action == "train" else plan.config
         num_cpus, num_gpus = run_resources(cfg)
-        script = [sys.executable, str(recipe.script_path), f"recipe={recipe.name}"]
+        script = recipe.argv(sys.executable)  # python -m torchrl_srpo.recipes.<module>: a checkout or a wheel
         cells.append(GridCell(
             name=plan.run_dir.name,
             run_dir=str(plan.run_dir),

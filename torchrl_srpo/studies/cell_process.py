@@ -1,6 +1,6 @@
 """One cell of a study's grid as its own process: started, its output relayed, stopped at its safe point.
 
-A study trains one run per (method, seed), a *cell* of its grid, always as the recipe's script
+A study trains one run per (method, seed), a *cell* of its grid, always as the recipe module
 in its own process, whichever backend starts it (:mod:`~torchrl_srpo.studies.backends`).
 The command is chosen when the cell starts: a run that finished meanwhile is not run again,
 and one that saved a checkpoint since it was planned is resumed (a Ray task retried after a

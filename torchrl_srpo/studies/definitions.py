@@ -24,7 +24,7 @@ class MethodSpec:
     """One compared method: the recipe that trains it and its config overrides.
 
     Attributes:
-        recipe: a name in :data:`~torchrl_srpo.training.registry.RECIPES` (its script and defaults).
+        recipe: a name in :data:`~torchrl_srpo.training.registry.RECIPES` (its module and defaults).
         overrides: ``key=value`` changes on top of the recipe's defaults.
     """
 

@@ -84,6 +84,7 @@ __all__ = [
 
 EVAL_FILE = "eval.csv"  # recipes/evaluate.py's per-run rows, in the study folder
 STUDY_FILE = "study.json"  # recipes/study.py's record of how the study was run
+STUDY_COMMAND_WORDS = ("recipes/study.py", "torchrl_srpo.recipes.study")  # the study command, in study.json
 REPORT_FILE = "report.md"
 CURVES_FILE = "sample_efficiency.png"
 REFERENCE_METHOD = "PPO+SRPO"  # compared with every other method
@@ -253,8 +254,9 @@ def _default_reference(study_dir: Path, rows: Sequence[Mapping[str, Any]]) -> st
         commands = []
     for command in commands:
         words = command.split()
-        if "recipes/study.py" in words:
-            name = next((w for w in words[words.index("recipes/study.py") + 1:] if "=" not in w), None)
+        command_word = next((w for w in STUDY_COMMAND_WORDS if w in words), None)  # a checkout's or a package's
+        if command_word is not None:
+            name = next((w for w in words[words.index(command_word) + 1:] if "=" not in w), None)
             label = STUDIES[name].reference_label(rows) if name in STUDIES else None
             if label is not None:
                 return label

@@ -285,14 +285,14 @@ class TrainConfig:
 
 @dataclass
 class PPOTrainConfig(TrainConfig):
-    """Config of ``recipes/ppo_srpo.py`` and ``recipes/ppo.py``."""
+    """Config of :mod:`torchrl_srpo.recipes.ppo_srpo` (recipes ``ppo_srpo`` and ``ppo``)."""
 
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 @dataclass
 class SACTrainConfig(TrainConfig):
-    """Config of ``recipes/sac_srpo.py`` and ``recipes/sac.py``."""
+    """Config of :mod:`torchrl_srpo.recipes.sac_srpo` (recipes ``sac_srpo`` and ``sac``)."""
 
     recipe: str = "sac_srpo"
     sac: SACConfig = field(default_factory=SACConfig)
@@ -324,7 +324,7 @@ class RARLConfig:
 
 @dataclass
 class RARLTrainConfig(TrainConfig):
-    """Config of ``recipes/rarl.py`` (SRPO off by default: RARL is a baseline)."""
+    """Config of :mod:`torchrl_srpo.recipes.rarl` (SRPO off by default: RARL is a baseline)."""
 
     recipe: str = "rarl"
     ppo: PPOConfig = field(default_factory=PPOConfig)

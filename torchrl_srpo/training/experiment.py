@@ -202,15 +202,15 @@ class Experiment:
     def from_command_line(cls, argv: Sequence[str], recipe: str) -> Experiment | None:
         """Parses a recipe's command line and opens (or resumes) its run directory.
 
-        ``recipe=<name>`` picks another recipe trained by the same script (e.g. ``recipe=ppo``
-        for ``recipes/ppo_srpo.py``: its YAML defaults). ``resume=<run dir>`` continues that
+        ``recipe=<name>`` picks another recipe trained by the same module (e.g. ``recipe=ppo``
+        for :mod:`torchrl_srpo.recipes.ppo_srpo`: its YAML defaults). ``resume=<run dir>`` continues that
         run from its last intact checkpoint: the saved config is used, overrides of
         :data:`RESUMABLE_KEYS` apply (e.g. a larger ``collector.total_frames``) and any other
         change is refused before anything is written.
 
         Args:
             argv: ``key=value`` overrides.
-            recipe: the script's own recipe (its default).
+            recipe: the recipe module's own recipe (its default).
 
         Returns:
             The experiment, or ``None`` when ``print_config=true`` (the resolved config was
@@ -223,9 +223,9 @@ class Experiment:
         argv = list(argv)
         own = get_recipe(recipe)
         spec = get_recipe(_argv_value(argv, "recipe") or recipe, where="config key 'recipe' =")
-        if spec.script != own.script:
-            raise ConfigError(f"config key 'recipe' = {spec.name!r}: trained by recipes/{spec.script}, "
-                              f"not recipes/{own.script}")
+        if spec.module != own.module:
+            raise ConfigError(f"config key 'recipe' = {spec.name!r}: trained by {spec.command}, "
+                              f"not {own.command}")
         resume = _argv_value(argv, "resume")
         if resume:
             return cls._resume(Path(resume), [item for item in argv if not item.startswith("resume=")], own)
@@ -247,9 +247,9 @@ class Experiment:
     @classmethod
     def _resume(cls, path: Path, overrides: list[str], own: Recipe) -> Experiment | None:
         spec, cfg, changes = resume_config(path, overrides)
-        if spec.script != own.script:
+        if spec.module != own.module:
             raise ConfigError(f"resume: '{path}' is a '{spec.name}' run: resume it with "
-                              f"python recipes/{spec.script} resume={path}")
+                              f"{spec.command} resume={path}")
         if cfg.print_config:
             print(OmegaConf.to_yaml(cfg))
             return None
@@ -386,7 +386,7 @@ class Experiment:
     @property
     def resume_command(self) -> str:
         """The command that continues this run (printed when a signal stops it)."""
-        return f"python recipes/{self.recipe.script} resume={self.run.path}"
+        return f"{self.recipe.command} resume={self.run.path}"
 
     # ------------------------------------------------------------------ signals and exit
     def _on_signal(self, signum: int, frame: Any) -> None:

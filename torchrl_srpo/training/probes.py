@@ -1,6 +1,6 @@
 """Short on-policy probe rollouts that score the current policy for off-policy SRPO (paper note ii).
 
-Used by ``recipes/sac_srpo.py`` with ``srpo.probe_episodes > 0``; a loop of one's own needs
+Used by :mod:`torchrl_srpo.recipes.sac_srpo` with ``srpo.probe_episodes > 0``; a loop of one's own needs
 only the three calls of :meth:`OnPolicyProbes.__call__` (see docs/training.md).
 """
 from __future__ import annotations

@@ -1,29 +1,31 @@
 """The recipe registry: every recipe once, read by training, checkpoints, evaluation, studies and reports.
 
 A recipe is a named training setup: its config schema, its YAML defaults
-(``torchrl_srpo/training/configs/<name>.yaml``), the script under ``recipes/`` that trains it, the base
-algorithm it is reported as, and how its policy is rebuilt from a run directory. Adding a
-recipe touches :data:`RECIPES`, its config dataclass and its YAML file (and a script, for a
-new algorithm)::
+(``torchrl_srpo/training/configs/<name>.yaml``), the module under :mod:`torchrl_srpo.recipes` that
+trains it, the base algorithm it is reported as, and how its policy is rebuilt from a run
+directory. Adding a recipe touches :data:`RECIPES`, its config dataclass and its YAML file (and a
+module, for a new algorithm)::
 
-    python recipes/ppo_srpo.py                # recipe ppo_srpo
-    python recipes/ppo_srpo.py recipe=ppo     # recipe ppo: same script, torchrl_srpo/training/configs/ppo.yaml
+    python recipes/ppo_srpo.py                # recipe ppo_srpo (= python -m torchrl_srpo.recipes.ppo_srpo)
+    python recipes/ppo_srpo.py recipe=ppo     # recipe ppo: same module, torchrl_srpo/training/configs/ppo.yaml
     python recipes/ppo.py                     # the same, as its own command
 
+The registry names modules, not files: a study starts a recipe as ``python -m <module>``, which
+an installed package runs as well as a checkout, and nothing below :mod:`torchrl_srpo.recipes`
+imports one.
+
 =============  ====================  ===============  =========  =====================================
-recipe         config schema         script           algorithm  actor (state name in the checkpoint)
+recipe         config schema         module           algorithm  actor (state name in the checkpoint)
 =============  ====================  ===============  =========  =====================================
-``ppo_srpo``   ``PPOTrainConfig``    ``ppo_srpo.py``  PPO        ``make_ppo_actor_critic`` (``actor``)
-``ppo``        ``PPOTrainConfig``    ``ppo_srpo.py``  PPO        ``make_ppo_actor_critic`` (``actor``)
-``sac_srpo``   ``SACTrainConfig``    ``sac_srpo.py``  SAC        ``make_sac_actor_critic`` (``actor``)
-``sac``        ``SACTrainConfig``    ``sac_srpo.py``  SAC        ``make_sac_actor_critic`` (``actor``)
-``rarl``       ``RARLTrainConfig``   ``rarl.py``      RARL       the protagonist (``actor``)
+``ppo_srpo``   ``PPOTrainConfig``    ``ppo_srpo``     PPO        ``make_ppo_actor_critic`` (``actor``)
+``ppo``        ``PPOTrainConfig``    ``ppo_srpo``     PPO        ``make_ppo_actor_critic`` (``actor``)
+``sac_srpo``   ``SACTrainConfig``    ``sac_srpo``     SAC        ``make_sac_actor_critic`` (``actor``)
+``sac``        ``SACTrainConfig``    ``sac_srpo``     SAC        ``make_sac_actor_critic`` (``actor``)
+``rarl``       ``RARLTrainConfig``   ``rarl``         RARL       the protagonist (``actor``)
 =============  ====================  ===============  =========  =====================================
 """
 from __future__ import annotations
 
-import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -42,10 +44,10 @@ from torchrl_srpo.training.config import (
     load_config,
 )
 
-__all__ = ["CONFIGS_DIR", "RECIPES", "RECIPES_DIR", "Recipe", "exec_recipe", "get_recipe", "method_label", "read_run_config"]
+__all__ = ["CONFIGS_DIR", "RECIPES", "RECIPES_PACKAGE", "Recipe", "get_recipe", "method_label", "read_run_config"]
 
-RECIPES_DIR = Path(__file__).resolve().parents[2] / "recipes"
-"""The recipe scripts (``recipes/*.py`` of a source checkout)."""
+RECIPES_PACKAGE = "torchrl_srpo.recipes"
+"""The package of the recipe modules (``python -m torchrl_srpo.recipes.<module>``)."""
 
 CONFIGS_DIR = Path(__file__).resolve().with_name("configs")
 """The recipes' YAML defaults, shipped inside the package (``torchrl_srpo/training/configs/``)."""
@@ -66,7 +68,7 @@ class Recipe:
     Attributes:
         name: the ``recipe`` value of its configs.
         schema: its config dataclass.
-        script: the file under ``recipes/`` that trains it.
+        module: the module under :data:`RECIPES_PACKAGE` that trains it (``"ppo_srpo"``).
         algorithm: the base algorithm, as the paper names it (``method_label`` adds ``+SRPO``).
         build_actor: ``(env, cfg) -> actor``: the policy network, for loading a checkpoint.
         actor_state: the actor's name in a checkpoint's ``state``.
@@ -74,7 +76,7 @@ class Recipe:
 
     name: str
     schema: type
-    script: str
+    module: str
     algorithm: str
     build_actor: Callable[[Any, Any], nn.Module]
     actor_state: str = "actor"
@@ -95,18 +97,29 @@ class Recipe:
         return [self.defaults, *dict.fromkeys(path for path in files if path.is_file())]
 
     @property
-    def script_path(self) -> Path:
-        return RECIPES_DIR / self.script
+    def module_name(self) -> str:
+        """The module's full name, ``torchrl_srpo.recipes.<module>``."""
+        return f"{RECIPES_PACKAGE}.{self.module}"
+
+    @property
+    def command(self) -> str:
+        """The command that runs it, wherever the package is installed: ``python -m <module_name>``."""
+        return f"python -m {self.module_name}"
+
+    def argv(self, python: str) -> list[str]:
+        """The argument vector that trains it in a process of its own with interpreter ``python``
+        (``recipe=<name>`` first, so that a shared module trains this recipe)."""
+        return [python, "-m", self.module_name, f"recipe={self.name}"]
 
 
 RECIPES: dict[str, Recipe] = {
     recipe.name: recipe
     for recipe in (
-        Recipe("ppo_srpo", PPOTrainConfig, "ppo_srpo.py", "PPO", _ppo_actor),
-        Recipe("ppo", PPOTrainConfig, "ppo_srpo.py", "PPO", _ppo_actor),
-        Recipe("sac_srpo", SACTrainConfig, "sac_srpo.py", "SAC", _sac_actor),
-        Recipe("sac", SACTrainConfig, "sac_srpo.py", "SAC", _sac_actor),
-        Recipe("rarl", RARLTrainConfig, "rarl.py", "RARL", _ppo_actor),
+        Recipe("ppo_srpo", PPOTrainConfig, "ppo_srpo", "PPO", _ppo_actor),
+        Recipe("ppo", PPOTrainConfig, "ppo_srpo", "PPO", _ppo_actor),
+        Recipe("sac_srpo", SACTrainConfig, "sac_srpo", "SAC", _sac_actor),
+        Recipe("sac", SACTrainConfig, "sac_srpo", "SAC", _sac_actor),
+        Recipe("rarl", RARLTrainConfig, "rarl", "RARL", _ppo_actor),
     )
 }
 """Recipe name -> :class:`Recipe`."""
@@ -119,8 +132,8 @@ def get_recipe(name: Any, where: str = "recipe") -> Recipe:
         ConfigError: an unknown name, naming ``where`` it came from and the known recipes.
 
     Examples:
-        >>> get_recipe("ppo").script
-        'ppo_srpo.py'
+        >>> get_recipe("ppo").command
+        'python -m torchrl_srpo.recipes.ppo_srpo'
         >>> get_recipe("dqn")
         Traceback (most recent call last):
         ...
@@ -187,16 +200,3 @@ def read_run_config(run_dir: str | Path) -> Any:
     spec = get_recipe(recipe, where=f"config file '{config_path}': recipe")
     return load_config(spec.schema, config_path, check_device=False)
 
-
-def exec_recipe(name: str, argv: list[str] | None = None) -> None:
-    """Replaces this process by the script that trains recipe ``name`` (``recipe=<name>`` first).
-
-    ``recipes/ppo.py`` is ``exec_recipe("ppo")``: ``python recipes/ppo_srpo.py recipe=ppo ...``.
-    ``-h`` / ``--help`` prints the calling script's docstring instead, and exits 0.
-    """
-    script = get_recipe(name).script_path
-    args = sys.argv[1:] if argv is None else argv
-    if any(word in ("-h", "--help") for word in args):
-        print((getattr(sys.modules.get("__main__"), "__doc__", None) or f"recipe {name}").strip())
-        sys.exit(0)
-    os.execv(sys.executable, [sys.executable, str(script), f"recipe={name}", *args])

@@ -5,7 +5,7 @@
 :mod:`~.losses` (``ClipPPOLoss``, ``SACLoss``), :mod:`~.collectors` (collector, replay buffer),
 :mod:`~.rarl` (the players' keys and turns). The update steps live in
 :mod:`torchrl_srpo.training.updates`. A recipe reads top to bottom like its algorithm (see
-``recipes/ppo_srpo.py``).
+:mod:`torchrl_srpo.recipes.ppo_srpo`).
 """
 from __future__ import annotations
 
