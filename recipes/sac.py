@@ -1,0 +1,8 @@
+"""``python recipes/sac.py [...]`` = ``python -m torchrl_srpo.recipes.sac [...]`` (``--help``: its usage)."""
+from __future__ import annotations
+
+from torchrl_srpo.recipes import sac as recipe
+from torchrl_srpo.training.run import run_cli
+
+if __name__ == "__main__":
+    run_cli(recipe.main, usage=recipe.__doc__)
