@@ -1,54 +1,8 @@
-"""Evaluates trained checkpoints on the paper's test conditions, one column per method.
-
-    python recipes/evaluate.py runs/<run dir>                       # one run
-    python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
-    python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
-    python recipes/evaluate.py runs/<run dir> render_episodes=2      # + what the policy does, drawn
-
-ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
-environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the
-nominal and the adversarial test env with the Table I violation metrics. The policy is
-deterministic and every run is scored on the same scenarios (``seed=``), so columns are
-comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
-``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
-``oracle_episodes`` scenarios per condition. Highway returns likewise as a fraction of the
-planner's (:mod:`torchrl_srpo.envs.highway.planner`, 0 = random, 1 = planner; the lane-keeping
-IDM controller's return is printed beside them), on
-``planner_episodes`` scenarios per env (initial scenes and adversarial noise fixed, run on the
-batched simulator, which is step-exact with highway-env), under the run's reward (raw or
-``env.highway.reward.normalize``); NaN (``-`` in the table) where the planner does not beat
-the random policy.
-
-Runs are grouped by method (``PPO+SRPO``, ``PPO``, ``PPO+traj. shaping``, ``SAC``, ...): with
-several runs (seeds) of a method a cell is the mean ± std over runs of their mean; with one
-run, ± the std over episodes. ``out`` gets one row per run and condition, and
-``<out>_summary.csv`` the table.
-
-Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
-``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
-planner), ``seed`` (10000, of the evaluation
-scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
-``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``),
-``workers`` (1: highway-env episodes of that many runs at once, one process each),
-``planner_only`` (false; true: rewrite only the planner columns of the runs' rows already in
-``out``, e.g. after a change to the planner, without stepping highway-env again).
-
-highway-env steps one scene at a time, so highway evaluation is the slow part (about a minute
-per run for 50 + 50 episodes): each finished (run, env) is kept in ``<out>_progress.jsonl``,
-keyed by the policy's weights and the settings, and the same command run again after an
-interruption evaluates only what is missing.
-
-``render_episodes=N`` draws the first N evaluation episodes of every run into
-``<run dir>/episodes/``: on ACC one PNG per condition and episode, the policy beside the
-oracle on the same scenario (gap, speeds, acceleration, reward terms); on highway one clip per
-env (nominal and adversarial) and episode, highway-env's top-down view at the simulation
-frequency, named by the episode's return and Table I metrics. MP4 needs ``imageio-ffmpeg``
-(``pip install 'torchrl-srpo[video]'``); ``video_format=gif`` needs only Pillow.
-"""
+"""``python recipes/evaluate.py [...]`` = ``python -m torchrl_srpo.recipes.evaluate [...]`` (``--help``: its usage)."""
 from __future__ import annotations
 
-from torchrl_srpo.studies.evaluation import main
+from torchrl_srpo.recipes import evaluate as recipe
 from torchrl_srpo.training.run import run_cli
 
 if __name__ == "__main__":
-    run_cli(main, usage=__doc__)
+    run_cli(recipe.main, usage=recipe.__doc__)

@@ -1,13 +1,8 @@
-"""PPO baseline: the PPO+SRPO recipe with the SRPO shaping switched off (same script, same loop).
-
-    python recipes/ppo.py [key=value ...]      # = python recipes/ppo_srpo.py recipe=ppo [key=value ...]
-
-Its defaults are ``torchrl_srpo/training/configs/ppo.yaml``; the recipe registry
-(``torchrl_srpo/training/recipes.py``) maps ``ppo`` to the script that trains it.
-"""
+"""``python recipes/ppo.py [...]`` = ``python -m torchrl_srpo.recipes.ppo [...]`` (``--help``: its usage)."""
 from __future__ import annotations
 
-from torchrl_srpo.training.registry import exec_recipe
+from torchrl_srpo.recipes import ppo as recipe
+from torchrl_srpo.training.run import run_cli
 
 if __name__ == "__main__":
-    exec_recipe("ppo")
+    run_cli(recipe.main, usage=recipe.__doc__)
