@@ -15,9 +15,11 @@ def test_readme_ppo_example_runs():
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     namespace: dict = {}
     exec(compile(code, "README.md", "exec"), namespace)
-    data, reference = namespace["data"], namespace["reference"]
-    assert ("next", "shaped_reward") in data.keys(True)
-    assert reference.initialized and int(reference.num_steps) == 3
+    data, srpo = namespace["data"], namespace["srpo"]
+    assert ("next", "shaped_reward") in data.keys(True) and data["srpo_valid"].float().mean() > 0.5
+    assert srpo.reference.initialized and int(srpo.reference.num_steps) == 3
+    assert namespace["loss"].value_estimator.tensor_keys.reward == "shaped_reward"
+    assert srpo.shaping_scale["advantage"] > 0
 
 
 def _block_after(marker: str) -> str:
@@ -30,7 +32,7 @@ def _ppo_pieces():
     from torchrl.collectors import Collector
     from torchrl.envs import Compose, ExplorationType, InitTracker, TransformedEnv, set_exploration_type
 
-    from torchrl_srpo import ACCConfig, ACCEnv, RankCreditAssignment, ReferencePolicy, SelfReflectionScore
+    from torchrl_srpo import SRPO, ACCConfig, ACCEnv, RankCreditAssignment, ReferencePolicy, SelfReflectionScore
     from torchrl_srpo.training import builders
     from torchrl_srpo.training.config import PPOConfig
 
@@ -38,7 +40,7 @@ def _ppo_pieces():
     env = TransformedEnv(ACCEnv(ACCConfig(horizon=40), batch_size=4, seed=0), InitTracker())
     actor, critic = builders.make_ppo_actor_critic(env, PPOConfig(hidden_sizes=[16]))
     collector = Collector(env, actor, frames_per_batch=160, total_frames=320, reset_at_each_iter=True)
-    return dict(torch=torch, env=env, actor=actor, critic=critic, collector=collector, Compose=Compose,
+    return dict(torch=torch, env=env, actor=actor, critic=critic, collector=collector, Compose=Compose, SRPO=SRPO,
                 RankCreditAssignment=RankCreditAssignment, SelfReflectionScore=SelfReflectionScore,
                 ReferencePolicy=ReferencePolicy, reference=ReferencePolicy(actor), builders=builders,
                 ExplorationType=ExplorationType, set_exploration_type=set_exploration_type,
@@ -49,10 +51,10 @@ def test_readme_advantage_relative_clip_example_runs():
     from torchrl_srpo.training.config import PPOConfig
 
     namespace = _ppo_pieces()
-    namespace["loss"] = namespace["builders"].make_ppo_loss(namespace["actor"], namespace["critic"],
-                                                            PPOConfig(), shaped=True)
+    namespace["loss"] = namespace["builders"].make_ppo_loss(namespace["actor"], namespace["critic"], PPOConfig())
     exec(compile(_block_after("**Advantage-relative clipping**"), "docs/training.md", "exec"), namespace)
-    credit, data = namespace["credit"], namespace["data"]
+    credit, data = namespace["srpo"].credit, namespace["data"]
+    assert namespace["loss"].tensor_keys.reward == "shaped_reward"
     assert int(credit.advantage_scale_count) == 2 and "advantage" in data.keys()
     shaping = (data["next", "shaped_reward"] - data["next", "reward"]).abs()
     assert shaping.max() <= 0.5 * float(credit.advantage_scale) / 0.9 + 1e-6  # clipped to the batch-1 |A|

@@ -55,7 +55,7 @@ def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeyp
 
     capture("ppo", builders.make_ppo_actor_critic)
     capture("adversary", builders.make_adversary_actor_critic)
-    real_update = updates.ppo_update
+    real_update = updates.ppo_epochs
     turns = []
 
     def recording_update(loss, optimizer, data, ppo_cfg):
@@ -66,7 +66,7 @@ def test_players_alternate_and_only_the_player_on_turn_changes(tmp_path, monkeyp
         turns.append((trained, changed))
         return stats
 
-    monkeypatch.setattr(updates, "ppo_update", recording_update)
+    monkeypatch.setattr(updates, "ppo_epochs", recording_update)
     rarl.main(TINY + ["rarl.protagonist_iterations=2", "rarl.adversary_iterations=1", "collector.total_frames=800",
                       f"run.root={tmp_path}", "run.name=alternation"])
     assert [trained for trained, _ in turns] == ["ppo", "ppo", "adversary", "ppo"]

@@ -12,7 +12,7 @@ from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
 from torchrl_srpo.recipes import sac_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
 from torchrl_srpo.training import builders
-from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config
+from torchrl_srpo.training.config import ConfigError, SACTrainConfig, load_config, to_dataclass
 from torchrl_srpo.training.run import read_checkpoint
 
 TINY = TINY_COMMON + [
@@ -37,7 +37,9 @@ def test_sac_srpo_smoke(tmp_path):
     assert saved["frames"] == 600 and saved["method"] == "SAC+SRPO"
     assert "normalized" in summary["final_eval"]
     checkpoint = read_checkpoint(run_dir / "checkpoint.pt")
-    assert set(checkpoint["state"]) == {"actor", "loss", "optimizer", "replay_buffer", "reference"}
+    assert set(checkpoint["state"]) == {"actor", "loss", "optimizer", "replay_buffer"}
+    srpo_state = checkpoint["state"]["replay_buffer"]["_transforms"]  # SRPO lives in the buffer, saved with it
+    assert bool(srpo_state["transforms.0.reference._initialized"]) and "transforms.0.credit.reward_scale" in srpo_state
     assert checkpoint["state"]["replay_buffer"]["_storage"]["_len"] == 600  # the buffer is checkpointed
 
 
@@ -54,9 +56,10 @@ def _tiny_sac_pieces(lam: float):
     cfg = load_config(SACTrainConfig, CONFIGS_DIR / "sac_srpo.yaml", TINY + [f"srpo.lam={lam}"])
     env = builders.make_env(cfg.env, seed=0)
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac)
-    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
-    replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)
-    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=True)
+    srpo = to_dataclass(cfg.srpo).build(actor, cfg.sac.gamma)
+    reference = srpo.reference
+    replay_buffer = builders.make_replay_buffer(cfg.sac, srpo)
+    loss = srpo.wire(builders.make_sac_loss(actor, qvalue, cfg.sac))
     collector = builders.make_collector(env, actor, cfg.collector, cfg.env, "cpu")
     return cfg, env, reference, replay_buffer, loss, collector
 

@@ -51,14 +51,18 @@ def make_loss(name: str, env):
     if name in ON_POLICY:
         actor, critic = builders.make_ppo_actor_critic(env, PPOConfig(**small))
         if name == "ppo":
-            return builders.make_ppo_loss(actor, critic, PPOConfig(**small), shaped=True), actor
+            loss = builders.make_ppo_loss(actor, critic, PPOConfig(**small))
+            loss.set_keys(reward="shaped_reward")
+            return loss, actor
         loss = A2CLoss(actor, critic, entropy_coeff=1e-3)
         loss.set_keys(reward="shaped_reward")
         loss.make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
         return loss, actor
     if name == "sac":
         actor, qvalue = builders.make_sac_actor_critic(env, SACConfig(**small))
-        return builders.make_sac_loss(actor, qvalue, SACConfig(gamma=GAMMA, **small), shaped=True), actor
+        loss = builders.make_sac_loss(actor, qvalue, SACConfig(gamma=GAMMA, **small))
+        loss.set_keys(reward="shaped_reward")
+        return loss, actor
     actor, qvalue = make_td3_actor_critic(env)
     loss = TD3Loss(actor, qvalue, action_spec=env.action_spec_unbatched)
     loss.set_keys(reward="shaped_reward")

@@ -22,6 +22,21 @@ def _batch(actor, num_envs: int = 4, steps: int = 25):
         return env, env.rollout(steps, actor, break_when_any_done=False)
 
 
+def with_advantage(loss, data):
+    with torch.no_grad():
+        loss.value_estimator(data)
+    return data
+
+
+def test_ppo_epochs_needs_the_advantage_first():
+    env = TransformedEnv(ACCEnv(batch_size=2, seed=0), InitTracker())
+    actor, critic = builders.make_ppo_actor_critic(env, PPO_CFG)
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG)
+    _, data = _batch(actor)
+    with pytest.raises(KeyError, match="compute it first"):
+        builders.ppo_epochs(loss, torch.optim.Adam(loss.parameters()), data, PPO_CFG)
+
+
 def _reference_ppo_update(loss, optimizer, data, cfg) -> dict[str, float]:
     """The straightforward update: one TensorDict gather per minibatch, a host sync per term."""
     with torch.no_grad():
@@ -44,7 +59,7 @@ def _reference_ppo_update(loss, optimizer, data, cfg) -> dict[str, float]:
 
 
 @pytest.mark.parametrize("fused", [False, True])
-def test_ppo_update_matches_the_minibatch_loop_it_replaces(fused):
+def test_ppo_epochs_match_the_minibatch_loop_they_replace(fused):
     """Same minibatches, same steps: parameters and logged means agree with the per-step-sync loop."""
     torch.manual_seed(0)
     env = TransformedEnv(ACCEnv(batch_size=4, seed=0), InitTracker())
@@ -52,7 +67,7 @@ def test_ppo_update_matches_the_minibatch_loop_it_replaces(fused):
     _, data = _batch(actor)
     ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
 
-    loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG)
     assert not loss.functional
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3, fused=fused)
     reference = ClipPPOLoss(ref_actor, ref_critic, clip_epsilon=PPO_CFG.clip_epsilon, entropy_coeff=PPO_CFG.entropy_coef,
@@ -61,7 +76,7 @@ def test_ppo_update_matches_the_minibatch_loop_it_replaces(fused):
     ref_optimizer = torch.optim.Adam(reference.parameters(), lr=1e-3)
 
     torch.manual_seed(1)
-    stats = builders.ppo_update(loss, optimizer, data.clone(), PPO_CFG)
+    stats = builders.ppo_epochs(loss, optimizer, with_advantage(loss, data.clone()), PPO_CFG)
     torch.manual_seed(1)
     expected = _reference_ppo_update(reference, ref_optimizer, data.clone(), PPO_CFG)
 
@@ -73,26 +88,27 @@ def test_ppo_update_matches_the_minibatch_loop_it_replaces(fused):
     for key, value in expected.items():
         assert stats[key] == pytest.approx(value, rel=1e-3, abs=1e-5), key
     before = copy.deepcopy(actor.module[0].module[0][0].weight)
-    builders.ppo_update(loss, optimizer, data.clone(), PPO_CFG)
+    builders.ppo_epochs(loss, optimizer, with_advantage(loss, data.clone()), PPO_CFG)
     assert not torch.equal(before, actor.module[0].module[0][0].weight)  # the update moves the policy
 
 
 def test_ppo_minibatches_hold_only_what_the_loss_reads():
     env = TransformedEnv(ACCEnv(batch_size=2, seed=0), InitTracker())
     actor, critic = builders.make_ppo_actor_critic(env, PPO_CFG)
-    loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=True)
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG)
+    loss.set_keys(reward="shaped_reward")
     keys = builders.ppo_minibatch_keys(loss)
     assert set(keys) == {"observation", "action", "action_log_prob", "advantage", "value_target"}
     clipped = ClipPPOLoss(actor, critic, clip_value=0.2, functional=False)  # reads the old value too
     assert "state_value" in builders.ppo_minibatch_keys(clipped)
 
 
-def test_ppo_update_reads_one_host_value_per_term(monkeypatch):
+def test_ppo_epochs_read_one_host_value_per_term(monkeypatch):
     """The loss terms come back to the host once per update, not once per step."""
     env = TransformedEnv(ACCEnv(batch_size=4, seed=0), InitTracker())
     actor, critic = builders.make_ppo_actor_critic(env, PPO_CFG)
     _, data = _batch(actor)
-    loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG)
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
     calls = {"__float__": 0, "tolist": 0}
     for name in calls:
@@ -103,7 +119,8 @@ def test_ppo_update_reads_one_host_value_per_term(monkeypatch):
             return _original(self, *args, **kwargs)
 
         monkeypatch.setattr(torch.Tensor, name, counting)
-    builders.ppo_update(loss, optimizer, data, PPO_CFG)
+    data = with_advantage(loss, data)
+    builders.ppo_epochs(loss, optimizer, data, PPO_CFG)
     steps = PPO_CFG.epochs * (data.numel() // PPO_CFG.minibatch_size)
     # one tolist() of the stacked terms, one of the advantage's mean and mean |.| (was 6 floats a step)
     assert steps >= 9 and calls["tolist"] == 2 and calls["__float__"] == 0
@@ -117,7 +134,7 @@ def test_sac_loss_without_vmap_is_the_vmapped_loss():
     actor, qvalue = builders.make_sac_actor_critic(env, cfg)
     _, data = _batch(actor)
     data = data.reshape(-1)
-    ours = builders.make_sac_loss(actor, qvalue, cfg, shaped=False)
+    ours = builders.make_sac_loss(actor, qvalue, cfg)
     vmapped = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=cfg.alpha_init, loss_function="l2")
     vmapped.make_value_estimator(gamma=cfg.gamma)
     vmapped.load_state_dict(ours.state_dict())
@@ -181,8 +198,8 @@ def test_plain_torch_ppo_baseline_computes_our_loss_terms():
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # sampled actions, as a collector's
         data = env.rollout(25, actor, break_when_any_done=False)
         actor.module[0].module[0][-1].bias.add_(0.3)  # a policy that moved since: ratios != 1, some clipped
-    loss = builders.make_ppo_loss(actor, critic, PPO_CFG, shaped=False)
-    updates._estimate_advantage(loss, data)
+    loss = builders.make_ppo_loss(actor, critic, PPO_CFG)
+    with_advantage(loss, data)
     minibatch = data.reshape(-1)[:64]
     plain = bench.PlainPPO(actor, critic, data, PPO_CFG)
 

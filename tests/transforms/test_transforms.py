@@ -260,16 +260,24 @@ def test_inside_compose_and_replay_buffer_write_time():
     )
     torch.testing.assert_close(chain(flat_batch(trajs))["srpo_weight"], expected["srpo_weight"])
 
+    # Reward2GoTransform's direction: the write pass (inverse) shapes; torchrl runs the inverse
+    # passes of a buffer's transforms last to first, so the credit is appended before the score
     rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=6)
-    rb.append_transform(
-        Compose(SelfReflectionScore(reference_stub(1.0, 1.0), gamma=GAMMA), RankCreditAssignment(lam=1.0)),
-        invert=True,
-    )
+    rb.append_transform(RankCreditAssignment(lam=1.0))
+    rb.append_transform(SelfReflectionScore(reference_stub(1.0, 1.0), gamma=GAMMA))
     rb.extend(flat_batch(trajs))
     stored = rb[:]
     torch.testing.assert_close(stored["next", "shaped_reward"], expected["next", "shaped_reward"])
-    sample = rb.sample()  # sampling must not recompute on a shuffled minibatch
-    assert "srpo_weight" in sample.keys()
+    sample = rb.sample()  # sampling must not recompute on a shuffled minibatch: the stored values come back
+    weights = stored["srpo_weight"].squeeze(-1).tolist()
+    assert all(round(w, 5) in {round(x, 5) for x in weights} for w in sample["srpo_weight"].squeeze(-1).tolist())
+
+
+def test_a_replay_buffer_refuses_them_inverted():
+    rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=6)
+    rb.append_transform(SelfReflectionScore(reference_stub(1.0, 1.0), gamma=GAMMA), invert=True)
+    with pytest.raises(ValueError, match="without invert"):
+        rb.extend(flat_batch([[1.0, 2.0]]))
 
 
 @pytest.mark.parametrize("make", [
@@ -467,21 +475,20 @@ def test_advantage_relative_clip_statistics_update():
 
 def test_advantage_relative_clip_state_round_trips():
     from torchrl_srpo.training import builders
-    from torchrl_srpo.training.config import PPOTrainConfig, load_config
+    from torchrl_srpo.training.config import PPOTrainConfig, load_config, to_dataclass
 
     cfg = load_config(PPOTrainConfig, overrides=["srpo.lam=50", "srpo.max_shaping_advantage_multiple=0.25"])
     actor = torch.nn.Linear(1, 1)
-    shaping, reference = builders.make_srpo(cfg.srpo, actor, GAMMA)
-    assert shaping[-1].max_shaping_advantage_multiple == 0.25
-    reference.observe(torch.tensor([-100.0, -90.0]))
+    shaping = to_dataclass(cfg.srpo).build(actor, GAMMA)
+    assert shaping.credit.max_shaping_advantage_multiple == 0.25
+    shaping.reference.observe(torch.tensor([-100.0, -90.0]))
     batch = flat_batch([[0.0, 1.0, 2.0, 5.0], [1.0, 1.5]])
     shaping(batch.clone())
-    shaping[-1].observe_advantage(torch.tensor([3.0, -1.0]))
-    restored, restored_reference = builders.make_srpo(cfg.srpo, actor, GAMMA)
+    shaping.credit.observe_advantage(torch.tensor([3.0, -1.0]))
+    restored = to_dataclass(cfg.srpo).build(actor, GAMMA)
     restored.load_state_dict(shaping.state_dict())
-    restored_reference.load_state_dict(reference.state_dict())
     for name in ("advantage_scale", "advantage_scale_count", "reward_scale", "reward_scale_count"):
-        assert torch.equal(getattr(restored[-1], name), getattr(shaping[-1], name)), name
+        assert torch.equal(getattr(restored.credit, name), getattr(shaping.credit, name)), name
     torch.testing.assert_close(restored(batch.clone())["next", "shaped_reward"],
                                shaping(batch.clone())["next", "shaped_reward"])
 

@@ -60,7 +60,8 @@ class SRPO(TrajectoryBatchTransform):
     **No silent no-op.** An :class:`SRPOWarning` names, once each: a batch with no complete
     trajectory (nothing is shaped: collect whole episodes, e.g. ``frames_per_batch`` a multiple
     of the episode length with ``reset_at_each_iter=True``, or ``trajs_per_batch``), a batch
-    with at least a quarter of its steps in trajectories cut by the batch (they stay unshaped),
+    with at least ``max_unshaped_fraction`` of its steps in trajectories cut by the batch (they
+    stay unshaped),
     and, after ``warmup_batches`` batches, a shaping smaller than ``min_shaping_ratio`` of the
     mean ``|r|`` (raise ``lam``, or give it in ``sigma_J`` units). :attr:`shaping_scale` and
     :meth:`batch_metrics` report the measured size of the shaping.
@@ -93,6 +94,8 @@ class SRPO(TrajectoryBatchTransform):
             the critic), run before the ranking for ``proxy="advantage"``.
         min_shaping_ratio: the warning threshold of the no-op check (``None``: no check).
         warmup_batches: shaped batches before the no-op check.
+        max_unshaped_fraction: the warning threshold of the cut-trajectory check, a fraction of
+            a batch's steps (``None``: no check; a batch with no complete trajectory is always named).
 
     Examples:
         >>> import torch
@@ -161,8 +164,6 @@ class SRPO(TrajectoryBatchTransform):
     _out_key_fields = ("discounted_return", "score", "valid", "weight", "shaped_reward")
     _optional_key_fields = TrajectoryBatchTransform._optional_key_fields | {"is_init"}
 
-    UNSHAPED_WARNING_FRACTION = 0.25
-
     def __init__(
         self,
         actor: nn.Module,
@@ -185,6 +186,7 @@ class SRPO(TrajectoryBatchTransform):
         advantage_estimator: ValueEstimatorBase | None = None,
         min_shaping_ratio: float | None = 0.01,
         warmup_batches: int = 3,
+        max_unshaped_fraction: float | None = 0.25,
     ) -> None:
         if lam_units not in LAM_UNITS:
             raise ValueError(f"SRPO: lam_units must be one of {LAM_UNITS}, got lam_units={lam_units!r}.")
@@ -195,6 +197,8 @@ class SRPO(TrajectoryBatchTransform):
             )
         if min_shaping_ratio is not None and not (math.isfinite(min_shaping_ratio) and min_shaping_ratio >= 0):
             raise ValueError(f"SRPO: min_shaping_ratio must be finite and >= 0 (or None), got {min_shaping_ratio}.")
+        if max_unshaped_fraction is not None and not 0.0 <= max_unshaped_fraction <= 1.0:
+            raise ValueError(f"SRPO: max_unshaped_fraction must be in [0, 1] (or None), got {max_unshaped_fraction}.")
         if int(warmup_batches) < 1:
             raise ValueError(f"SRPO: warmup_batches must be >= 1, got {warmup_batches}.")
         super().__init__()
@@ -211,6 +215,7 @@ class SRPO(TrajectoryBatchTransform):
         self.lam_units = lam_units
         self.min_shaping_ratio = None if min_shaping_ratio is None else float(min_shaping_ratio)
         self.warmup_batches = int(warmup_batches)
+        self.max_unshaped_fraction = max_unshaped_fraction
         self._wired = False
         self._warned: set[str] = set()
         # Running sums of what the shaping measured (float64; in state_dict, so a resumed run goes on).
@@ -340,7 +345,8 @@ class SRPO(TrajectoryBatchTransform):
                 "(and the reference has no J_ref yet if none came before). Collect whole episodes: "
                 "frames_per_batch a multiple of num_envs x episode length with reset_at_each_iter=True, or "
                 "Collector(trajs_per_batch=...)."))
-        elif valid.numel() - shaped >= self.UNSHAPED_WARNING_FRACTION * valid.numel():
+        elif (self.max_unshaped_fraction is not None
+              and valid.numel() - shaped >= self.max_unshaped_fraction * valid.numel()):
             self._warn_once("cut_trajectories", (
                 f"SRPO: {100 * (valid.numel() - shaped) / valid.numel():.0f} % of this batch's steps belong to "
                 "trajectories cut by the batch and were left unshaped. Collect whole episodes "

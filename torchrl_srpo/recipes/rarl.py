@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         srpo = None  # srpo.enabled=false: plain RARL
         if cfg.srpo.enabled:  # the protagonist learns from the SRPO-shaped reward
             srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda,
-                                                min_shaping_ratio=None)
+                                                **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(players["protagonist"])
         optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
                       for name, loss in players.items()}

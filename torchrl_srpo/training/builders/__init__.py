@@ -15,13 +15,14 @@ from torchrl_srpo.training.builders.losses import make_ppo_loss, make_sac_loss
 from torchrl_srpo.training.builders.models import make_adversary_actor_critic, make_ppo_actor_critic, make_sac_actor_critic
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys, rarl_player
 from torchrl_srpo.training.builders.runtime import maybe_compile, setup_torch
-from torchrl_srpo.training.builders.srpo import SHAPED_REWARD_KEY, make_probe_srpo
+from torchrl_srpo.training.builders.srpo import RECIPE_SRPO_CHECKS, SHAPED_REWARD_KEY, make_probe_srpo
 from torchrl_srpo.training.updates import ppo_epochs, ppo_minibatch_keys, sac_update
 
 __all__ = [
     "ADVERSARY_KEYS",
     "FrameBudget",
     "PlayerKeys",
+    "RECIPE_SRPO_CHECKS",
     "SHAPED_REWARD_KEY",
     "episode_steps",
     "make_adversary_actor_critic",

@@ -11,10 +11,15 @@ from torch import nn
 from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.transforms import ProbeScoreShaping, SelfReflectionScore
 
-__all__ = ["SHAPED_REWARD_KEY", "make_probe_srpo"]
+__all__ = ["RECIPE_SRPO_CHECKS", "SHAPED_REWARD_KEY", "make_probe_srpo"]
 
 SHAPED_REWARD_KEY = "shaped_reward"
 """Where the shaping writes ``r + lambda g w`` (under ``"next"``), and the losses read it."""
+
+RECIPE_SRPO_CHECKS = {"min_shaping_ratio": None, "max_unshaped_fraction": None}
+"""The recipes' :class:`~torchrl_srpo.SRPO` warnings left off: each run logs its shaping
+(``srpo_shaping_abs``, ``srpo_unshaped_fraction``) and its summary states the shaping scale; highway
+episodes that end early leave a cut trajectory at the end of each batch by design."""
 
 
 def _make_reference(srpo_cfg: Any, actor: nn.Module, gamma: float) -> ReferencePolicy:
