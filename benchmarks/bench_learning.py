@@ -123,8 +123,11 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     torch.manual_seed(cfg.seed)
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
     actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device)
-    shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.ppo.gamma)
-    loss = builders.make_ppo_loss(actor, critic, cfg.ppo, shaped=shaping is not None)
+    loss = builders.make_ppo_loss(actor, critic, cfg.ppo)
+    srpo = None
+    if cfg.srpo.enabled:
+        srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, **builders.RECIPE_SRPO_CHECKS)
+        srpo.wire(loss)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
     train_loss = builders.maybe_compile(loss, cfg.compile)
     collector = builders.make_collector(env, actor, cfg.collector, cfg.env, cfg.device)
@@ -132,11 +135,13 @@ def run_ours(method: str, seed: int, args: argparse.Namespace, evaluator: Evalua
     reached = False
     env.set_seed(cfg.seed)
     for data in collector:
-        if shaping is not None:
-            data = shaping(data)
-        updates.ppo_update(train_loss, optimizer, data, cfg.ppo)
-        if reference is not None:
-            reference.step()
+        if srpo is not None:
+            data = srpo(data)
+        with torch.no_grad():
+            loss.value_estimator(data)
+        updates.ppo_epochs(train_loss, optimizer, data, cfg.ppo)
+        if srpo is not None:
+            srpo.step(data)
         iteration += 1
         frames += data.numel()
         bar.update(data.numel())
@@ -166,7 +171,8 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
     env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device)
     actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device)
     frames_per_batch = builders.episode_steps(cfg.env) * cfg.env.num_envs
-    probes = None
+    loss = builders.make_sac_loss(actor, qvalue, cfg.sac)
+    probes, srpo, reference, shaping = None, None, None, None
     if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:
         score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)
         probe_env = builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device, num_envs=cfg.srpo.probe_episodes)
@@ -174,11 +180,14 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
                                 steps=builders.episode_steps(cfg.env),
                                 interval=cfg.srpo.probe_interval or cfg.srpo.update_interval, seed=cfg.seed)
         iterations = probes.planned_iterations(cfg.collector.total_frames, frames_per_batch)
+        loss.set_keys(reward=shaping.shaped_reward_key[-1])
     else:
-        shaping, reference = builders.make_srpo(cfg.srpo, actor, cfg.sac.gamma)
+        if cfg.srpo.enabled:
+            shaping = srpo = to_dataclass(cfg.srpo).build(actor, cfg.sac.gamma, **builders.RECIPE_SRPO_CHECKS)
+            reference = srpo.reference
+            srpo.wire(loss)
         iterations = math.ceil(cfg.collector.total_frames / frames_per_batch)
-    replay_buffer = builders.make_replay_buffer(cfg.sac, shaping, invert=probes is None)
-    loss = builders.make_sac_loss(actor, qvalue, cfg.sac, shaped=shaping is not None)
+    replay_buffer = builders.make_replay_buffer(cfg.sac, shaping)
     target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=True)  # as torchrl_srpo.recipes.sac_srpo
     collector = builders.make_collector(
@@ -194,7 +203,9 @@ def run_sac(method: str, seed: int, args: argparse.Namespace, evaluator: Evaluat
         updates.sac_update(loss, optimizer, target_updater, replay_buffer, cfg.sac, steps)
         if probes is not None and probes.due_after(iteration, iterations):
             probed += probes(actor, iteration + 1).numel()
-        if reference is not None:
+        if srpo is not None:
+            srpo.step()
+        elif reference is not None:
             reference.step()
         iteration += 1
         frames += data.numel() + probed

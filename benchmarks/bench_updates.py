@@ -4,7 +4,7 @@ For each algorithm, one process builds the networks and a batch exactly as the r
 (``torchrl_srpo/training/configs/ppo_srpo.yaml``, ``torchrl_srpo/training/configs/sac.yaml``), then times, interleaved and
 repeated (median):
 
-- **ours**: :func:`~torchrl_srpo.training.builders.ppo_update` with the stock ``ClipPPOLoss``
+- **ours**: :func:`~torchrl_srpo.training.builders.ppo_epochs` (after GAE) with the stock ``ClipPPOLoss``
   (``make_ppo_loss``), and :func:`~torchrl_srpo.training.builders.sac_update` with the stock
   ``SACLoss`` (``make_sac_loss``), sampling from the recipe's replay buffer; the optimizer as the
   recipes build it (Adam, ``fused=True``);
@@ -129,7 +129,7 @@ class PlainPPO:
 
 
 def before_ppo_update(loss, optimizer, data, ppo_cfg) -> int:
-    """``builders.ppo_update`` in its straightforward form (with a functional ``ClipPPOLoss``)."""
+    """GAE and ``builders.ppo_epochs`` in their straightforward form (with a functional ``ClipPPOLoss``)."""
     with torch.no_grad():
         loss.value_estimator(data, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
     flat = data.reshape(-1)
@@ -163,14 +163,16 @@ def ppo_variants(args) -> dict[str, Callable[[], int]]:
 
     def ours(compile: bool):
         a, c = copy.deepcopy(actor), copy.deepcopy(critic)
-        loss = builders.make_ppo_loss(a, c, cfg.ppo, shaped=False)
+        loss = builders.make_ppo_loss(a, c, cfg.ppo)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
         train_loss = builders.maybe_compile(loss, compile)
         batch = data.clone()
         steps = cfg.ppo.epochs * (batch.numel() // cfg.ppo.minibatch_size)
 
         def update() -> int:
-            updates.ppo_update(train_loss, optimizer, batch, cfg.ppo)
+            with torch.no_grad():
+                loss.value_estimator(batch)
+            updates.ppo_epochs(train_loss, optimizer, batch, cfg.ppo)
             return steps
 
         return update
@@ -291,7 +293,7 @@ def sac_variants(args) -> dict[str, Callable[[], int]]:
                            alpha_init=cfg.sac.alpha_init, loss_function="l2")
             loss.make_value_estimator(gamma=cfg.sac.gamma)
         else:
-            loss = builders.make_sac_loss(copy.deepcopy(actor), copy.deepcopy(qvalue), cfg.sac, shaped=False)
+            loss = builders.make_sac_loss(copy.deepcopy(actor), copy.deepcopy(qvalue), cfg.sac)
         target_updater = SoftUpdate(loss, tau=cfg.sac.tau)
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.sac.lr, fused=not before)
         replay_buffer = builders.make_replay_buffer(cfg.sac)

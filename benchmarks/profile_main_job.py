@@ -8,8 +8,8 @@ makes (wall clock, ``time.perf_counter``), then prints one line per phase:
 - **setup**: config and run directory, env, networks, SRPO, loss, collector;
 - **initial evaluation** (the quick one, no oracle);
 - **collection**: the collector's batches, with the per-batch env re-seeding;
-- **update**: ``updates.ppo_update`` (GAE and the PPO epochs; GAE also on its own line);
-- **SRPO and bookkeeping**: the rest of the loop body (SRPO's transforms, the reference
+- **update**: ``updates.ppo_epochs`` (the PPO epochs; GAE, in the loop body, counts under the next line);
+- **SRPO and bookkeeping**: the rest of the loop body (GAE, SRPO, the reference
   update, the batch metrics, logging and checkpoints; the last three also on their own lines);
 - **final**: the evaluation with the oracle, the learning-curve plot, ``finish_run`` in all.
 
@@ -57,18 +57,17 @@ def _timed(seconds: dict[str, float], name: str, fn: Callable) -> Callable:
 def profile(overrides: list[str]) -> dict[str, float]:
     """Runs the main job with ``overrides`` and returns the seconds of each phase (see the module doc)."""
     recipe = _load_recipe()
-    from torchrl_srpo.training import builders, experiment, reporting, run, updates
+    from torchrl_srpo.training import builders, config, experiment, reporting, run, updates
 
     wrapped = [
         (experiment.Experiment, "from_command_line", "setup: config and run directory"),
         (builders, "make_env", "setup: env"),
         (builders, "make_ppo_actor_critic", "setup: networks"),
-        (builders, "make_srpo", "setup: SRPO"),
+        (config.SRPOConfig, "build", "setup: SRPO"),
         (builders, "make_ppo_loss", "setup: loss"),
         (builders, "make_collector", "setup: collector"),
         (recipe, "evaluate_policy", "initial evaluation"),
-        (updates, "ppo_update", "update (GAE + PPO epochs)"),
-        (updates, "_estimate_advantage", "  of which GAE"),
+        (updates, "ppo_epochs", "update (PPO epochs)"),
         (recipe, "batch_metrics", "  batch metrics"),
         (experiment.Experiment, "log", "  logging and checkpoints"),
         (experiment.Experiment, "save", "  of which checkpoints"),
