@@ -304,3 +304,26 @@ def test_the_config_builds_it():
     defaults = SRPOConfig()
     plain = SRPO(actor, gamma=0.9)
     assert (plain.reference.update_interval, plain.reference.beta) == (defaults.update_interval, defaults.beta)
+
+
+# ----------------------------------------------------------------------------- an annealed lambda
+@pytest.mark.parametrize("schedule, factors", [("linear", [1.0, 0.5, 0.0]), ("cosine", [1.0, 0.5, 0.0]),
+                                               ("constant", [1.0, 1.0, 1.0])])
+def test_lam_decays_over_the_frames_shaped(schedule, factors):
+    batch = whole_trajectories([[0.0, 2.0, 1.0], [1.0, 1.0, 3.0]])  # 6 frames a batch
+    srpo = SRPO(linear_actor(), gamma=0.9, lam=4.0, lam_schedule=schedule, lam_horizon_frames=12)
+    used = []
+    for _ in range(3):
+        shaped = srpo(batch.clone())
+        used.append(srpo.batch_metrics(shaped)["srpo_lam"])
+        total = (shaped["next", "shaped_reward"] - shaped["next", "reward"]).reshape(2, 3).sum(-1)
+        torch.testing.assert_close(total, used[-1] * shaped["srpo_score"].reshape(2, 3)[:, 0])  # lam g per trajectory
+    assert used == pytest.approx([4.0 * f for f in factors])
+    assert srpo.lam == 4.0 and int(srpo.frames_shaped) == 18
+
+
+def test_a_decaying_lam_needs_its_horizon():
+    with pytest.raises(ValueError, match="lam_horizon_frames"):
+        SRPO(linear_actor(), gamma=0.9, lam_schedule="linear")
+    with pytest.raises(ValueError, match="lam_schedule must be one of"):
+        SRPO(linear_actor(), gamma=0.9, lam_schedule="step", lam_horizon_frames=10)

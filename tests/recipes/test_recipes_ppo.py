@@ -205,3 +205,20 @@ def test_sac_refuses_the_advantage_proxy():
 
     with pytest.raises(ConfigError, match="srpo.proxy.*SAC does not estimate"):
         load_config(SACTrainConfig, CONFIGS_DIR / "sac_srpo.yaml", ["srpo.proxy=advantage"])
+
+
+def test_an_annealed_lambda_decays_to_zero_over_the_budget(tmp_path):
+    summary = ppo_srpo.main(TINY + ["collector.total_frames=800", "srpo.lam=10", "srpo.lam_units=sigma",
+                                    "srpo.lam_schedule=linear", f"run.root={tmp_path}", "run.name=annealed"])
+    assert summary["method"] == "PPO+SRPO (lambda=10 sigma_J, linear decay)"
+    lams = [float(row["srpo_lam"]) for row in read_rows(tmp_path / "annealed")]
+    frames = [int(row["frames"]) for row in read_rows(tmp_path / "annealed")]
+    # batch i is shaped with lam x (1 - frames before it / budget)
+    assert lams == pytest.approx([10 * (1 - before / 800) for before in [0, *frames[:-1]]])
+    assert lams[0] == 10 and lams[-1] < lams[0]
+
+
+def test_a_bad_lambda_schedule_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="srpo.lam_schedule"):
+        ppo_srpo.main(TINY + ["srpo.lam_schedule=step", f"run.root={tmp_path}"])
+    assert not any(tmp_path.iterdir())

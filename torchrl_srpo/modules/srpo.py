@@ -15,14 +15,33 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_srpo.modules.reference import ReferencePolicy
-from torchrl_srpo.transforms import AdvantageEstimate, RankCreditAssignment, SelfReflectionScore
-from torchrl_srpo.transforms._base import TrajectoryBatchTransform
+from torchrl_srpo.transforms import AdvantageEstimate, RankCreditAssignment, SelfReflectionScore, TrajectoryBatchTransform
 from torchrl_srpo.transforms.segments import read_step_tensor
 
-__all__ = ["LAM_UNITS", "SRPO", "SRPOWarning"]
+__all__ = ["LAM_SCHEDULES", "LAM_UNITS", "SRPO", "SRPOWarning", "lam_factor"]
 
 LAM_UNITS = ("reward", "sigma")
 """The units of ``lam``: the reward's (the paper's) or the reference's return dispersion ``sigma_J``."""
+
+LAM_SCHEDULES = ("constant", "linear", "cosine")
+"""How ``lam`` moves over training: held, or decayed from its value to 0 at the end of the budget."""
+
+
+def lam_factor(schedule: str, progress: float) -> float:
+    """The multiple of ``lam`` at ``progress`` (0 = start, 1 = the budget's end) of ``schedule``.
+
+    Examples:
+        >>> [round(lam_factor(s, 0.5), 3) for s in LAM_SCHEDULES]
+        [1.0, 0.5, 0.5]
+        >>> lam_factor("cosine", 0.25), lam_factor("linear", 2.0)
+        (0.8535533905932737, 0.0)
+    """
+    progress = min(max(float(progress), 0.0), 1.0)
+    if schedule == "linear":
+        return 1.0 - progress
+    if schedule == "cosine":
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+    return 1.0
 
 
 class SRPOWarning(UserWarning):
@@ -92,6 +111,9 @@ class SRPO(TrajectoryBatchTransform):
         advantage_scale_beta: EMA coefficient of that running magnitude.
         advantage_estimator: a value estimator of the environment's reward (e.g. ``GAE`` with
             the critic), run before the ranking for ``proxy="advantage"``.
+        lam_schedule: ``"constant"`` (default), or ``"linear"`` / ``"cosine"``: ``lam`` decays to 0
+            over ``lam_horizon_frames`` frames shaped (speed early, no shaping late).
+        lam_horizon_frames: the frames over which a decaying ``lam`` reaches 0 (the budget).
         min_shaping_ratio: the warning threshold of the no-op check (``None``: no check).
         warmup_batches: shaped batches before the no-op check.
         max_unshaped_fraction: the warning threshold of the cut-trajectory check, a fraction of
@@ -184,6 +206,8 @@ class SRPO(TrajectoryBatchTransform):
         max_shaping_advantage_multiple: float | None = None,
         advantage_scale_beta: float = 0.9,
         advantage_estimator: ValueEstimatorBase | None = None,
+        lam_schedule: str = "constant",
+        lam_horizon_frames: int | None = None,
         min_shaping_ratio: float | None = 0.01,
         warmup_batches: int = 3,
         max_unshaped_fraction: float | None = 0.25,
@@ -194,6 +218,13 @@ class SRPO(TrajectoryBatchTransform):
             raise ValueError(
                 "SRPO: proxy='advantage' ranks steps by an advantage of the environment's reward: pass "
                 "advantage_estimator=GAE(gamma=..., lmbda=..., value_network=critic)."
+            )
+        if lam_schedule not in LAM_SCHEDULES:
+            raise ValueError(f"SRPO: lam_schedule must be one of {LAM_SCHEDULES}, got lam_schedule={lam_schedule!r}.")
+        if lam_schedule != "constant" and not (lam_horizon_frames is not None and int(lam_horizon_frames) >= 1):
+            raise ValueError(
+                f"SRPO: lam_schedule={lam_schedule!r} decays lam to 0 over lam_horizon_frames frames: pass the "
+                f"training budget (>= 1), got lam_horizon_frames={lam_horizon_frames}."
             )
         if min_shaping_ratio is not None and not (math.isfinite(min_shaping_ratio) and min_shaping_ratio >= 0):
             raise ValueError(f"SRPO: min_shaping_ratio must be finite and >= 0 (or None), got {min_shaping_ratio}.")
@@ -213,6 +244,9 @@ class SRPO(TrajectoryBatchTransform):
         )
         self.gamma = float(gamma)
         self.lam_units = lam_units
+        self.base_lam = float(lam)
+        self.lam_schedule = lam_schedule
+        self.lam_horizon_frames = None if lam_horizon_frames is None else int(lam_horizon_frames)
         self.min_shaping_ratio = None if min_shaping_ratio is None else float(min_shaping_ratio)
         self.warmup_batches = int(warmup_batches)
         self.max_unshaped_fraction = max_unshaped_fraction
@@ -226,6 +260,7 @@ class SRPO(TrajectoryBatchTransform):
         self.register_buffer("advantage_abs_sum", torch.zeros((), dtype=torch.float64))
         self.register_buffer("advantage_steps", torch.zeros((), dtype=torch.long))
         self.register_buffer("num_batches", torch.zeros((), dtype=torch.long))
+        self.register_buffer("frames_shaped", torch.zeros((), dtype=torch.long))
         self._init_tensor_keys()
 
     # ------------------------------------------------------------------ keys
@@ -256,14 +291,21 @@ class SRPO(TrajectoryBatchTransform):
 
     @property
     def lam(self) -> float:
-        """The reflection coefficient (in :attr:`lam_units`)."""
-        return self.credit.lam
+        """The reflection coefficient (in :attr:`lam_units`), before its schedule."""
+        return self.base_lam
 
     @lam.setter
     def lam(self, value: float) -> None:
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"SRPO: lam must be finite and >= 0, got lam={value}.")
-        self.credit.lam = float(value)
+        self.base_lam = float(value)
+
+    @property
+    def current_lam(self) -> float:
+        """The ``lam`` the next batch is shaped with: :attr:`lam` times its schedule's factor."""
+        if self.lam_schedule == "constant":
+            return self.base_lam
+        return self.base_lam * lam_factor(self.lam_schedule, int(self.frames_shaped) / self.lam_horizon_frames)
 
     def wire(self, *readers: LossModule | ValueEstimatorBase):
         """Points each reader of the reward (a torchrl loss, a value estimator) at the shaped reward.
@@ -311,7 +353,7 @@ class SRPO(TrajectoryBatchTransform):
         }, device=device)
 
     _MEASURED = ("shaping_abs_sum", "reward_abs_sum", "shaped_steps", "unshaped_steps", "advantage_abs_sum",
-                 "advantage_steps", "num_batches")
+                 "advantage_steps", "num_batches", "frames_shaped")
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         # A state saved before the running sums existed restores everything else; the sums start at zero.
@@ -323,8 +365,10 @@ class SRPO(TrajectoryBatchTransform):
     def _apply_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.advantage_estimate is not None:
             tensordict = self.advantage_estimate(tensordict)
+        self.credit.lam = self.current_lam
         tensordict = self.credit._apply_batch(self.score._apply_batch(tensordict))
         self._measure(tensordict)
+        self.frames_shaped += tensordict.numel()
         return tensordict
 
     @torch.no_grad()
@@ -418,10 +462,12 @@ class SRPO(TrajectoryBatchTransform):
             "srpo_score_mean": float(score[valid].mean()) if valid.any() else float("nan"),
             "srpo_shaping_abs": float(shaping.abs().mean()),
             "srpo_unshaped_fraction": float((~valid).float().mean()),
+            "srpo_lam": float(self.credit.lam),
         }
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(lam={self.lam:g} in {self.lam_units} units, credit={self.credit.credit!r}, "
+            f"{type(self).__name__}(lam={self.lam:g} in {self.lam_units} units ({self.lam_schedule}), "
+            f"credit={self.credit.credit!r}, "
             f"proxy={self.credit.proxy!r}, g_max={self.score.g_max:g}, reference={self.reference.extra_repr()})"
         )

@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         srpo = None  # recipe=ppo: the baseline
         if cfg.srpo.enabled:
             srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda,
+                                                lam_horizon_frames=cfg.collector.total_frames,
                                                 **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(loss)  # the loss and its GAE read ("next", "shaped_reward")
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters

@@ -52,7 +52,10 @@ def main(argv: list[str] | None = None) -> dict | None:
         }
         srpo = None  # srpo.enabled=false: plain RARL
         if cfg.srpo.enabled:  # the protagonist learns from the SRPO-shaped reward
+            protagonist_share = cfg.rarl.protagonist_iterations / (cfg.rarl.protagonist_iterations
+                                                                   + cfg.rarl.adversary_iterations)
             srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda,
+                                                lam_horizon_frames=round(protagonist_share * cfg.collector.total_frames),
                                                 **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(players["protagonist"])
         optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)

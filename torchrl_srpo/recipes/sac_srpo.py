@@ -70,7 +70,8 @@ def main(argv: list[str] | None = None) -> dict | None:
                                     interval=cfg.srpo.probe_interval or cfg.srpo.update_interval, seed=cfg.seed)
             loss.set_keys(reward=shaping.shaped_reward_key[-1])
         elif cfg.srpo.enabled:  # each trajectory scored when it is written to the replay buffer
-            shaping = srpo = to_dataclass(cfg.srpo).build(actor, cfg.sac.gamma, **builders.RECIPE_SRPO_CHECKS)
+            shaping = srpo = to_dataclass(cfg.srpo).build(actor, cfg.sac.gamma, lam_horizon_frames=cfg.collector.total_frames,
+                                                          **builders.RECIPE_SRPO_CHECKS)
             srpo.wire(loss)  # the TD target reads ("next", "shaped_reward")
         else:
             shaping = None

@@ -29,6 +29,7 @@ from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
 from torchrl_srpo.modules.reference import ReferencePolicy
+from torchrl_srpo.modules.srpo import LAM_SCHEDULES, LAM_UNITS
 from torchrl_srpo.transforms.rank_credit import CREDITS, PROXIES
 
 __all__ = [
@@ -51,7 +52,6 @@ __all__ = [
 ]
 
 ENV_NAMES = ("acc", "highway")
-LAM_UNITS = ("reward", "sigma")
 LOGGERS = ("csv", "tensorboard", "none")
 MAX_SEED = 2**31 - 1 - 20_000  # seeds are offset by up to 20,000 (evaluation) and must fit numpy's
 
@@ -164,6 +164,8 @@ class SRPOConfig:
     Attributes:
         enabled: shape the reward with SRPO (``False``: the plain baseline).
         lam: the reflection coefficient ``lambda >= 0``.
+        lam_schedule: ``constant`` (the paper's), or ``linear`` / ``cosine``: ``lambda`` decays from
+            its value to 0 at the end of ``collector.total_frames`` (speed early, no shaping late).
         lam_units: ``reward`` (the paper's: ``lambda`` in reward units) or ``sigma`` (in units of
             the reference's return dispersion ``sigma_J``: scale-free).
         g_max: clip of the self-reflection score.
@@ -196,6 +198,7 @@ class SRPOConfig:
     enabled: bool = True
     lam: float = 1.0
     lam_units: str = "reward"
+    lam_schedule: str = "constant"
     g_max: float = 2.0
     eps: float = 1e-8
     proxy: str = "reward"
@@ -211,7 +214,8 @@ class SRPOConfig:
     probe_episodes: int = 0
     probe_interval: Optional[int] = None
 
-    def build(self, actor: Any, gamma: float, *, critic: Any = None, gae_lambda: float = 0.95, **options: Any) -> Any:
+    def build(self, actor: Any, gamma: float, *, critic: Any = None, gae_lambda: float = 0.95,
+              lam_horizon_frames: int | None = None, **options: Any) -> Any:
         """The :class:`~torchrl_srpo.SRPO` object of these settings, for ``actor`` and discount ``gamma``.
 
         Args:
@@ -220,6 +224,8 @@ class SRPOConfig:
             critic: the state-value network; ``proxy=advantage`` ranks steps by its GAE
                 (``gae_lambda``) of the environment's reward, and needs it.
             gae_lambda: the lambda of that GAE.
+            lam_horizon_frames: the frames SRPO shapes over the run (the budget), over which a
+                decaying ``lam_schedule`` reaches 0.
             **options: further :class:`~torchrl_srpo.SRPO` arguments (e.g. ``min_shaping_ratio``).
 
         Raises:
@@ -236,6 +242,9 @@ class SRPOConfig:
 
         from torchrl_srpo.modules.srpo import SRPO
 
+        if self.lam_schedule != "constant" and lam_horizon_frames is None:
+            raise ConfigError(f"srpo.lam_schedule={self.lam_schedule} decays lambda over the budget: "
+                              "SRPOConfig.build needs lam_horizon_frames")
         advantage_estimator = None
         if self.proxy == "advantage":
             if critic is None:
@@ -246,7 +255,8 @@ class SRPOConfig:
             credit=self.credit, proxy=self.proxy, power=self.power, reference_mode=self.reference_mode,
             update_interval=self.update_interval, beta=self.beta, sigma_beta=self.sigma_beta,
             max_shaping=self.max_shaping, max_shaping_advantage_multiple=self.max_shaping_advantage_multiple,
-            advantage_scale_beta=self.advantage_scale_beta, advantage_estimator=advantage_estimator, **options,
+            advantage_scale_beta=self.advantage_scale_beta, advantage_estimator=advantage_estimator,
+            lam_schedule=self.lam_schedule, lam_horizon_frames=lam_horizon_frames, **options,
         )
 
 
@@ -525,6 +535,7 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     s = c.srpo
     _check(s.lam >= 0, "srpo.lam", s.lam, "must be >= 0 (lambda)")
     _check(s.lam_units in LAM_UNITS, "srpo.lam_units", s.lam_units, f"must be one of {LAM_UNITS}")
+    _check(s.lam_schedule in LAM_SCHEDULES, "srpo.lam_schedule", s.lam_schedule, f"must be one of {LAM_SCHEDULES}")
     _check(s.g_max > 0, "srpo.g_max", s.g_max, "must be > 0")
     _check(s.eps > 0, "srpo.eps", s.eps, "must be > 0")
     _check(s.proxy in PROXIES, "srpo.proxy", s.proxy, f"must be one of {PROXIES}")

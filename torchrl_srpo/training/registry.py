@@ -158,6 +158,9 @@ def method_label(cfg: Any) -> str:
         'PPO+traj. shaping'
         >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.lam=0.1", "srpo.lam_units=sigma"]))
         'PPO+SRPO (lambda=0.1 sigma_J)'
+        >>> method_label(load_config(PPOTrainConfig, overrides=["srpo.lam=10", "srpo.lam_units=sigma",
+        ...                                                     "srpo.lam_schedule=linear"]))
+        'PPO+SRPO (lambda=10 sigma_J, linear decay)'
         >>> method_label(load_config(PPOTrainConfig, overrides=["run.label=PPO (400k frames)"]))
         'PPO (400k frames)'
     """
@@ -174,6 +177,8 @@ def method_label(cfg: Any) -> str:
     settings = []
     if (srpo.lam, srpo.lam_units) != (default.lam, default.lam_units):
         settings.append(f"lambda={srpo.lam:g}" + (" sigma_J" if srpo.lam_units == "sigma" else ""))
+    if srpo.get("lam_schedule", default.lam_schedule) != default.lam_schedule:
+        settings.append(f"{srpo.lam_schedule} decay")
     if srpo.proxy != default.proxy:
         settings.append(f"proxy={srpo.proxy}")
     return f"{label} ({', '.join(settings)})" if settings else label
