@@ -268,11 +268,19 @@ class EvalConfig:
         episodes: evaluation episodes per condition.
         oracle_episodes: initial states the ACC oracle is solved on (0: skip the oracle).
         oracle_iterations: gradient steps of the oracle's action-sequence optimisation.
+        curve_interval: frames between the evaluations of the learning curve (``eval_curve.csv``:
+            the deterministic policy on fixed scenarios, also before training); 0: no curve.
+        curve_conditions: its test conditions (ACC: ``nominal`` and the paper's; highway:
+            ``nominal``, ``adversarial``), scored on the batched simulators.
+        curve_episodes: its episodes per condition (one fixed draw, shared by every run of a task).
     """
 
     episodes: int = 64
     oracle_episodes: int = 32
     oracle_iterations: int = 200
+    curve_interval: int = 25_000
+    curve_conditions: list[str] = field(default_factory=lambda: ["nominal"])
+    curve_episodes: int = 64
 
 
 @dataclass
@@ -382,6 +390,19 @@ class RARLTrainConfig(TrainConfig):
 
 
 T = TypeVar("T")
+
+
+HIGHWAY_CURVE_CONDITIONS = {"nominal": False, "adversarial": True}
+"""The highway test conditions of the learning curve: name -> adversarial."""
+
+
+def curve_conditions(env_name: str) -> list[str]:
+    """The condition names ``eval.curve_conditions`` may hold for task ``env_name``."""
+    if env_name == "acc":
+        from torchrl_srpo.eval.acc import ACC_CONDITIONS
+
+        return ["nominal", *ACC_CONDITIONS]
+    return list(HIGHWAY_CURVE_CONDITIONS)
 
 
 def _check(condition: bool, key: str, value: Any, requirement: str) -> None:
@@ -564,6 +585,12 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
                s.max_shaping_advantage_multiple, "is not supported with srpo.probe_episodes > 0 (use srpo.max_shaping)")
     _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
     _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
+    _check(c.eval.curve_interval >= 0, "eval.curve_interval", c.eval.curve_interval, "must be >= 0 (0: no curve)")
+    _check(c.eval.curve_episodes >= 1, "eval.curve_episodes", c.eval.curve_episodes, "must be >= 1")
+    known = curve_conditions(c.env.name)
+    unknown = [name for name in c.eval.curve_conditions if name not in known]
+    _check(not unknown and len(c.eval.curve_conditions) >= 1, "eval.curve_conditions", list(c.eval.curve_conditions),
+           f"must be a non-empty list of {c.env.name} conditions: {known}")
     _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")
     _check(c.run.logger in LOGGERS, "run.logger", c.run.logger, f"must be one of {LOGGERS}")
     if c.run.logger == "tensorboard":

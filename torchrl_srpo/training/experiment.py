@@ -48,7 +48,8 @@ from torchrl_srpo.training.run import (
     io_error_message,
     is_io_error,
 )
-from torchrl_srpo.training.state import RunState
+from torchrl_srpo.training.curves import CURVE_FILE, LearningCurve
+from torchrl_srpo.training.state import RunState, rng_state, set_rng_state
 
 __all__ = ["RESUMABLE_KEYS", "Experiment", "ResumeRefused", "RunInterrupted", "config_changes", "resume_config"]
 
@@ -56,6 +57,7 @@ RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.c
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
 _IGNORED_KEYS = ("resume", "print_config")
+CURVE_STATE = "eval_curve_csv"  # a checkpoint's copy of eval_curve.csv: every evaluation up to it
 
 
 class ResumeRefused(ConfigError):
@@ -196,6 +198,9 @@ class Experiment:
         self._previous_handlers: dict[int, Any] = {}
         self.bar: tqdm | None = None
         self.budget: FrameBudget | None = None
+        saved_curve = checkpoint.get(CURVE_STATE) if checkpoint is not None else None
+        # the curve is part of the run's state: a resumed run goes on from its checkpoint's rows
+        self.curve = LearningCurve(cfg, LearningCurve.parse(saved_curve) if saved_curve else None)
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -334,6 +339,7 @@ class Experiment:
             "config": to_container(self.cfg),
             "run_state": self.state.state_dict(),
             "state": {name: obj.state_dict() for name, obj in self._tracked.items()},
+            CURVE_STATE: self.curve.text() if self.curve.rows else None,
         })
         self._saved_iteration = self.state.iteration
 
@@ -361,12 +367,17 @@ class Experiment:
         try:
             self._stop_if_asked()
             state.restore_rng()
+            self._write_curve()  # a resumed run's file holds its checkpoint's rows, no later ones
+            self._evaluate_curve_if_due()  # the policy before training
             env.set_seed(cfg.seed + state.iteration)
             for data in collector if collector is not None else ():
                 yield data
                 self._stop_if_asked()
                 env.set_seed(cfg.seed + state.iteration)
-            if state.iteration != self._saved_iteration:
+            final_point = self.curve.enabled and self.curve.last_frames != state.frames
+            if final_point:
+                self._evaluate_curve()  # the final policy, wherever the last interval ended
+            if final_point or state.iteration != self._saved_iteration:
                 self.save()
         finally:
             self._in_loop = False
@@ -377,11 +388,33 @@ class Experiment:
         state = self.state
         state.advance(frames)
         self.run.log({"iteration": state.iteration, "frames": state.frames, **row})
+        self._evaluate_curve_if_due()
         if self.bar is not None:
             self.bar.update(int(frames))
             self.bar.set_postfix(ret=f"{row.get('episode_return', float('nan')):.1f}", **postfix)
         if state.iteration % self.cfg.run.checkpoint_interval == 0:
             self.save()
+
+    def _evaluate_curve_if_due(self) -> None:
+        if self.curve.due(self.state.frames):
+            self._evaluate_curve()
+
+    def _evaluate_curve(self) -> None:
+        """Scores the tracked actor for the learning curve, off the training clock and its RNG streams."""
+        actor = self._tracked.get("actor")
+        if actor is None or not self.curve.enabled:
+            return
+        start, rng = time.perf_counter(), rng_state()
+        try:
+            self.curve.record(actor, self.state.iteration, self.state.frames)
+        finally:
+            set_rng_state(rng)  # training draws the same numbers with or without a curve
+            self.state.exclude(time.perf_counter() - start)
+        self._write_curve()
+
+    def _write_curve(self) -> None:
+        if self.curve.rows:
+            self.run.write_text(CURVE_FILE, self.curve.text())
 
     @property
     def resume_command(self) -> str:

@@ -188,6 +188,7 @@ def finish_run(experiment: Experiment, actor: nn.Module, *, adversary: nn.Module
         "frames": state.frames,
         "iterations": state.iteration,
         "wall_time_s": wall_time,
+        "eval_curve_s": state.curve_s,  # the learning curve's evaluations, not in wall_time_s
         "segments": state.segments,
         "initial_eval": state.initial_eval,
         "final_eval": final,

@@ -48,10 +48,11 @@ class RunFiles:
     CHECKPOINT = "checkpoint.pt"
     PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
     CURVE = "learning_curve.png"
+    EVAL_CURVE = "eval_curve.csv"
     SUMMARY = "summary.json"
     LOCK = ".lock"
     # what a run writes: a run that died before its first checkpoint left only (some of) these
-    WRITTEN = (CONFIG, METRICS, LOGS, CHECKPOINT, PREVIOUS_CHECKPOINT, CURVE, SUMMARY)
+    WRITTEN = (CONFIG, METRICS, LOGS, CHECKPOINT, PREVIOUS_CHECKPOINT, CURVE, EVAL_CURVE, SUMMARY)
 
 
 class CheckpointError(ConfigError):
@@ -303,6 +304,12 @@ class RunDirectory:
             self._lock = None
 
     # ------------------------------------------------------------------ config
+    def write_text(self, name: str, text: str) -> Path:
+        """Writes the run file ``name`` whole and atomically (e.g. ``eval_curve.csv``)."""
+        path = self.path / name
+        _atomic_write_bytes(path, lambda handle: handle.write(text.encode()))
+        return path
+
     def save_config(self, cfg: Any) -> None:
         text = OmegaConf.to_yaml(cfg)
         _atomic_write_bytes(self.config_path, lambda handle: handle.write(text.encode()))

@@ -41,6 +41,7 @@ class RunState:
         elapsed_s: training wall time of every segment so far (a resumed run adds to it).
         initial_eval: evaluation of the untrained policy (``None`` until it is run).
         rng: the global RNG states at the last checkpoint (``None`` for a fresh run).
+        curve_s: wall time of the learning curve's evaluations (not counted in ``elapsed_s``).
         segments: one entry per start and resume of the run: the iteration and frame count it
             started from and the config values it changed (``{"key": [old, new]}``).
 
@@ -59,6 +60,7 @@ class RunState:
     initial_eval: dict | None = None
     rng: dict | None = None
     segments: list[dict] = field(default_factory=list)
+    curve_s: float = 0.0
     _clock_start: float = field(default=0.0, repr=False, compare=False)
     _elapsed_at_start: float = field(default=0.0, repr=False, compare=False)
 
@@ -74,6 +76,12 @@ class RunState:
         self.elapsed_s = self._elapsed_at_start + time.perf_counter() - self._clock_start
         return self.elapsed_s
 
+    def exclude(self, seconds: float) -> None:
+        """Takes ``seconds`` spent outside training (the learning curve's evaluations) off the clock."""
+        self._clock_start += seconds
+        self.curve_s += seconds
+        self.tick()
+
     def advance(self, frames: int) -> None:
         """Counts one iteration of ``frames`` frames."""
         self.iteration += 1
@@ -84,14 +92,16 @@ class RunState:
         """The state as plain data, with the current RNG states."""
         self.tick()
         return {"iteration": self.iteration, "frames": self.frames, "elapsed_s": self.elapsed_s,
-                "initial_eval": self.initial_eval, "rng": rng_state(), "segments": list(self.segments)}
+                "initial_eval": self.initial_eval, "rng": rng_state(), "segments": list(self.segments),
+                "curve_s": self.curve_s}
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any]) -> RunState:
         """The state saved by :meth:`state_dict` (or a pre-``RunState`` checkpoint's ``progress``)."""
         return cls(iteration=int(state["iteration"]), frames=int(state["frames"]),
                    elapsed_s=float(state.get("elapsed_s", 0.0)), initial_eval=state.get("initial_eval"),
-                   rng=state.get("rng"), segments=list(state.get("segments", [])))
+                   rng=state.get("rng"), segments=list(state.get("segments", [])),
+                   curve_s=float(state.get("curve_s", 0.0)))
 
     @classmethod
     def from_checkpoint(cls, checkpoint: Mapping[str, Any]) -> RunState:
