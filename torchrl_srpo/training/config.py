@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,7 @@ from omegaconf.errors import OmegaConfBaseException
 import torch
 
 from torchrl_srpo.envs.acc.dynamics import ACCConfig
+from torchrl_srpo.envs.highway import frame_kernel
 from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.modules.reference import MODES as REFERENCE_MODES
@@ -417,6 +419,22 @@ def _nested_path(node: Any, class_name: str) -> str:
     return ""
 
 
+def _check_run_path(root: str, name: str | None) -> None:
+    """``run.root`` is a folder (or not there yet) and ``run.name`` a folder inside it."""
+    root_path = Path(root)
+    _check(bool(str(root).strip()), "run.root", root, "must name a folder")
+    parent = next((p for p in (root_path, *root_path.parents) if p.exists()), None)
+    _check(parent is None or parent.is_dir(), "run.root", root,
+           f"'{parent}' is a file, not a folder: pass another run.root=")
+    if name is not None:
+        _check(bool(str(name).strip()) and not Path(name).is_absolute(), "run.name", name,
+               "must be a folder name inside run.root")
+        inside = Path(os.path.normpath(root_path / name))
+        _check(inside != Path(os.path.normpath(root_path)) and os.path.normpath(root_path) in
+               (os.path.normpath(p) for p in inside.parents), "run.name", name,
+               f"must stay inside run.root ('{root}'): no '..'")
+
+
 def validate_config(cfg: Any, check_device: bool = True) -> None:
     """Checks values that are well typed but impossible, naming the key at fault.
 
@@ -453,6 +471,8 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
         _check(p.epochs >= 1, "ppo.epochs", p.epochs, "must be >= 1")
         _check(p.minibatch_size >= 1, "ppo.minibatch_size", p.minibatch_size, "must be >= 1")
         _check(p.entropy_coef >= 0, "ppo.entropy_coef", p.entropy_coef, "must be >= 0")
+        _check(p.critic_coef > 0, "ppo.critic_coef", p.critic_coef,
+               "must be > 0 (the weight of the critic's loss: every PPO recipe trains a critic)")
         _check(p.max_grad_norm > 0, "ppo.max_grad_norm", p.max_grad_norm, "must be > 0")
         _check(len(p.hidden_sizes) >= 1 and all(h >= 1 for h in p.hidden_sizes), "ppo.hidden_sizes",
                list(p.hidden_sizes), "must be a non-empty list of positive sizes")
@@ -514,6 +534,14 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
                s.max_shaping_advantage_multiple, "is not supported with srpo.probe_episodes > 0 (use srpo.max_shaping)")
     _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
     _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
+    if c.eval.oracle_episodes > 0:
+        _check(c.eval.oracle_iterations >= 1, "eval.oracle_iterations", c.eval.oracle_iterations,
+               "must be >= 1 (Adam steps of the oracle; eval.oracle_episodes=0 skips the oracle)")
+    _check_run_path(c.run.root, c.run.name)
+    try:
+        frame_kernel.check_environment()
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     _check(c.run.checkpoint_interval >= 1, "run.checkpoint_interval", c.run.checkpoint_interval, "must be >= 1")
     _check(c.run.logger in LOGGERS, "run.logger", c.run.logger, f"must be one of {LOGGERS}")
     if c.run.logger == "tensorboard":

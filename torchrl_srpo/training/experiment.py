@@ -56,6 +56,7 @@ RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.c
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
 _IGNORED_KEYS = ("resume", "print_config")
+METRICS_STATE = "metrics_csv"  # a checkpoint's copy of metrics.csv: every row logged up to it
 
 
 class ResumeRefused(ConfigError):
@@ -273,7 +274,8 @@ class Experiment:
             if budget.iterations * budget.frames_per_batch < state.frames:
                 raise ConfigError(f"resume: collector.total_frames={cfg.collector.total_frames} is below the "
                                   f"{state.frames} frames '{path}' has already trained")
-            run.truncate_metrics(state.iteration)
+            # the curve is part of the run's state: restored from the checkpoint where the file lost rows
+            run.restore_metrics(checkpoint.get(METRICS_STATE), state.iteration, run.checkpoint_path)
             if run.summary_path.is_file() and cfg.collector.total_frames > state.frames:
                 # it describes an earlier end of the run, not the training that follows: kept aside,
                 # named by its own iteration (after a fallback to the previous checkpoint, a later one)
@@ -334,6 +336,7 @@ class Experiment:
             "config": to_container(self.cfg),
             "run_state": self.state.state_dict(),
             "state": {name: obj.state_dict() for name, obj in self._tracked.items()},
+            METRICS_STATE: self.run.metrics_text,
         })
         self._saved_iteration = self.state.iteration
 

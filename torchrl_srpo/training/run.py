@@ -36,7 +36,8 @@ from omegaconf import OmegaConf
 
 from torchrl_srpo.training.config import ConfigError
 
-__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "io_error_message", "run_cli"]
+__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "io_error_message", "read_csv_rows",
+           "read_metrics_file", "run_cli"]
 
 
 class RunFiles:
@@ -132,6 +133,76 @@ def _atomic_write_bytes(path: Path, writer: Callable[[Any], Any]) -> None:
         raise
 
 
+def read_csv_rows(path: str | Path) -> tuple[list[str], list[dict[str, str]], list[int]]:
+    """A CSV file's header, its complete rows and the line numbers of the damaged ones.
+
+    A row is damaged when it has more or fewer fields than the header, or when it is the last
+    row and the file does not end with a newline (a write cut mid-line).
+
+    Raises:
+        ConfigError: the file is missing, unreadable or has no header, naming it.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "metrics.csv"
+        >>> _ = path.write_text("iteration,frames\n1,100\n2,20")
+        >>> read_csv_rows(path)
+        (['iteration', 'frames'], [{'iteration': '1', 'frames': '100'}], [3])
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"'{path}' does not exist")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read '{path}' ({err})") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
+        fieldnames = list(reader.fieldnames or [])
+        rows, damaged = [], []
+        for row in reader:
+            if None in row or any(value is None for value in row.values()):
+                damaged.append(reader.line_num)
+            else:
+                rows.append(row)
+    except csv.Error as err:
+        raise ConfigError(f"cannot read '{path}' as CSV (line {reader.line_num}: {err})") from None
+    if not fieldnames:
+        raise ConfigError(f"'{path}' is empty (no header line)")
+    if rows and not text.endswith("\n") and (not damaged or damaged[-1] != reader.line_num):
+        rows.pop()  # no final newline: the last row may have lost the end of its last value
+        damaged.append(reader.line_num)
+    return fieldnames, rows, damaged
+
+
+def read_metrics_file(path: str | Path) -> list[dict[str, str]]:
+    """The rows of a run's ``metrics.csv``, strictly: one complete row per iteration 1, 2, ...
+
+    Raises:
+        ConfigError: the file is missing, a row is cut short or damaged, or the iterations are
+            not 1, 2, ... (rows lost or repeated); the message names the file and the line.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "metrics.csv"
+        >>> _ = path.write_text("iteration,frames\n1,100\n3,300\n")
+        >>> read_metrics_file(path)
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: '...metrics.csv' line 3: iteration '3' where 2 was due (rows lost or repeated)
+    """
+    fieldnames, rows, damaged = read_csv_rows(path)
+    if damaged:
+        raise ConfigError(f"'{path}' line {damaged[0]} is cut short or damaged")
+    if "iteration" not in fieldnames:
+        raise ConfigError(f"'{path}' is not a run's metrics: no 'iteration' column")
+    for index, row in enumerate(rows, start=1):
+        if row["iteration"] != str(index):
+            raise ConfigError(f"'{path}' line {index + 1}: iteration {row['iteration']!r} where {index} was due "
+                              "(rows lost or repeated)")
+    return rows
+
+
 def encode_checkpoint(payload: Mapping[str, Any]) -> bytes:
     """``payload`` serialised by ``torch.save``, behind a header holding its SHA-256."""
     buffer = io.BytesIO()
@@ -210,6 +281,7 @@ class RunDirectory:
         self._logger_kind = logger
         self._logger = None
         self._fieldnames: list[str] | None = None
+        self._metrics_text = ""  # what metrics.csv holds: every row logged (a checkpoint saves it)
         self._lock = None
 
     config_path = property(lambda self: self.path / RunFiles.CONFIG)
@@ -309,30 +381,48 @@ class RunDirectory:
 
     # ------------------------------------------------------------------ metrics
     def read_metrics(self) -> list[dict[str, str]]:
+        """The rows of ``metrics.csv`` (none before the first), read strictly (:func:`read_metrics_file`)."""
         if not self.metrics_path.is_file():
             return []
-        with open(self.metrics_path, newline="") as handle:
-            return list(csv.DictReader(handle))
+        return read_metrics_file(self.metrics_path)
+
+    @property
+    def metrics_text(self) -> str:
+        """The text of ``metrics.csv`` as this run wrote it: header and every row so far (a checkpoint keeps it)."""
+        return self._metrics_text
 
     def log(self, row: Mapping[str, Any]) -> None:
-        """Appends one row to ``metrics.csv`` (the columns are fixed by the first row)."""
+        """Appends one row to ``metrics.csv`` (the columns are fixed by the first row).
+
+        A ``metrics.csv`` deleted while the run trains is written again whole, from the rows kept.
+        """
         row = {key: (float(value) if isinstance(value, torch.Tensor) else value) for key, value in row.items()}
-        new_file = not self.metrics_path.is_file() or self.metrics_path.stat().st_size == 0
         if self._fieldnames is None:
-            self._fieldnames = list(row) if new_file else self._existing_fieldnames(row)
-        size = 0 if new_file else self.metrics_path.stat().st_size
-        try:
-            with open(self.metrics_path, "a", newline="") as handle:
-                writer = csv.DictWriter(handle, fieldnames=self._fieldnames, extrasaction="ignore")
-                if new_file:
-                    writer.writeheader()
-                writer.writerow(row)
-        except OSError as err:  # e.g. a full disk: no half row is left behind
+            self._fieldnames = list(row)
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=self._fieldnames, extrasaction="ignore")
+        if not self._metrics_text:
+            writer.writeheader()
+        writer.writerow(row)
+        line = buffer.getvalue()
+        text = self._metrics_text + line
+        size = self.metrics_path.stat().st_size if self.metrics_path.is_file() else -1
+        if size != len(self._metrics_text.encode()):  # deleted or changed meanwhile: the rows kept, whole
+            if self._metrics_text:
+                print(f"{self.metrics_path} was deleted or changed while the run trained: written again from "
+                      "the rows the run logged")
+            _atomic_write_bytes(self.metrics_path, lambda handle: handle.write(text.encode()))
+        else:
             try:
-                os.truncate(self.metrics_path, size)
-            except OSError:
-                pass
-            raise _named(err, self.metrics_path) from None
+                with open(self.metrics_path, "a", newline="") as handle:
+                    handle.write(line)
+            except OSError as err:  # e.g. a full disk: no half row is left behind
+                try:
+                    os.truncate(self.metrics_path, size)
+                except OSError:
+                    pass
+                raise _named(err, self.metrics_path) from None
+        self._metrics_text = text
         logger = self._get_logger()
         if logger is not None:
             step = int(row.get("frames", row.get("iteration", 0)))
@@ -348,20 +438,53 @@ class RunDirectory:
                                       experiment_name="train")
         return self._logger
 
-    def _existing_fieldnames(self, row: Mapping[str, Any]) -> list[str]:
-        with open(self.metrics_path, newline="") as handle:
-            header = next(csv.reader(handle), None)
-        return header if header else list(row)
+    def _metrics_fault(self, iterations: int) -> str | None:
+        """What is wrong with ``metrics.csv`` for a run at ``iterations`` (``None``: its first rows are whole)."""
+        if not self.metrics_path.is_file():
+            return "is missing"
+        try:
+            rows = read_metrics_file(self.metrics_path)
+        except ConfigError as err:
+            return str(err).split(f"'{self.metrics_path}' ", 1)[-1]
+        if len(rows) < iterations:
+            return f"holds {len(rows)} row(s) where the checkpoint has {iterations} iterations (cut or edited)"
+        return None
 
-    def truncate_metrics(self, last_iteration: int) -> None:
-        """Drops rows logged after ``last_iteration`` (those the resumed run will redo)."""
-        rows = self.read_metrics()
-        if not rows:
-            return
-        fieldnames = list(rows[0])
-        kept = [row for row in rows if int(row["iteration"]) <= last_iteration]
-        text = _rows_to_csv(fieldnames, kept)
-        _atomic_write_bytes(self.metrics_path, lambda handle: handle.write(text.encode()))
+    def restore_metrics(self, saved_text: str | None, iterations: int, checkpoint: str | Path) -> None:
+        """Makes ``metrics.csv`` hold exactly the rows of the first ``iterations`` iterations (on resume).
+
+        A checkpoint carries the rows logged up to it (``saved_text``): a ``metrics.csv`` that is
+        missing, cut, damaged or edited is written again from it, with one printed line saying
+        so; rows logged after the checkpoint (the iterations the resumed run redoes) are dropped.
+        A checkpoint written before checkpoints carried the rows (``saved_text`` is ``None``)
+        keeps the file's first ``iterations`` rows, and refuses a file that lacks them.
+
+        Raises:
+            CheckpointError: ``saved_text`` is ``None`` and ``metrics.csv`` is missing, damaged
+                or shorter than ``iterations`` rows (one line naming the file).
+        """
+        fault = self._metrics_fault(iterations)
+        if saved_text is None:
+            if fault is not None:
+                raise CheckpointError(
+                    f"resume: '{self.metrics_path}' {fault}, and the checkpoint '{checkpoint}' was written before "
+                    "checkpoints carried the training curve, so it cannot restore it: restore the file, or start "
+                    "a new run")
+            rows = read_metrics_file(self.metrics_path)
+            fieldnames = list(rows[0]) if rows else []
+            saved_text = _rows_to_csv(fieldnames, rows[:iterations]) if fieldnames else ""
+        else:
+            current = _read_exact(self.metrics_path) if fault is None else ""
+            if fault is None and "".join(current.splitlines(keepends=True)[:iterations + 1]) != saved_text:
+                fault = "differs from the rows its checkpoint saved (edited)"
+            if fault is not None:
+                print(f"{self.metrics_path} {fault}: restored its {iterations} row(s) from the checkpoint "
+                      f"'{checkpoint}'")
+        if not self.metrics_path.is_file() or _read_exact(self.metrics_path) != saved_text:
+            _atomic_write_bytes(self.metrics_path, lambda handle: handle.write(saved_text.encode()))
+        self._metrics_text = saved_text
+        header = next(csv.reader(io.StringIO(saved_text)), None)
+        self._fieldnames = list(header) if header else None
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self, payload: Mapping[str, Any]) -> None:
@@ -389,6 +512,8 @@ class RunDirectory:
         errors = []
         for path in (self.checkpoint_path, self.previous_checkpoint_path):
             if not path.is_file():
+                if path == self.checkpoint_path and self.previous_checkpoint_path.is_file():
+                    errors.append(f"checkpoint '{path}' is missing")
                 continue
             try:
                 checkpoint = read_checkpoint(path)
@@ -396,8 +521,10 @@ class RunDirectory:
                 errors.append(str(err))
                 continue
             if errors:
-                print(f"warning: {errors[0]}; resuming from the previous checkpoint '{path}'")
-                os.replace(self.checkpoint_path, self.path / f"{RunFiles.CHECKPOINT}.damaged")
+                iteration = checkpoint.get("run_state", checkpoint.get("progress", {})).get("iteration", "?")
+                print(f"warning: {errors[0]}; resuming from the previous checkpoint '{path}' (iteration {iteration})")
+                if self.checkpoint_path.is_file():
+                    os.replace(self.checkpoint_path, self.path / f"{RunFiles.CHECKPOINT}.damaged")
                 os.replace(path, self.checkpoint_path)
             return checkpoint
         if errors:
@@ -439,6 +566,12 @@ class RunDirectory:
     def write_summary(self, summary: Mapping[str, Any]) -> None:
         text = json.dumps(summary, indent=2, default=float)
         _atomic_write_bytes(self.summary_path, lambda handle: handle.write(text.encode()))
+
+
+def _read_exact(path: Path) -> str:
+    """A text file as written (line endings kept: ``metrics.csv``'s are ``\\r\\n``)."""
+    with open(path, newline="") as handle:
+        return handle.read()
 
 
 def _rows_to_csv(fieldnames: list[str], rows: list[dict]) -> str:

@@ -122,14 +122,28 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def check_environment() -> None:
+    """Checks the environment variables the kernel reads (``$TORCHRL_SRPO_HIGHWAY_SIMD``, ``$TORCHRL_SRPO_CACHE``).
+
+    Raises:
+        ValueError: naming the variable and its value.
+    """
+    setting = os.environ.get(SIMD_ENV, "1")
+    if setting not in ("0", "1"):
+        raise ValueError(f"environment variable {SIMD_ENV}={setting!r}: must be 0 (scalar kernel only) or 1 "
+                         "(the default), or unset")
+    cache = os.environ.get("TORCHRL_SRPO_CACHE")
+    if cache and Path(cache).exists() and not Path(cache).is_dir():
+        raise ValueError(f"environment variable TORCHRL_SRPO_CACHE={cache!r}: not a folder (the kernel's build cache)")
+
+
 def simd_lanes(flags: frozenset[str]) -> int:
     """Scenes per vector of the SIMD path for a CPU with these feature flags (1: scalar only).
 
     ``$TORCHRL_SRPO_HIGHWAY_SIMD=0`` forces 1; any other value than ``0``/``1`` is refused.
     """
+    check_environment()
     setting = os.environ.get(SIMD_ENV, "1")
-    if setting not in ("0", "1"):
-        raise ValueError(f"${SIMD_ENV} must be 0 or 1, got {setting!r}")
     if setting == "0" or platform.machine() not in ("x86_64", "AMD64"):
         return 1
     return next((lanes for lanes, needed in SIMD_CPU_FLAGS.items() if needed <= flags), 1)

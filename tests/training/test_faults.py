@@ -1,0 +1,113 @@
+"""Faults that would lose a run's history silently: its curve, its checkpoint, settings that fail late."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import ppo_srpo
+from recipe_helpers import ROOT, TINY_COMMON, read_rows
+
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config
+from torchrl_srpo.training.run import CheckpointError, RunFiles, encode_checkpoint, read_checkpoint, read_metrics_file
+
+TINY = TINY_COMMON + ["ppo.minibatch_size=100", "ppo.epochs=1", "eval.oracle_episodes=0"]
+FRAMES_PER_ITERATION = 4 * 50
+
+
+@pytest.fixture
+def trained(tmp_path) -> Path:
+    """A finished 3-iteration PPO+SRPO run (a checkpoint every iteration)."""
+    ppo_srpo.main(TINY + [f"collector.total_frames={3 * FRAMES_PER_ITERATION}", f"run.root={tmp_path}", "run.name=run"])
+    return tmp_path / "run"
+
+
+def _metrics_bytes(run_dir: Path) -> bytes:
+    return (run_dir / RunFiles.METRICS).read_bytes()
+
+
+# ---------------------------------------------------------------------------------------- the curve
+def test_the_checkpoint_carries_the_curve(trained):
+    checkpoint = read_checkpoint(trained / RunFiles.CHECKPOINT)
+    assert checkpoint["metrics_csv"].encode() == _metrics_bytes(trained)
+
+
+@pytest.mark.parametrize("damage", ["delete", "cut_rows", "cut_mid_line", "edit"])
+def test_resume_restores_a_missing_or_damaged_curve_from_the_checkpoint(trained, damage, capsys):
+    whole = _metrics_bytes(trained)
+    path = trained / RunFiles.METRICS
+    if damage == "delete":
+        path.unlink()
+    elif damage == "cut_rows":
+        path.write_bytes(b"".join(whole.splitlines(keepends=True)[:2]))  # header + iteration 1
+    elif damage == "cut_mid_line":
+        path.write_bytes(whole[:-15])
+    else:
+        path.write_bytes(whole.replace(b"\r\n2,", b"\r\n7,", 1))
+    capsys.readouterr()
+    summary = ppo_srpo.main([f"resume={trained}", f"collector.total_frames={5 * FRAMES_PER_ITERATION}"])
+    out = capsys.readouterr().out
+    assert f"{path} " in out and "restored its 3 row(s) from the checkpoint" in out
+    rows = read_rows(trained)
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
+    assert _metrics_bytes(trained).startswith(whole)  # the first three rows as they were logged
+    # the summary's shaping scale is that of the whole curve
+    from torchrl_srpo.training.reporting import shaping_scale
+
+    assert summary["srpo"]["shaping_scale"] == pytest.approx(shaping_scale(rows))
+
+
+def test_resume_of_an_intact_curve_says_nothing(trained, capsys):
+    capsys.readouterr()
+    ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert "restored" not in capsys.readouterr().out
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4]
+
+
+def _strip_curve(checkpoint_path: Path) -> None:
+    """Makes ``checkpoint_path`` a checkpoint written before checkpoints carried the curve."""
+    checkpoint = read_checkpoint(checkpoint_path, upgrade=False)
+    checkpoint.pop("metrics_csv")
+    checkpoint_path.write_bytes(encode_checkpoint(checkpoint))
+
+
+def test_an_older_checkpoint_refuses_a_damaged_curve_in_one_line_naming_it(trained):
+    _strip_curve(trained / RunFiles.CHECKPOINT)
+    path = trained / RunFiles.METRICS
+    path.write_bytes(_metrics_bytes(trained)[:-15])
+    before = path.read_bytes()
+    with pytest.raises(CheckpointError, match=rf"resume: '{path}' line 4 is cut short .* cannot restore it"):
+        ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert path.read_bytes() == before
+    path.unlink()
+    with pytest.raises(CheckpointError, match=rf"'{path}' is missing"):
+        ppo_srpo.main([f"resume={trained}"])
+
+
+def test_an_older_checkpoint_resumes_an_intact_curve(trained):
+    _strip_curve(trained / RunFiles.CHECKPOINT)
+    ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4]
+
+
+def test_read_metrics_file_names_the_damaged_line(tmp_path):
+    path = tmp_path / RunFiles.METRICS
+    path.write_text("iteration,frames\n1,100\n2\n3,300\n")
+    with pytest.raises(ConfigError, match=r"line 3 is cut short or damaged"):
+        read_metrics_file(path)
+    path.write_text("iteration,frames\n1,100\n2,200\n")
+    assert [r["frames"] for r in read_metrics_file(path)] == ["100", "200"]
+
+
+def test_a_deleted_latest_checkpoint_resumes_from_the_previous_one_and_says_so(trained, capsys):
+    (trained / RunFiles.CHECKPOINT).unlink()
+    capsys.readouterr()
+    summary = ppo_srpo.main([f"resume={trained}"])
+    out = capsys.readouterr().out
+    assert f"checkpoint '{trained / RunFiles.CHECKPOINT}' is missing; resuming from the previous checkpoint" in out
+    assert "(iteration 2)" in out and summary["iterations"] == 3
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3]
