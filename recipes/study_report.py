@@ -15,7 +15,9 @@ smallest difference these seeds can detect at 80 % power.
 A report written elsewhere (``out=``) carries the rows it is computed from: ``eval.csv``,
 ``eval_summary.csv``, ``study.json`` and each run's ``metrics.csv``, ``config.yaml`` and
 ``summary.json`` are copied into ``out`` first (with ``seeds``, only those seeds' rows and runs),
-and the report is computed from the copies, so that ``out`` rebuilds it alone.
+and the report is computed from the copies, so that ``out`` rebuilds it alone. ``out`` must be a
+new or empty folder, or one holding this study's earlier publication (its ``study.json`` starts
+with the same invocation); any other folder is refused before anything is written.
 
 Options (``key=value``): ``out`` (default ``<study folder>/report``), ``reps`` (bootstrap
 replications, default 2000), ``seed`` (of the bootstrap and the permutations, default 0),
@@ -34,7 +36,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
-from torchrl_srpo.studies.report import REPORT_FILE, publish_study_rows, write_study_report
+from torchrl_srpo.studies.report import REPORT_FILE, check_publication_folder, publish_study_rows, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
 
@@ -72,6 +74,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     argv = sys.argv[1:] if argv is None else argv
     folder, options = parse_arguments(argv)
     if options["out"] and Path(options["out"]).resolve() != folder.resolve():
+        check_publication_folder(folder, options["out"])  # never over another study's files
         # a report published elsewhere carries its rows, and is computed from the copies
         copied = publish_study_rows(folder, options["out"], seeds=options["seeds"])
         print(f"per-run rows: {len(copied)} files copied into {options['out']}")

@@ -14,15 +14,22 @@ on a subset of seeds, whose runs are those of its ``seeds``).
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
+import sys
 from collections import defaultdict
 from pathlib import Path
 
+from torchrl_srpo.studies.folder import EVAL_FILE, read_eval
+from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.run import read_csv_rows
+
 
 def _read(path: Path) -> list[dict]:
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
+    """A report's CSV (``stats_*.csv``, ``shaping_scale.csv``), refused if a row is damaged."""
+    _, rows, damaged, _ = read_csv_rows(path)
+    if damaged:
+        raise ConfigError(f"'{path}' line(s) {damaged} are cut short or damaged")
+    return rows
 
 
 def _interval(row: dict) -> str:
@@ -36,7 +43,7 @@ def main(folder: Path, rows_folder: Path | None = None) -> None:
     seeds = {row["method"]: row["seeds"] for row in stats}
     wanted = {method: {int(s) for s in listed.split()} for method, listed in seeds.items()}
     collisions = defaultdict(lambda: defaultdict(list))  # method -> seed -> per-condition rates
-    for row in _read((rows_folder or folder) / "eval.csv"):
+    for row in read_eval((rows_folder or folder) / EVAL_FILE)[0]:
         if int(row["seed"]) in wanted.get(row["method"], set()) and row.get("collision_rate") not in (None, ""):
             collisions[row["method"]][int(row["seed"])].append(float(row["collision_rate"]))
     reference = next((row["reference"] for row in stats if row.get("reference")), "")
@@ -61,4 +68,7 @@ if __name__ == "__main__":
     parser.add_argument("folder", type=Path, help="a published study folder (its report's stats CSVs at its top)")
     parser.add_argument("--rows", type=Path, default=None, help="the folder holding eval.csv, if not FOLDER")
     arguments = parser.parse_args()
-    main(arguments.folder, arguments.rows)
+    try:
+        main(arguments.folder, arguments.rows)
+    except ConfigError as err:
+        sys.exit(f"error: {err}")

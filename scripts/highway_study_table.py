@@ -12,11 +12,13 @@ nearest logged iteration).
 """
 from __future__ import annotations
 
-import csv
 import statistics
 import sys
 from collections import defaultdict
 from pathlib import Path
+
+from torchrl_srpo.studies.folder import EVAL_FILE, read_eval, read_run_metrics, run_folder
+from torchrl_srpo.training.config import ConfigError
 
 JUDGED = (  # (eval.csv column, condition, header, digits)
     ("crash_rate", "nominal", "crash, nominal", 2),
@@ -41,8 +43,7 @@ def _cell(values: list[float], digits: int) -> str:
 
 
 def main(folder: Path, scores: bool = False) -> None:
-    with open(folder / "eval.csv", newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_eval(folder / EVAL_FILE)[0]
     methods = list(dict.fromkeys(row["method"] for row in rows))
     if scores and not any(row.get("normalized") not in (None, "") for row in rows):
         sys.exit(f"error: --scores: {folder / 'eval.csv'} has no 'normalized' column (evaluated with planner_episodes=0)")
@@ -58,8 +59,7 @@ def main(folder: Path, scores: bool = False) -> None:
     for row in rows:
         if row["condition"] != "nominal":
             continue
-        with open(folder / Path(row["run"]).name / "metrics.csv", newline="") as handle:
-            log = [(int(r["frames"]), float(r["episode_return"])) for r in csv.DictReader(handle)]
+        log = [(int(r["frames"]), float(r["episode_return"])) for r in read_run_metrics(run_folder(folder, row["run"]))]
         for frames in CURVE_FRAMES:
             if log[-1][0] >= frames:
                 curves[row["method"]][frames].append(min(log, key=lambda point: abs(point[0] - frames))[1])
@@ -82,4 +82,7 @@ if __name__ == "__main__":
     if len(args) != 1 or args[0] in ("-h", "--help"):
         print(__doc__)
         sys.exit(0 if len(args) == 1 else 2)
-    main(Path(args[0]), scores="--scores" in sys.argv[1:])
+    try:
+        main(Path(args[0]), scores="--scores" in sys.argv[1:])
+    except ConfigError as err:
+        sys.exit(f"error: {err}")

@@ -1,11 +1,13 @@
 """The published studies (docs/results/study_*): each holds the per-run rows its tables are computed from."""
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 import pytest
+
+from torchrl_srpo.studies.folder import EVAL_FILE, curve_fault, read_eval, run_folder
+from torchrl_srpo.training.run import read_csv_rows
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 STUDIES = sorted(path for pattern in ("study_*", "study_*/replication_*") for path in RESULTS.glob(pattern)
@@ -13,8 +15,12 @@ STUDIES = sorted(path for pattern in ("study_*", "study_*/replication_*") for pa
 
 
 def read(path: Path) -> list[dict]:
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
+    """A published CSV, strictly: ``eval.csv`` by the study folder's reader, a report's table whole."""
+    if path.name == EVAL_FILE:
+        return read_eval(path)[0]
+    _, rows, damaged, _ = read_csv_rows(path)
+    assert not damaged, (path, damaged)
+    return rows
 
 
 def test_there_are_published_studies():
@@ -30,6 +36,12 @@ def test_a_published_study_holds_every_runs_rows(folder):
     for run in runs:  # the training curve, config and summary of every evaluated run sit beside the rows
         for name in ("metrics.csv", "config.yaml", "summary.json"):
             assert (folder / run / name).is_file(), f"{folder.name}/{run}/{name}"
+
+
+@pytest.mark.parametrize("folder", STUDIES, ids=lambda p: str(p.relative_to(RESULTS)))
+def test_a_published_study_holds_every_runs_whole_curve(folder):
+    for run in {Path(row["run"]).name for row in read(folder / EVAL_FILE)}:  # as many rows as iterations
+        assert curve_fault(run_folder(folder, run)) is None, f"{folder.name}/{run}"
 
 
 @pytest.mark.slow

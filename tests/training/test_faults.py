@@ -111,3 +111,52 @@ def test_a_deleted_latest_checkpoint_resumes_from_the_previous_one_and_says_so(t
     assert f"checkpoint '{trained / RunFiles.CHECKPOINT}' is missing; resuming from the previous checkpoint" in out
     assert "(iteration 2)" in out and summary["iterations"] == 3
     assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3]
+
+
+# ---------------------------------------------------------------------------------------- the trusted config
+def test_labels_come_from_the_checkpoints_config_and_an_edited_config_yaml_is_named(tmp_path, capsys):
+    from torchrl_srpo.training.checkpoints import load_run
+
+    ppo_srpo.main(TINY + [f"collector.total_frames={FRAMES_PER_ITERATION}", f"run.root={tmp_path}", "run.name=run",
+                          "srpo.lam=0.5"])
+    config = tmp_path / "run" / RunFiles.CONFIG
+    assert load_run(tmp_path / "run").method == "PPO+SRPO (lambda=0.5)"
+    capsys.readouterr()
+    config.write_text("".join(line for line in config.read_text().splitlines(keepends=True)
+                              if not line.strip().startswith("lam:")))
+    run = load_run(tmp_path / "run")
+    assert run.method == "PPO+SRPO (lambda=0.5)" and run.cfg.srpo.lam == 0.5
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out == [f"warning: '{config}' differs from the config its checkpoint was trained with at ['srpo.lam']; "
+                   "the checkpoint's is used"]
+
+
+# ---------------------------------------------------------------------------------------- settings, before any run
+@pytest.mark.parametrize("override, message", [
+    ("eval.oracle_iterations=-3", r"config key 'eval.oracle_iterations' = -3: must be >= 0"),
+    ("eval.oracle_episodes=2 eval.oracle_iterations=0", r"config key 'eval.oracle_iterations' = 0: must be >= 1"),
+    ("ppo.critic_coef=0", r"config key 'ppo.critic_coef' = 0.0: must be > 0"),
+    ("ppo.critic_coef=-1", r"config key 'ppo.critic_coef' = -1.0: must be > 0"),
+    ("run.name=../escape", r"config key 'run.name' = '../escape': must stay inside run.root"),
+])
+def test_settings_read_late_are_refused_before_a_run_directory_exists(tmp_path, override, message):
+    with pytest.raises(ConfigError, match=message):
+        ppo_srpo.main(TINY + [f"run.root={tmp_path / 'runs'}", "run.name=run", *override.split()])
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "escape").exists()
+
+
+def test_a_file_as_run_root_is_one_line(tmp_path):
+    root = tmp_path / "file"
+    root.write_text("not a folder")
+    with pytest.raises(ConfigError, match=rf"config key 'run.root' = '{root}': '{root}' is a file, not a folder"):
+        load_config(PPOTrainConfig, overrides=[f"run.root={root}"])
+
+
+def test_a_bad_environment_variable_is_one_line_before_a_run_directory_exists(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), *TINY, f"run.root={tmp_path}",
+                             "run.name=run"], capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "TORCHRL_SRPO_HIGHWAY_SIMD": "2"})
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.strip() == ("error: environment variable TORCHRL_SRPO_HIGHWAY_SIMD='2': must be 0 (scalar "
+                                     "kernel only) or 1 (the default), or unset")
+    assert not (tmp_path / "run").exists()

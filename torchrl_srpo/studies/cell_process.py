@@ -44,7 +44,9 @@ def run_action(run_dir: str | Path, total_frames: Optional[int] = None) -> str:
     a checkpoint) or ``"train"`` (nothing resumable: trained afresh).
 
     A run is finished when it has a summary that covers ``total_frames`` (any summary when
-    ``None``); a finished run asked for more frames is resumed, which extends it.
+    ``None``); a finished run asked for more frames is resumed, which extends it, and so is one
+    whose summary cannot be read (cut or damaged): its resume finishes it again and rewrites
+    the summary, as a resume of it on its own does.
 
     Examples:
         >>> run_action("no/such/run")
@@ -58,11 +60,12 @@ def run_action(run_dir: str | Path, total_frames: Optional[int] = None) -> str:
     return "resume" if has_checkpoint else "train"
 
 
-def _trained_frames(summary: Path) -> int:
+def _trained_frames(summary: Path) -> float:
+    """The frames a run's summary says it trained (``-inf`` where it cannot be read: cut or damaged)."""
     try:
         return int(json.loads(summary.read_text())["frames"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise RuntimeError(f"'{summary}' is not a run summary with its 'frames' ({err})") from None
+    except (OSError, ValueError, KeyError, TypeError):
+        return float("-inf")
 
 
 def run_locked(run_dir: str | Path) -> bool:

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
+from torchrl_srpo.studies.folder import numbers, read_eval
 from torchrl_srpo.training.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
 
@@ -75,6 +76,13 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     if options["planner_only"] and options["render_episodes"] > 0:
         raise ConfigError("option 'planner_only' = true rescores the rows in 'out' only: it draws nothing "
                           "(render_episodes=0)")
+    out = Path(options["out"])
+    if not options["out"] or out.is_dir() or options["out"].endswith(os.sep):
+        raise ConfigError(f"option 'out' = {options['out']!r}: is a folder; name the CSV file the rows go to "
+                          f"(e.g. out={out / 'eval.csv'})")
+    blocking = next((p for p in out.parents if p.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        raise ConfigError(f"option 'out' = {options['out']!r}: '{blocking}' is a file, not a folder")
     if options["video_format"] not in VIDEO_FORMATS:
         raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
     return run_dirs, options
@@ -280,30 +288,13 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
 
 
 def read_rows(path: Path) -> list[dict]:
-    """The rows of an ``eval.csv``, numbers as numbers (blank cells dropped).
+    """The rows of an ``eval.csv``, numbers as numbers (blank cells dropped): read strictly by
+    :func:`~torchrl_srpo.studies.folder.read_eval`.
 
     Raises:
-        ConfigError: the file cannot be read as CSV, naming it.
+        ConfigError: the file is not an evaluation table or a row is damaged, naming the file and line.
     """
-    try:
-        with open(path, newline="") as handle:
-            raw = list(csv.DictReader(handle))
-    except (OSError, csv.Error, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read '{path}' as eval.csv rows ({err})") from None
-    return [{key: _number(key, value) for key, value in row.items() if key is not None and value not in ("", None)}
-            for row in raw]
-
-
-def _number(key: str, value: str) -> Any:
-    if key in ("run", "method", "env", "condition"):
-        return value
-    try:
-        return int(value)
-    except ValueError:
-        try:
-            return float(value)
-        except ValueError:
-            return value
+    return numbers(read_eval(path)[0])
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -487,11 +478,15 @@ def write_csv(path: Path, rows: list[dict]) -> None:
     columns = list(dict.fromkeys(key for row in rows for key in row))
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.name}.partial")
-    with open(partial, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(partial, path)
+    try:
+        with open(partial, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns, restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(partial, path)
+    except BaseException:  # a failed or interrupted write leaves the old file and no temp file
+        partial.unlink(missing_ok=True)
+        raise
 
 
 def write_summary_csv(path: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:

@@ -48,7 +48,9 @@ import numpy as np
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.evaluation import write_csv
+from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, EVAL_KEYS, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.statistics import (
     ALPHA,
     CONFIDENCE,
@@ -69,6 +71,7 @@ from torchrl_srpo.training.reporting import ADVANTAGE_KEY, SHAPING_KEY, shaping_
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = [
+    "check_publication_folder",
     "publish_study_rows",
     "EVAL_FILE",
     "REFERENCE_METHOD",
@@ -82,12 +85,9 @@ __all__ = [
     "write_study_report",
 ]
 
-EVAL_FILE = "eval.csv"  # recipes/evaluate.py's per-run rows, in the study folder
-STUDY_FILE = "study.json"  # recipes/study.py's record of how the study was run
 REPORT_FILE = "report.md"
 CURVES_FILE = "sample_efficiency.png"
 REFERENCE_METHOD = "PPO+SRPO"  # compared with every other method
-EVAL_KEYS = RUN, METHOD, SEED, ENV, CONDITION = ("run", "method", "seed", "env", "condition")  # every eval.csv row's
 FRAMES, EPISODE_RETURN = "frames", "episode_return"  # metrics.csv's training-curve columns
 CURVE_ESTIMATOR = "iqm"
 PROFILE_POINTS = 101
@@ -263,57 +263,21 @@ def _default_reference(study_dir: Path, rows: Sequence[Mapping[str, Any]]) -> st
 
 # ---------------------------------------------------------------------------------------- reading
 PARTIAL_HINT = "pass partial=true to write a report of what is there, with the gaps named"
-MAX_GAPS_NAMED = 8  # per table, in the one-line error
-
-
-def _well_formed(row: Mapping[str | None, str | None]) -> bool:
-    """Whether a ``csv.DictReader`` row has exactly the header's fields and a usable key."""
-    if None in row or any(value is None for value in row.values()):  # too many / too few fields
-        return False
-    if any(row[key] == "" for key in EVAL_KEYS):
-        return False
-    try:
-        int(row[SEED])
-    except ValueError:
-        return False
-    return True
+MAX_GAPS_NAMED = study_folder.MAX_LINES_NAMED  # per table, in the one-line error
 
 
 def _read_eval(study_dir: Path) -> tuple[list[dict[str, str]], list[int]]:
-    """``eval.csv``'s well-formed rows, and the line numbers of the others (a truncated or damaged file)."""
+    """``eval.csv``'s complete rows, and the line numbers of the others (a truncated or damaged file)."""
     path = study_dir / EVAL_FILE
     if not study_dir.is_dir():
         raise ConfigError(f"study folder '{study_dir}' does not exist")
     if not path.is_file():
         raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} (run recipes/study.py, or "
                           f"recipes/evaluate.py with out={path}, first)")
-    text = path.read_text()
-    reader = csv.DictReader(text.splitlines(keepends=True))
-    missing = [key for key in EVAL_KEYS if key not in (reader.fieldnames or [])]
-    if missing:
-        raise ConfigError(f"'{path}' is not an evaluation table: no column(s) {missing}")
-    rows: list[dict[str, str]] = []
-    malformed: list[int] = []
-    last_good = False
-    for row in reader:
-        last_good = _well_formed(row)
-        if last_good:
-            rows.append(row)
-        else:
-            malformed.append(reader.line_num)
-    if last_good and not text.endswith("\n"):
-        rows.pop()  # no final newline: the last row may have lost the end of its last value
-        malformed.append(reader.line_num)
-    if not (rows or malformed):
-        raise ConfigError(f"'{path}' is not an evaluation table: no rows")
-    if not rows:
-        raise ConfigError(f"'{path}' holds no complete row (line(s) {_lines(malformed)} are cut short or damaged)")
-    return rows, malformed
+    return study_folder.read_eval(path, strict=False)
 
 
-def _lines(numbers: Sequence[int]) -> str:
-    shown = ", ".join(map(str, numbers[:MAX_GAPS_NAMED]))
-    return shown + (f" and {len(numbers) - MAX_GAPS_NAMED} more" if len(numbers) > MAX_GAPS_NAMED else "")
+_lines = lines_text
 
 
 def _value(row: Mapping[str, str | None] | None, column: str) -> float:
@@ -324,16 +288,39 @@ def _value(row: Mapping[str, str | None] | None, column: str) -> float:
         return math.nan
 
 
-def _recorded_runs(run_dirs: Sequence[Path]) -> list[tuple[str, str, int]]:
-    """``(env, method, seed)`` of the run directories with a readable ``summary.json``."""
-    runs = []
+def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]], list[str]]:
+    """``(env, method, seed)`` of the run directories with a ``summary.json``, and the faults of
+    the summaries that cannot be read (each naming its file)."""
+    runs, faults = [], []
     for run_dir in run_dirs:
         try:
-            summary = json.loads((Path(run_dir) / RunFiles.SUMMARY).read_text())
-            runs.append((str(summary["env"]), str(summary["method"]), int(summary["seed"])))
-        except (OSError, ValueError, KeyError, TypeError):
+            summary = study_folder.read_summary(run_dir)
+        except ConfigError as err:
+            faults.append(str(err))
             continue
-    return runs
+        if summary is not None:
+            runs.append((str(summary["env"]), str(summary["method"]), int(summary["seed"])))
+    return runs, faults
+
+
+def _curve_faults(study_dir: Path, rows: Sequence[Mapping[str, str]], run_dirs: Sequence[Path]) -> dict[str, str]:
+    """Run folder name -> what is wrong with its training curve, for every run of ``eval.csv`` and
+    ``run_dirs`` (read in the study folder only: see :func:`~torchrl_srpo.studies.folder.run_folder`).
+
+    A study folder without the files of any run (only ``eval.csv``: an evaluation written
+    elsewhere) has no curves, and that is no fault; once one run has its files there, every run
+    needs its curve.
+    """
+    names = dict.fromkeys([Path(row[RUN]).name for row in rows] + [Path(path).name for path in run_dirs])
+    if not any((study_folder.run_folder(study_dir, name) / file).is_file() for name in names
+               for file in (RunFiles.METRICS, RunFiles.CONFIG, RunFiles.SUMMARY)):
+        return {}
+    faults = {}
+    for name in names:
+        fault = study_folder.curve_fault(study_folder.run_folder(study_dir, name))
+        if fault is not None:
+            faults[name] = fault
+    return faults
 
 
 def _table_gaps(spec: TableSpec, rows: list[dict[str, str]], methods: Sequence[str],
@@ -388,31 +375,28 @@ def _build_table(spec: TableSpec, rows: list[dict[str, str]], methods: list[str]
     return table if table.scores else None
 
 
-def _run_metrics(study_dir: Path, rows: list[dict[str, str]], env: str,
-                 methods: list[str]) -> dict[str, list[list[dict[str, str]]]]:
-    """Each method's runs' ``metrics.csv`` rows (by seed), found next to ``eval.csv`` or at the logged path."""
+def _run_metrics(study_dir: Path, rows: list[dict[str, str]], env: str, methods: list[str],
+                 faulty: Sequence[str] = ()) -> dict[str, list[list[dict[str, str]]]]:
+    """Each method's runs' ``metrics.csv`` rows (by seed), from the study folder only (runs in
+    ``faulty``, whose curve is damaged, left out)."""
     logs: dict[str, list[list[dict[str, str]]]] = {}
     for method in methods:
         runs = sorted({(int(r[SEED]), r[RUN]) for r in rows if r[METHOD] == method and r[ENV] == env})
         for _, run in runs:
-            candidates = [study_dir / Path(run).name / RunFiles.METRICS, Path(run) / RunFiles.METRICS]
-            path = next((p for p in candidates if p.is_file()), None)
-            if path is not None:
-                with open(path, newline="") as handle:
-                    logs.setdefault(method, []).append(list(csv.DictReader(handle)))
+            run_dir = study_folder.run_folder(study_dir, run)
+            if Path(run).name not in faulty and (run_dir / RunFiles.METRICS).is_file():
+                logs.setdefault(method, []).append(study_folder.read_run_metrics(run_dir))
     return logs
 
 
 def _srpo_settings(study_dir: Path, rows: list[dict[str, str]], env: str, methods: list[str]) -> dict[str, str]:
-    """Each SRPO method's ``lambda`` and its units, from its runs' ``config.yaml`` (``"mixed"`` if they differ)."""
-    from omegaconf import OmegaConf
-
+    """Each SRPO method's ``lambda`` and its units, from its runs' ``config.yaml`` in the study
+    folder (``"mixed"`` if they differ)."""
     settings: dict[str, set[str]] = {}
     for method in methods:
         for run in sorted({r[RUN] for r in rows if r[METHOD] == method and r[ENV] == env}):
-            candidates = [study_dir / Path(run).name / RunFiles.CONFIG, Path(run) / RunFiles.CONFIG]
-            path = next((p for p in candidates if p.is_file()), None)
-            srpo = OmegaConf.load(path).get("srpo") if path is not None else None
+            config = study_folder.read_config(study_folder.run_folder(study_dir, run))
+            srpo = config.get("srpo") if config is not None else None
             if srpo is not None and srpo.get("enabled", False):
                 units = "σ_J" if srpo.get("lam_units", "reward") == "sigma" else "reward units"
                 settings.setdefault(method, set()).add(f"{float(srpo.lam):g} ({units})")
@@ -780,7 +764,7 @@ def _figure_lines(figures: list[Path]) -> list[str]:
 def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
                 command: str | None) -> tuple[list[str], str]:
     """The report's header lines, and the one-line provenance every table repeats."""
-    record = json.loads((study_dir / STUDY_FILE).read_text()) if (study_dir / STUDY_FILE).is_file() else {}
+    record = study_folder.read_study_record(study_dir) or {}
     invocations = record.get("invocations", [])
     if invocations:
         commands = "; ".join(f"`{i['command']}` ({i['started']}, {i['machine']})" for i in invocations)
@@ -848,7 +832,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     rows, malformed = _read_eval(study_dir)
     if run_dirs is None:
         run_dirs = sorted(path.parent for path in study_dir.glob(f"*/{RunFiles.SUMMARY}"))
-    recorded = _recorded_runs([Path(path) for path in run_dirs])
+    run_dirs = [Path(path) for path in run_dirs]
+    recorded, _ = _recorded_runs(run_dirs)
     if seeds is not None:
         wanted, present = set(seeds), {int(r[SEED]) for r in rows}
         missing = sorted(wanted - present)
@@ -857,6 +842,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                               f"(it has {sorted(present)})")
         rows = [r for r in rows if int(r[SEED]) in wanted]
         recorded = [run for run in recorded if run[2] in wanted]
+        run_dirs = [path for path in run_dirs if path.name in {Path(r[RUN]).name for r in rows}]
+    # a run's curve is part of its results: one missing, damaged or shorter than its summary says is a gap
+    curve_faults = _curve_faults(study_dir, rows, run_dirs)
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
     envs = [env for env in TABLES if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
@@ -872,6 +860,11 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                 table_gaps = _table_gaps(spec, rows, expected_methods, expected_seeds)
                 if table_gaps:
                     gaps[spec.name] = table_gaps
+    if curve_faults and not partial and not (gaps or malformed):
+        shown = " | ".join(list(curve_faults.values())[:MAX_GAPS_NAMED])
+        more = f" | and {len(curve_faults) - MAX_GAPS_NAMED} more" if len(curve_faults) > MAX_GAPS_NAMED else ""
+        raise ConfigError(f"study folder '{study_dir}': the training curve of {len(curve_faults)} run(s) is missing "
+                          f"or damaged: {shown}{more} ({PARTIAL_HINT})")
     if (gaps or malformed) and not partial:
         parts = [f"line(s) {_lines(malformed)} cut short or damaged (a truncated file?)"] if malformed else []
         specs = {spec.name: spec for env in TABLES for spec in TABLES[env]}
@@ -879,6 +872,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             shown = "; ".join(table_gaps[:MAX_GAPS_NAMED])
             more = f"; and {len(table_gaps) - MAX_GAPS_NAMED} more" if len(table_gaps) > MAX_GAPS_NAMED else ""
             parts.append(f"table {name} ({specs[name].source}) lacks {shown}{more}")
+        if curve_faults:
+            parts.append(f"and the training curve of {len(curve_faults)} run(s) is missing or damaged")
         raise ConfigError(f"{study_dir / EVAL_FILE} is incomplete: {' | '.join(parts)} ({PARTIAL_HINT})")
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -903,7 +898,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                 omitted.append(spec)
         first_table = first_table or (tables[0] if tables else None)
         _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
-        logs = _run_metrics(study_dir, rows, env, methods)
+        logs = _run_metrics(study_dir, rows, env, methods, faulty=curve_faults)
         run_curves = _training_curves(logs)
         scale = _shaping_scale(logs)
         lams = _srpo_settings(study_dir, rows, env, methods)
@@ -941,6 +936,12 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
             sections += _shaping_section(scale)
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
+    if curve_faults:
+        header += [f"- **Partial report**: the training curve of {len(curve_faults)} run(s) is missing or damaged: "
+                   "left out of the training curves and the shaping scale."]
+        header += [f"  - {name}: {fault}." for name, fault in curve_faults.items()]
+        print(f"warning: partial report: the training curve of {len(curve_faults)} run(s) is missing or damaged; "
+              f"named in {out / REPORT_FILE}", file=sys.stderr)
     if gaps or malformed:
         header += [f"- **Partial report**: `{EVAL_FILE}` is incomplete; the statistics use the scores that are there."]
         if malformed:
@@ -960,6 +961,42 @@ PUBLISHED_STUDY_FILES = (EVAL_FILE, "eval_summary.csv", "study.json")
 """What of a study folder a published report carries: the per-run rows, the summary, the commands."""
 PUBLISHED_RUN_FILES = (RunFiles.METRICS, RunFiles.CONFIG, RunFiles.SUMMARY)
 """What of each run directory it carries: the training curve, the config, the run's summary."""
+
+
+def check_publication_folder(study_dir: str | Path, out_dir: str | Path) -> None:
+    """Refuses to publish the study in ``study_dir`` into ``out_dir`` unless that folder is new,
+    empty, ``study_dir`` itself, or already holds this same study's publication: its
+    ``study.json`` starts with the same invocation as the study's (a study adds to its record,
+    so a later publication of it extends the earlier one). Nothing else is ever overwritten.
+
+    Raises:
+        ConfigError: one line naming ``out_dir`` and why.
+
+    Examples:
+        >>> import tempfile
+        >>> check_publication_folder("studies/acc", tempfile.mkdtemp())  # an empty folder
+        >>> check_publication_folder("studies/acc", "README.md")
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: out = 'README.md': is a file, not a folder to publish the study into
+    """
+    study_dir, out_dir = Path(study_dir), Path(out_dir)
+    if not out_dir.exists() or (study_dir.exists() and out_dir.resolve() == study_dir.resolve()):
+        return
+    if not out_dir.is_dir():
+        raise ConfigError(f"out = '{out_dir}': is a file, not a folder to publish the study into")
+    if not any(out_dir.iterdir()):
+        return
+    hint = "publish into a new or empty folder, or into this study's earlier publication"
+    published = study_folder.read_study_record(out_dir)
+    if published is None:
+        raise ConfigError(f"out = '{out_dir}': not empty and holds no {STUDY_FILE}, so no publication of "
+                          f"'{study_dir}' (nothing written; {hint})")
+    own = study_folder.read_study_record(study_dir)
+    first = lambda record: (record or {}).get("invocations", [None])[:1]  # noqa: E731
+    if own is None or not first(own) or first(own) != first(published):
+        raise ConfigError(f"out = '{out_dir}': holds the publication of another study (its {STUDY_FILE} does not "
+                          f"start with the invocation of '{study_dir / STUDY_FILE}'; nothing written; {hint})")
 
 
 def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequence[int] | None = None) -> list[Path]:
@@ -988,7 +1025,7 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
     study_dir, out_dir = Path(study_dir), Path(out_dir)
     if not (study_dir / EVAL_FILE).is_file():
         raise ConfigError(f"study folder '{study_dir}' holds no {EVAL_FILE} to publish")
-    rows = _read_eval(study_dir)[0]
+    rows = study_folder.read_eval(study_dir / EVAL_FILE)[0]
     if seeds is not None:
         missing = sorted(set(seeds) - {int(row[SEED]) for row in rows})
         if missing:
@@ -997,9 +1034,12 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
     runs = list(dict.fromkeys(Path(row[RUN]).name for row in rows))
     sources = []
     for run in runs:
-        run_dir = study_dir / run
+        run_dir = study_folder.run_folder(study_dir, run)
         if not (run_dir / RunFiles.METRICS).is_file():
             raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE} has no {run_dir / RunFiles.METRICS}")
+        fault = study_folder.curve_fault(run_dir)
+        if fault is not None:
+            raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE}: {fault}")
         sources += [(run_dir / name, out_dir / run / name) for name in PUBLISHED_RUN_FILES if (run_dir / name).is_file()]
     copied_whole = [name for name in PUBLISHED_STUDY_FILES if seeds is None or name == STUDY_FILE]
     sources = [(study_dir / name, out_dir / name) for name in copied_whole if (study_dir / name).is_file()] + sources

@@ -534,6 +534,7 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
                s.max_shaping_advantage_multiple, "is not supported with srpo.probe_episodes > 0 (use srpo.max_shaping)")
     _check(c.eval.episodes >= 1, "eval.episodes", c.eval.episodes, "must be >= 1")
     _check(c.eval.oracle_episodes >= 0, "eval.oracle_episodes", c.eval.oracle_episodes, "must be >= 0")
+    _check(c.eval.oracle_iterations >= 0, "eval.oracle_iterations", c.eval.oracle_iterations, "must be >= 0")
     if c.eval.oracle_episodes > 0:
         _check(c.eval.oracle_iterations >= 1, "eval.oracle_iterations", c.eval.oracle_iterations,
                "must be >= 1 (Adam steps of the oracle; eval.oracle_episodes=0 skips the oracle)")

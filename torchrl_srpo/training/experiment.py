@@ -38,7 +38,8 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector
-from torchrl_srpo.training.config import ConfigError, load_config, to_container, without_removed_keys
+from torchrl_srpo.training.checkpoints import config_changes, trained_config
+from torchrl_srpo.training.config import ConfigError, load_config, to_container
 from torchrl_srpo.training.registry import Recipe, get_recipe, read_run_config
 from torchrl_srpo.training.run import (
     CheckpointError,
@@ -55,36 +56,11 @@ __all__ = ["RESUMABLE_KEYS", "Experiment", "ResumeRefused", "RunInterrupted", "c
 RESUMABLE_KEYS = ("collector.total_frames", "run.progress", "run.logger", "run.checkpoint_interval", "run.label",
                   "num_threads", "device", "compile", "eval.")
 """Config keys (or prefixes) a resume may change: they do not alter what was trained so far."""
-_IGNORED_KEYS = ("resume", "print_config")
 METRICS_STATE = "metrics_csv"  # a checkpoint's copy of metrics.csv: every row logged up to it
 
 
 class ResumeRefused(ConfigError):
     """A resume would change what the run was trained with (the message names the keys and values)."""
-
-
-def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
-    flat = {}
-    for key, value in node.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            flat.update(_flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
-
-
-def config_changes(saved: Any, requested: Any) -> dict[str, list]:
-    """``{key: [saved value, requested value]}`` for every leaf that differs between two configs.
-
-    Examples:
-        >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
-        >>> config_changes(load_config(PPOTrainConfig), load_config(PPOTrainConfig, overrides=["seed=5"]))
-        {'seed': [0, 5]}
-    """
-    old, new = _flatten(to_container(saved)), _flatten(to_container(requested))
-    return {key: [old.get(key), new.get(key)] for key in sorted(set(old) | set(new))
-            if old.get(key) != new.get(key) and key not in _IGNORED_KEYS}
 
 
 def _is_resumable(key: str) -> bool:
@@ -257,12 +233,8 @@ class Experiment:
         run = RunDirectory.open(path, logger=cfg.run.logger)
         try:
             checkpoint = run.load_checkpoint()
-            trained = checkpoint.get("config")
-            if trained is not None:
-                # typed by the schema: a key added to the package since gets its default, as the saved
-                # config.yaml does when it is loaded
-                trained_cfg = OmegaConf.merge(OmegaConf.structured(spec.schema),
-                                              without_removed_keys(OmegaConf.create(trained)))
+            trained_cfg = trained_config(checkpoint, spec)
+            if trained_cfg is not None:
                 mismatch = {k: v for k, v in config_changes(trained_cfg, cfg).items() if not _is_resumable(k)}
                 if mismatch:
                     raise ConfigError(f"resume: '{run.config_path}' does not match the config its checkpoint "

@@ -29,14 +29,14 @@ import shutil
 import socket
 import sys
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import torch
 from omegaconf import OmegaConf
 
 from torchrl_srpo.training.config import ConfigError
 
-__all__ = ["CheckpointError", "RunDirectory", "RunFiles", "RunInterrupted", "io_error_message", "read_csv_rows",
+__all__ = ["CheckpointError", "CsvRows", "RunDirectory", "RunFiles", "RunInterrupted", "io_error_message", "read_csv_rows",
            "read_metrics_file", "run_cli"]
 
 
@@ -133,8 +133,17 @@ def _atomic_write_bytes(path: Path, writer: Callable[[Any], Any]) -> None:
         raise
 
 
-def read_csv_rows(path: str | Path) -> tuple[list[str], list[dict[str, str]], list[int]]:
-    """A CSV file's header, its complete rows and the line numbers of the damaged ones.
+class CsvRows(NamedTuple):
+    """A CSV file read by :func:`read_csv_rows`."""
+
+    fieldnames: list[str]
+    rows: list[dict[str, str]]  # the complete rows
+    damaged: list[int]  # the line numbers of the others
+    lines: list[int]  # the line number of each complete row
+
+
+def read_csv_rows(path: str | Path) -> CsvRows:
+    r"""A CSV file's header, its complete rows and the line numbers of the damaged ones.
 
     A row is damaged when it has more or fewer fields than the header, or when it is the last
     row and the file does not end with a newline (a write cut mid-line).
@@ -147,7 +156,7 @@ def read_csv_rows(path: str | Path) -> tuple[list[str], list[dict[str, str]], li
         >>> path = pathlib.Path(tempfile.mkdtemp()) / "metrics.csv"
         >>> _ = path.write_text("iteration,frames\n1,100\n2,20")
         >>> read_csv_rows(path)
-        (['iteration', 'frames'], [{'iteration': '1', 'frames': '100'}], [3])
+        CsvRows(fieldnames=['iteration', 'frames'], rows=[{'iteration': '1', 'frames': '100'}], damaged=[3], lines=[2])
     """
     path = Path(path)
     if not path.is_file():
@@ -157,26 +166,27 @@ def read_csv_rows(path: str | Path) -> tuple[list[str], list[dict[str, str]], li
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read '{path}' ({err})") from None
     reader = csv.DictReader(io.StringIO(text, newline=""))
+    rows, damaged, lines = [], [], []
     try:
         fieldnames = list(reader.fieldnames or [])
-        rows, damaged = [], []
         for row in reader:
             if None in row or any(value is None for value in row.values()):
                 damaged.append(reader.line_num)
             else:
                 rows.append(row)
+                lines.append(reader.line_num)
     except csv.Error as err:
         raise ConfigError(f"cannot read '{path}' as CSV (line {reader.line_num}: {err})") from None
     if not fieldnames:
         raise ConfigError(f"'{path}' is empty (no header line)")
-    if rows and not text.endswith("\n") and (not damaged or damaged[-1] != reader.line_num):
+    if rows and not text.endswith("\n") and lines[-1] == reader.line_num:
         rows.pop()  # no final newline: the last row may have lost the end of its last value
-        damaged.append(reader.line_num)
-    return fieldnames, rows, damaged
+        damaged.append(lines.pop())
+    return CsvRows(fieldnames, rows, damaged, lines)
 
 
 def read_metrics_file(path: str | Path) -> list[dict[str, str]]:
-    """The rows of a run's ``metrics.csv``, strictly: one complete row per iteration 1, 2, ...
+    r"""The rows of a run's ``metrics.csv``, strictly: one complete row per iteration 1, 2, ...
 
     Raises:
         ConfigError: the file is missing, a row is cut short or damaged, or the iterations are
@@ -191,7 +201,7 @@ def read_metrics_file(path: str | Path) -> list[dict[str, str]]:
         ...
         torchrl_srpo.training.config.ConfigError: '...metrics.csv' line 3: iteration '3' where 2 was due (rows lost or repeated)
     """
-    fieldnames, rows, damaged = read_csv_rows(path)
+    fieldnames, rows, damaged, _ = read_csv_rows(path)
     if damaged:
         raise ConfigError(f"'{path}' line {damaged[0]} is cut short or damaged")
     if "iteration" not in fieldnames:
