@@ -170,6 +170,7 @@ def test_cell_process_knows_the_run_file_names():
     assert cell_process.SUMMARY_FILE == RunFiles.SUMMARY
     assert cell_process.CHECKPOINT_FILES == (RunFiles.CHECKPOINT, RunFiles.PREVIOUS_CHECKPOINT)
     assert cell_process.LOCK_FILE == RunFiles.LOCK
+    assert cell_process.METRICS_FILE == RunFiles.METRICS
 
 
 def test_a_retried_cell_waits_for_the_previous_attempt_to_release_the_run(tmp_path):

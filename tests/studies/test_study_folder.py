@@ -156,5 +156,18 @@ def test_a_study_resumes_a_run_whose_summary_is_cut(tmp_path):
     (run / "checkpoint.pt").write_bytes(b"x")
     (run / "summary.json").write_text('{"method": "PPO", "frames": 4')  # cut
     assert run_action(run, 400) == "resume"  # its resume finishes it again and rewrites the summary
-    (run / "summary.json").write_text('{"method": "PPO", "frames": 400}')
+    (run / "summary.json").write_text('{"method": "PPO", "frames": 400, "iterations": 2}')
+    (run / "metrics.csv").write_text("iteration,frames\n1,200\n2,400\n")
     assert run_action(run, 400) == "skip"
+
+
+def test_a_study_resumes_a_finished_run_whose_curve_is_deleted_or_cut(tmp_path):
+    run = tmp_path / "ppo-seed0"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"x")
+    (run / "summary.json").write_text('{"method": "PPO", "frames": 400, "iterations": 2}')
+    assert run_action(run, 400) == "resume"  # no metrics.csv: the resume restores it from the checkpoint
+    (run / "metrics.csv").write_text("iteration,frames\n1,200\n2,4")
+    assert run_action(run, 400) == "resume"  # cut mid-line
+    (run / "metrics.csv").write_text("iteration,frames\n1,200\n")
+    assert run_action(run, 400) == "resume"  # a row short

@@ -31,8 +31,9 @@ from typing import IO, Callable, Optional
 
 __all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task", "run_locked", "wait_for_run_lock"]
 
-# The names of RunFiles.SUMMARY, its checkpoints and its lock (tests/test_study_backends.py checks they match).
+# The names of RunFiles.SUMMARY, RunFiles.METRICS, its checkpoints and its lock (tests/test_study_backends.py checks they match).
 SUMMARY_FILE = "summary.json"
+METRICS_FILE = "metrics.csv"
 CHECKPOINT_FILES = ("checkpoint.pt", "checkpoint.prev.pt")
 LOCK_FILE = ".lock"
 
@@ -45,8 +46,9 @@ def run_action(run_dir: str | Path, total_frames: Optional[int] = None) -> str:
 
     A run is finished when it has a summary that covers ``total_frames`` (any summary when
     ``None``); a finished run asked for more frames is resumed, which extends it, and so is one
-    whose summary cannot be read (cut or damaged): its resume finishes it again and rewrites
-    the summary, as a resume of it on its own does.
+    whose summary cannot be read (cut or damaged) or whose ``metrics.csv`` lacks rows the summary
+    counts (deleted or cut): its resume restores the curve from the checkpoint, finishes the
+    run again and rewrites the summary, as a resume of it on its own does.
 
     Examples:
         >>> run_action("no/such/run")
@@ -55,9 +57,21 @@ def run_action(run_dir: str | Path, total_frames: Optional[int] = None) -> str:
     run_dir = Path(run_dir)
     summary = run_dir / SUMMARY_FILE
     has_checkpoint = any((run_dir / name).is_file() for name in CHECKPOINT_FILES)
-    if summary.is_file() and (total_frames is None or not has_checkpoint or _trained_frames(summary) >= total_frames):
+    if summary.is_file() and (total_frames is None or not has_checkpoint or (
+            _trained_frames(summary) >= total_frames and _curve_whole(run_dir, summary))):
         return "skip"
     return "resume" if has_checkpoint else "train"
+
+
+def _curve_whole(run_dir: Path, summary: Path) -> bool:
+    """Whether ``metrics.csv`` holds a whole row per iteration the summary counts (a resume of a run
+    whose curve was deleted or cut restores it from the checkpoint, and finishes the run again)."""
+    try:
+        iterations = int(json.loads(summary.read_text()).get("iterations", 0))
+        data = Path(run_dir, METRICS_FILE).read_bytes()
+    except (OSError, ValueError, TypeError, AttributeError):
+        return False
+    return data.endswith(b"\n") and data.count(b"\n") - 1 >= iterations
 
 
 def _trained_frames(summary: Path) -> float:
