@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-import study_report
+from torchrl_srpo.recipes import study_report
 from test_statistics import fake_study
 
 from torchrl_srpo.studies import folder as study_folder

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-import ppo_srpo
+from torchrl_srpo.recipes import ppo_srpo
 from recipe_helpers import ROOT, TINY_COMMON, read_rows
 
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, load_config

@@ -349,10 +349,7 @@ class Experiment:
                 yield data
                 self._stop_if_asked()
                 env.set_seed(cfg.seed + state.iteration)
-            final_point = self.curve.enabled and self.curve.last_frames != state.frames
-            if final_point:
-                self._evaluate_curve()  # the final policy, wherever the last interval ended
-            if final_point or state.iteration != self._saved_iteration:
+            if state.iteration != self._saved_iteration:
                 self.save()
         finally:
             self._in_loop = False
@@ -363,7 +360,9 @@ class Experiment:
         state = self.state
         state.advance(frames)
         self.run.log({"iteration": state.iteration, "frames": state.frames, **row})
-        self._evaluate_curve_if_due()
+        last = self.budget is not None and state.iteration >= self.budget.iterations
+        if self.curve.due(state.frames) or (last and self.curve.enabled and self.curve.last_frames != state.frames):
+            self._evaluate_curve()  # at each interval, and the final policy wherever the last one ended
         if self.bar is not None:
             self.bar.update(int(frames))
             self.bar.set_postfix(ret=f"{row.get('episode_return', float('nan')):.1f}", **postfix)
