@@ -92,6 +92,22 @@ def test_condition_subset_and_no_oracle(runs, tmp_path):
     assert "normalized" not in rows[0]
 
 
+def test_without_out_the_rows_go_beside_the_runs(runs, tmp_path, monkeypatch, capsys):
+    for name in ("srpo0", "ppo0"):
+        shutil.copytree(runs[name], tmp_path / "runs" / name)
+    monkeypatch.chdir(tmp_path)
+    fast = ["conditions=ood", "oracle_episodes=0", "episodes=2", "progress=false"]
+    evaluate.main(["runs/srpo0", *fast])
+    assert (tmp_path / "runs" / "srpo0" / "eval.csv").is_file()
+    assert (tmp_path / "runs" / "srpo0" / "eval_summary.csv").is_file()
+    evaluate.main(["runs/srpo0", "runs/ppo0", *fast])
+    assert {row["method"] for row in read_csv(tmp_path / "runs" / "eval.csv")} == {"PPO+SRPO", "PPO"}
+    assert not (tmp_path / "eval.csv").exists()  # not in whatever folder the command ran from
+    printed = capsys.readouterr().out
+    assert "evaluation scenarios: seed 10000, 2 episodes per ACC condition, no oracle\n" in printed
+    assert "highway" not in printed.split("evaluation scenarios:")[1].splitlines()[0]
+
+
 def untrained_highway_run(path: Path, seed: int = 3) -> Path:
     """A highway run directory holding an untrained actor (2 s episodes)."""
     cfg = load_config(PPOTrainConfig, CONFIGS_DIR / "ppo_srpo.yaml",
@@ -114,6 +130,9 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
         assert rows[0][f"{metric}_mean"] >= 0
     printed = capsys.readouterr().out
     assert "impulsivity (adversarial)" in printed
+    # the header names what a highway evaluation scores, not the ACC settings it does not use
+    assert "evaluation scenarios: seed 10000, 1 highway-env episodes per test env, 4 planner episodes\n" in printed
+    assert "ACC" not in printed and "oracle" not in printed
     # the planner reference: the same 4 scenarios per env for the planner, the random policy and the run
     assert "fraction of the planner's" in printed and "normalised score (adversarial)" in printed
     assert "IDM (lane keeping) (nominal)" in printed

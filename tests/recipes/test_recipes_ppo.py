@@ -153,7 +153,7 @@ def test_ppo_srpo_on_highway_smoke(tmp_path, backend, num_envs):
     summary = ppo_srpo.main([
         "env.name=highway", f"env.num_envs={num_envs}", "env.highway.duration=5",
         f"env.highway.backend={backend}", f"collector.total_frames={5 * num_envs}",
-        "eval.episodes=16", "run.progress=false", f"run.root={tmp_path}", "run.name=highway",
+        "eval.episodes=1", "run.progress=false", f"run.root={tmp_path}", "run.name=highway",
     ])
     assert summary["env"] == "highway" and summary["frames"] == 5 * num_envs
     trained_on = "batched highway-v0 simulator" if backend == "batched" else "highway-env (evaluated"

@@ -247,7 +247,7 @@ def test_an_error_with_highway_workers_running_closes_them(tmp_path, monkeypatch
     started = time.time()
     with pytest.raises(RuntimeError, match="boom"):
         ppo_srpo.main(["env.name=highway", "env.highway.backend=highway_env", "env.num_envs=2",
-                       "env.highway.duration=3", "collector.total_frames=12", "run.progress=false", "eval.episodes=16",
+                       "env.highway.duration=3", "collector.total_frames=12", "run.progress=false", "eval.episodes=1",
                        f"run.root={tmp_path}", "run.name=hw"])
     assert multiprocessing.active_children() == []  # the ParallelEnv workers are gone
     assert time.time() - started < 120
@@ -262,7 +262,7 @@ def test_ctrl_c_with_highway_workers_stops_at_a_safe_point(tmp_path):
     process = subprocess.Popen(
         [sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), "env.name=highway", "env.highway.backend=highway_env",
          "env.num_envs=2", "env.highway.duration=5", "collector.total_frames=100000", "run.progress=false",
-         "eval.episodes=16", "run.checkpoint_interval=1000", f"run.root={tmp_path}", "run.name=hw"],
+         "eval.episodes=1", "run.checkpoint_interval=1000", f"run.root={tmp_path}", "run.name=hw"],
         text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:

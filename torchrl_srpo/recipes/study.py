@@ -64,7 +64,7 @@ from torchrl_srpo.studies.report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.studies.definitions import STUDIES, finished_runs, plan_runs
+from torchrl_srpo.studies.definitions import STUDIES, finished_runs, methods_without_srpo, plan_runs
 from torchrl_srpo.studies.backends import (
     BACKEND_OPTIONS,
     grid_cells,
@@ -132,6 +132,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     backend = make_backend(options["grid"], cells)  # Ray importable, its address answering
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
+    srpo_keys = [a.split("=", 1)[0] for a in extra if a.startswith("srpo.")]
+    without_srpo = methods_without_srpo(study, options["methods"], extra) if srpo_keys else []
+    if without_srpo:
+        print(f"{', '.join(srpo_keys)}: given to the SRPO methods only ({', '.join(without_srpo)} train without SRPO)")
     command = f"python recipes/study.py {' '.join(argv)}"
     # recorded once the backend runs: an invocation it refused (e.g. ray.init failing) trained nothing
     run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells),

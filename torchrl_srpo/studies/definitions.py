@@ -204,6 +204,28 @@ class RunPlan:
     config: Any = None
 
 
+def methods_without_srpo(study: Study, methods: Sequence[str], extra: Sequence[str] = ()) -> list[str]:
+    """The methods of ``methods`` that train without SRPO, ``extra`` applied (e.g. ``ppo``, ``sac``,
+    ``rarl``): :func:`plan_runs` gives them no ``srpo.*`` key of ``extra``, which their recipe refuses.
+
+    Examples:
+        >>> methods_without_srpo(STUDIES["acc"], ["srpo", "ppo", "rarl"])
+        ['ppo', 'rarl']
+        >>> methods_without_srpo(STUDIES["acc"], ["srpo", "ppo", "rarl"], ["srpo.enabled=true"])
+        []
+    """
+    from torchrl_srpo.training.config import load_config
+
+    found = []
+    for method in methods:
+        spec = study.methods[method]
+        recipe = get_recipe(spec.recipe)
+        overrides = [*spec.overrides, *study.overrides, *extra]
+        if not load_config(recipe.schema, recipe.defaults_files(study.env), overrides, check_device=False).srpo.enabled:
+            found.append(method)
+    return found
+
+
 def plan_runs(
     study: Study, root: Path, seeds: Sequence[int], methods: Sequence[str], extra: Sequence[str] = ()
 ) -> list[RunPlan]:
@@ -220,18 +242,21 @@ def plan_runs(
         root: the study's folder (``<root>/<study name>``).
         seeds: the seeds.
         methods: names in ``study.methods``.
-        extra: ``key=value`` overrides for every method, after the study's own.
+        extra: ``key=value`` overrides for every method, after the study's own; its ``srpo.*``
+            keys go only to the methods that train with SRPO (:func:`methods_without_srpo`).
 
     Raises:
         ConfigError: an existing run was trained with other values than the study asks for.
     """
     from torchrl_srpo.training.experiment import ResumeRefused, resume_config
 
+    without_srpo = methods_without_srpo(study, methods, extra) if any(a.startswith("srpo.") for a in extra) else []
     plans = []
     for seed in seeds:  # seed-major: an interrupted grid holds every method for its first seeds
         for method in methods:
             run_dir = root / f"{method}-seed{seed}"
-            overrides = [*study.methods[method].overrides, *study.overrides, *extra]
+            given = [a for a in extra if not a.startswith("srpo.")] if method in without_srpo else list(extra)
+            overrides = [*study.methods[method].overrides, *study.overrides, *given]
             action = run_action(run_dir)
             if action != "train":
                 try:

@@ -36,7 +36,7 @@ OPTIONS: dict[str, Any] = {
     "planner_episodes": 4,
     "seed": 10_000,
     "conditions": "all",
-    "out": "eval.csv",
+    "out": "",  # default: beside the runs (default_out)
     "progress": True,
     "render_episodes": 0,
     "video_format": "mp4",
@@ -78,6 +78,47 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     if options["video_format"] not in VIDEO_FORMATS:
         raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
     return run_dirs, options
+
+
+def default_out(run_dirs: Sequence[Path]) -> Path:
+    """Where the rows go without ``out=``: ``<run dir>/eval.csv`` for one run, else ``eval.csv`` in the
+    runs' common folder (``runs/`` for ``runs/ppo_srpo-* runs/ppo-*``).
+
+    Examples:
+        >>> default_out([Path("runs/a")])
+        PosixPath('runs/a/eval.csv')
+        >>> default_out([Path("runs/a"), Path("runs/b")])
+        PosixPath('runs/eval.csv')
+    """
+    folders = list(dict.fromkeys(Path(path) for path in run_dirs))
+    if len(folders) == 1:
+        return folders[0] / "eval.csv"
+    absolute = all(path.is_absolute() for path in folders)
+    paths = [str(path if absolute else path.absolute()) for path in folders]
+    common = Path(os.path.commonpath(paths))
+    if not absolute and common.is_relative_to(Path.cwd()):
+        common = common.relative_to(Path.cwd())
+    return common / "eval.csv"
+
+
+def scenario_header(options: dict, acc: bool, highway: bool) -> str:
+    """The line that says what the evaluation scored: only the tasks its runs are on.
+
+    Examples:
+        >>> options = {"seed": 10000, "episodes": 64, "oracle_episodes": 16, "highway_episodes": 10, "planner_episodes": 4}
+        >>> scenario_header(options, acc=False, highway=True)
+        'evaluation scenarios: seed 10000, 10 highway-env episodes per test env, 4 planner episodes'
+        >>> scenario_header({**options, "oracle_episodes": 0}, acc=True, highway=False)
+        'evaluation scenarios: seed 10000, 64 episodes per ACC condition, no oracle'
+    """
+    parts = [f"seed {options['seed']}"]
+    if acc:
+        parts.append(f"{options['episodes']} episodes per ACC condition")
+        parts.append(f"{options['oracle_episodes']} oracle episodes" if options["oracle_episodes"] else "no oracle")
+    if highway:
+        parts.append(f"{options['highway_episodes']} highway-env episodes per test env")
+        parts.append(f"{options['planner_episodes']} planner episodes" if options["planner_episodes"] else "no planner")
+    return "evaluation scenarios: " + ", ".join(parts)
 
 
 # ---------------------------------------------------------------------------------------- evaluation
@@ -521,6 +562,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     """
     run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
     runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
+    options["out"] = options["out"] or str(default_out(run_dirs))
     if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):
         if options["render_episodes"] > options["highway_episodes"]:
             raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
@@ -543,9 +585,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     summary_path = out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}")
     write_summary_csv(summary_path, tables)
     print(f"{len(runs)} run(s): " + ", ".join(f"{run.method} seed {run.seed}" for run in runs))
-    print(f"evaluation scenarios: seed {options['seed']}, {options['episodes']} episodes per ACC condition, "
-          f"{options['oracle_episodes']} oracle episodes, {options['highway_episodes']} highway episodes, "
-          f"{options['planner_episodes']} highway planner episodes\n")
+    print(scenario_header(options, acc=bool(acc_runs), highway=bool(highway_runs)) + "\n")
     print("\n\n".join(format_table(*table) for table in tables))
     print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
     drawn = render_runs(runs, options)

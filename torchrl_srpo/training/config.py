@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional, Sequence, TypeVar
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 import torch
 
@@ -216,7 +216,8 @@ class EvalConfig:
     """Evaluation at the end of training (and by ``recipes/evaluate.py``).
 
     Attributes:
-        episodes: evaluation episodes per condition.
+        episodes: evaluation episodes per condition (ACC: per test condition; highway: highway-env
+            episodes per test env, nominal and adversarial; the task's defaults ask for 4).
         oracle_episodes: initial states the ACC oracle is solved on (0: skip the oracle).
         oracle_iterations: gradient steps of the oracle's action-sequence optimisation.
     """
@@ -535,10 +536,16 @@ def without_removed_keys(node: DictConfig) -> DictConfig:
     return node
 
 
-def _format_omegaconf_error(err: OmegaConfBaseException, source: str) -> ConfigError:
+def _format_omegaconf_error(err: OmegaConfBaseException, source: str, cfg: Any = None) -> ConfigError:
     key = getattr(err, "full_key", None) or getattr(err, "key", None)
     message = str(err).split("\n")[0]
     where = f"config key '{key}'" if key else "config"
+    if key and "is not a ListConfig" in message:  # a scalar given to a list key: say what to write
+        value = getattr(err, "value", None)
+        current = OmegaConf.select(cfg, str(key), default=None) if cfg is not None else None
+        length = len(current) if isinstance(current, ListConfig) and len(current) else 1
+        example = ",".join([str(value)] * length) if value not in (None, "") else "..."
+        message = f"{value} is not a list; write a list, e.g. {key}=[{example}] (no spaces)"
     return ConfigError(f"{where} ({source}): {message}")
 
 
@@ -582,7 +589,7 @@ def load_config(
         try:
             cfg = OmegaConf.merge(cfg, without_removed_keys(OmegaConf.load(path)))
         except OmegaConfBaseException as err:
-            raise _format_omegaconf_error(err, f"in {path}") from None
+            raise _format_omegaconf_error(err, f"in {path}", cfg) from None
         except Exception as err:  # YAML syntax errors
             raise ConfigError(f"config file '{path}' cannot be parsed: {err}") from None
     for item in overrides:
@@ -591,7 +598,7 @@ def load_config(
     try:
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
     except OmegaConfBaseException as err:
-        raise _format_omegaconf_error(err, "command line") from None
+        raise _format_omegaconf_error(err, "command line", cfg) from None
     validate_config(cfg, check_device=check_device)
     return cfg
 

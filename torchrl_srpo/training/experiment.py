@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector
 from torchrl_srpo.training.config import ConfigError, load_config, to_container, without_removed_keys
-from torchrl_srpo.training.registry import Recipe, get_recipe, read_run_config
+from torchrl_srpo.training.registry import RECIPES, Recipe, get_recipe, read_run_config
 from torchrl_srpo.training.run import (
     CheckpointError,
     RunDirectory,
@@ -148,6 +148,33 @@ def _argv_value(argv: Sequence[str], key: str) -> str | None:
     return values[-1] if values else None
 
 
+def check_srpo_overrides(spec: Recipe, cfg: Any, argv: Sequence[str]) -> None:
+    """Refuses ``srpo.*`` keys on a command line whose run trains without SRPO (they would change nothing).
+
+    Raises:
+        ConfigError: naming the keys, the recipe, and what to pass instead.
+
+    Examples:
+        >>> from torchrl_srpo.training.registry import get_recipe
+        >>> spec = get_recipe("ppo")
+        >>> cfg = load_config(spec.schema, spec.defaults, ["srpo.lam=2"])
+        >>> check_srpo_overrides(spec, cfg, ["srpo.lam=2"])
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: config key 'srpo.lam' (command line): recipe 'ppo' trains without SRPO (srpo.enabled=false), so it would change nothing; drop it, or train recipe=ppo_srpo
+    """
+    keys = [item.split("=", 1)[0] for item in argv if item.startswith("srpo.") and not item.startswith("srpo.enabled=")]
+    if not keys or cfg.srpo.enabled:
+        return
+    shaped = [other.name for other in RECIPES.values() if other.module == spec.module and other.name != spec.name
+              and load_config(other.schema, other.defaults, check_device=False).srpo.enabled]
+    instead = f"train recipe={shaped[0]}" if shaped else "pass srpo.enabled=true"
+    named = f"config key '{keys[0]}'" if len(keys) == 1 else f"config keys {keys}"
+    raise ConfigError(f"{named} (command line): recipe '{spec.name}' trains without SRPO (srpo.enabled=false), "
+                      f"so {'it' if len(keys) == 1 else 'they'} would change nothing; drop {'it' if len(keys) == 1 else 'them'}, "
+                      f"or {instead}")
+
+
 def _check_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
     """Refuses optimizer state whose tensors do not have their parameters' shapes.
 
@@ -232,6 +259,7 @@ class Experiment:
         # the task's own defaults (e.g. highway's) apply once the command line has named the task
         env_name = load_config(spec.schema, spec.defaults, argv, check_device=False).env.name
         cfg = load_config(spec.schema, spec.defaults_files(env_name), argv)
+        check_srpo_overrides(spec, cfg, argv)
         if cfg.print_config:
             print(OmegaConf.to_yaml(cfg))
             return None
@@ -299,7 +327,14 @@ class Experiment:
         the iterations after its checkpoint's, and ``probes`` (on-policy SRPO probes) take their
         frames out of the budget. The collector is shut down when the experiment exits.
         """
-        self.budget = FrameBudget.plan(self.cfg.collector, self.cfg.env, env.batch_size.numel(), probes)
+        num_envs = env.batch_size.numel()
+        self.budget = FrameBudget.plan(self.cfg.collector, self.cfg.env, num_envs, probes)
+        asked, planned = int(self.cfg.collector.total_frames), self.budget.planned_frames(probes)
+        if planned != asked:  # stated once, as the run starts: what it collects is not what was asked
+            batches = f"{self.budget.iterations:,} batch{'es' if self.budget.iterations != 1 else ''}"
+            print(f"collector.total_frames={asked:,} rounds up to {planned:,} frames: {batches} of {max(1, num_envs)} "
+                  f"envs x {self.budget.frames_per_batch // max(1, num_envs)} steps"
+                  + (" and the on-policy probes" if probes is not None else ""))
         return self.closing(make_collector(env, policy, self.cfg.collector, self.cfg.env, self.cfg.device,
                                            iterations_done=self.state.iteration, budget=self.budget))
 

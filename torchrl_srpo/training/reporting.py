@@ -67,8 +67,8 @@ def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
         )["nominal"]
     from torchrl_srpo.eval.highway import evaluate_highway  # imports highway-env (pygame): lazily
 
-    # highway-v0 steps ~25-70 times a second: a sixteenth of the ACC episode count.
-    episodes = 2 if quick else max(1, cfg.eval.episodes // 16)
+    # highway-env steps one scene at a time: the task's defaults ask for few episodes (configs/highway/)
+    episodes = 2 if quick else max(1, int(cfg.eval.episodes))
     highway_cfg = to_dataclass(cfg.env.highway)
     return {
         name: dict(evaluate_highway(actor, highway_cfg, episodes=episodes, adversarial=adversarial, seed=10_000 + cfg.seed))
@@ -235,7 +235,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                 f"cost ratio R_oracle / R: {final.get('oracle_ratio', float('nan')):.3f}"
             )
     else:
-        lines.append(f"  per-step violations (Table I), deterministic policy, mean ± std over {summary['config']['eval']['episodes'] // 16 or 1} episode(s):")
+        lines.append(f"  per-step violations (Table I), deterministic policy, mean ± std over {summary['config']['eval']['episodes']} episode(s) per env:")
         lines.append(f"    {'':24}" + "".join(f"{name:>22}" for name in final))
         for metric in ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation"):
             cells = "".join(f"{env[metric + '_mean']:>13.3f} ± {env[metric + '_std']:<6.3f}" for env in final.values())

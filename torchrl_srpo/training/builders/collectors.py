@@ -45,6 +45,17 @@ class FrameBudget:
             iterations = probes.planned_iterations(total, frames_per_batch)
         return cls(frames_per_batch, iterations)
 
+    def planned_frames(self, probes: Any = None) -> int:
+        """The frames a fresh run of this budget collects, the probes' included: ``collector.total_frames``
+        rounded up to whole batches.
+
+        Examples:
+            >>> FrameBudget(frames_per_batch=120, iterations=9).planned_frames()
+            1080
+        """
+        probe_frames = 0 if probes is None else probes.num_probes(self.iterations) * probes.frames_per_probe
+        return self.iterations * self.frames_per_batch + probe_frames
+
 
 def make_collector(
     env: EnvBase,

@@ -10,3 +10,5 @@ collector:
   total_frames: 150_000  # the returns have settled by about 100k frames at the initial spread below
 ppo:
   init_log_std: -1.5  # a narrow initial action spread: the policy starts by driving straight
+eval:
+  episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time

@@ -13,3 +13,5 @@ ppo:
   init_log_std: -1.5
 rarl:
   disturbance_scale: 0.2  # added to the ego's [-1, 1] action: a fifth of its range (1.0 would override it)
+eval:
+  episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time

@@ -7,3 +7,5 @@ env:
       normalize: true  # highway-env's convention: a surviving step earns >= 0, a crash 0
 collector:
   total_frames: 60_000  # SAC's returns settle by about 50k frames (each frame costs ~5x PPO's)
+eval:
+  episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time
