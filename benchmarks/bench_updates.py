@@ -14,7 +14,7 @@ repeated (median):
   SAC v2 with twin Q, learned temperature and the soft target update), the same gradient clip,
   and the same logged terms (PPO: also the KL estimate and the clip fraction, as CleanRL);
   hyperparameters are read once as plain floats, as CleanRL's ``args``
-  (``tests/test_updates.py`` checks that the plain PPO loss gives ``ClipPPOLoss``'s terms and
+  (``tests/training/test_updates.py`` checks that the plain PPO loss gives ``ClipPPOLoss``'s terms and
   gradients);
 - **before**: the straightforward update, for the record: PPO with a host sync of
   every loss term at every step, TensorDict indexing of the whole batch per minibatch and a

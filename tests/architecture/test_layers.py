@@ -124,3 +124,26 @@ def test_no_package_imports_another_packages_private_module(name):
     private = sorted(m for m in imported_modules(SOURCES[name])
                      if layer(m) and layer(m) != layer(name) and any(part.startswith("_") for part in m.split(".")))
     assert not private, f"{name} imports private modules of another package: {private} (make them public)"
+
+
+def test_the_readme_layout_arrows_are_the_layers():
+    """The README's layout says which packages each may import: its arrows, followed through, are LAYERS."""
+    import re
+
+    readme = (PACKAGE.parent / "README.md").read_text()
+    block = readme.split("## Layout", 1)[1].split("```", 2)[1]
+    arrows = {}
+    for line in block.splitlines():
+        match = re.match(r"^  (\w+)/\s", line)  # the package's own folders, two spaces in
+        if match:
+            found = re.search(r"\(→ ([\w, ]+)\)\s*$", line)
+            arrows[match.group(1)] = set(found.group(1).split(", ")) if found else set()
+    assert set(arrows) == set(LAYERS), "the README's layout lists other packages than the layer table"
+
+    def reach(name):
+        found = set(arrows[name])
+        for other in arrows[name]:
+            found |= reach(other)
+        return found
+
+    assert {name: reach(name) for name in arrows} == LAYERS

@@ -1,4 +1,4 @@
-"""notebooks/quickstart.ipynb: committed without outputs, and executes top to bottom with this interpreter."""
+"""notebooks/quickstart.ipynb: committed with its figures only, and executes top to bottom with this interpreter."""
 from __future__ import annotations
 
 import json
@@ -13,7 +13,9 @@ from nbclient import NotebookClient
 ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOK = ROOT / "notebooks" / "quickstart.ipynb"
 CELL_TIMEOUT_S = 120
-NOTEBOOK_BUDGET_S = 180  # the notebook takes ~1 min on 2 shared cores; this only catches gross slow-downs
+NOTEBOOK_BUDGET_S = 180  # the notebook takes under a minute on 2 shared cores; this only catches gross slow-downs
+FIGURE_CELLS = 2  # the weights figure and the learning curve: committed as PNG, so that a code host shows them
+MAX_FIGURE_BYTES = 150_000  # each, base64 included
 
 
 def private_python3_kernel(directory: Path) -> Path:
@@ -29,13 +31,24 @@ def private_python3_kernel(directory: Path) -> Path:
     return directory
 
 
-def test_notebook_is_committed_without_outputs():
+def test_notebook_is_committed_with_its_figures_only():
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     nbformat.validate(notebook)
+    figures = 0
     for index, cell in enumerate(notebook.cells):
-        if cell.cell_type == "code":
-            assert not cell.outputs and cell.execution_count is None, f"cell {index} has outputs: clear them"
+        if cell.cell_type != "code":
+            continue
+        assert cell.execution_count is None, f"cell {index} has an execution count: clear it"
+        for output in cell.outputs:  # a figure, nothing else: no text, no paths of the machine that ran it
+            assert output.output_type == "display_data", f"cell {index} keeps a {output.output_type} output"
+            assert set(output.data) == {"image/png", "text/plain"}, f"cell {index} keeps {sorted(output.data)}"
+            assert len(output.data["image/png"]) < MAX_FIGURE_BYTES, f"cell {index}'s figure is too large"
+            figures += 1
+    assert figures == FIGURE_CELLS
     assert notebook.metadata.kernelspec.name == "python3"
+    # it runs from an installed package: no path of the checkout is put on sys.path
+    code = "\n".join(cell.source for cell in notebook.cells if cell.cell_type == "code")
+    assert "sys.path" not in code and "from torchrl_srpo.recipes import ppo_srpo" in code
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """PPO + SRPO (Self-Reflection Policy Optimization), on the ACC simulator by default.
 
-    python recipes/ppo_srpo.py                                  # the main job: ~1 min on 2 idle cores
+    python recipes/ppo_srpo.py                                  # the main job: ~70 s on 2 idle cores (54 s training)
     python recipes/ppo_srpo.py compile=true                     # torch.compile the loss (slower in the main job)
     python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
     python recipes/ppo_srpo.py srpo.credit=uniform              # trajectory-level shaping ablation

@@ -31,7 +31,7 @@ from typing import IO, Callable, Optional
 
 __all__ = ["CellProcess", "GridCell", "run_action", "run_cell_task", "run_locked", "wait_for_run_lock"]
 
-# The names of RunFiles.SUMMARY, its checkpoints and its lock (tests/test_study_backends.py checks they match).
+# The names of RunFiles.SUMMARY, its checkpoints and its lock (tests/studies/test_study_backends.py checks they match).
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_FILES = ("checkpoint.pt", "checkpoint.prev.pt")
 LOCK_FILE = ".lock"

@@ -8,7 +8,7 @@ every output is compared step by step: observation, reward (raw or normalised, a
 config says), each reward term, terminated, truncated, and the full state of every vehicle.
 
 ``python scripts/highway_alignment.py`` runs the acceptance study (>= 200 scenes per
-setting); tests/test_highway_batched.py runs a slice of it.
+setting); tests/envs/highway/test_highway_batched.py runs a slice of it.
 
 Examples:
     >>> report = align_episodes(scenes=2, vehicles_count=4, adversarial=False, policy="zero", seed=0)

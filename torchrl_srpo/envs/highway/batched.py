@@ -7,7 +7,7 @@ holding ``B`` scenes as ``[B, V]`` tensors. It has the task contract of
 :func:`torchrl_srpo.envs.highway.env.make_highway_env`: the same :class:`HighwayConfig`, keys,
 specs, dtypes and units, the same adversarial test. Started from the same state and
 driven by the same actions (and, adversarially, the same noise draws), it follows
-highway-env step by step (tests/test_highway_batched.py, docs/highway_batched.md).
+highway-env step by step (tests/envs/highway/test_highway_batched.py, docs/highway_batched.md).
 highway-env stays the judge of every published highway number: train here, evaluate there.
 
 Examples:

@@ -42,8 +42,8 @@ def lane_keeping_policy(
 ) -> Callable[[TensorDictBase], TensorDictBase]:
     """Steer to the nearest lane centre, accelerate towards ``target_speed``; ignores traffic.
 
-    The alignment tests' controller (``highway_alignment.lane_keeping_action`` runs it on one
-    highway-env observation).
+    The alignment tests' controller (:func:`~torchrl_srpo.envs.highway.alignment.lane_keeping_action`
+    runs it on one highway-env observation).
 
     Examples:
         >>> policy = lane_keeping_policy()

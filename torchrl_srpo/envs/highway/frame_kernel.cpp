@@ -1,7 +1,7 @@
 // Fused CPU frame kernel of the batched highway-v0 simulator.
 //
 // One call advances B scenes through the physics frames of one policy step, exactly what
-// torchrl_srpo/envs/_highway_batched_sim.py's `simulate` does with torch ops: per frame the
+// torchrl_srpo/envs/highway/simulator.py's `simulate` does with torch ops: per frame the
 // adversarial noise resampling, `traffic_control` (lane-change policy: MOBIL and the abort
 // rule; IDM with the min over current/target lane; the steering controller; the noise),
 // `step_vehicles` and `handle_collisions`. Every floating-point operation mirrors the torch

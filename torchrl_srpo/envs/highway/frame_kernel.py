@@ -5,7 +5,7 @@ on CPU tensors: one C++ call advances all ``B`` scenes through the ``frames`` ph
 of a policy step (noise resampling, lane-change policy, IDM, steering, kinematics,
 collisions), in C++. The torch ``simulate`` stays the reference (and the path for other
 devices); the two agree to the last ulps of their transcendental functions
-(tests/test_highway_frame_kernel.py). float64 scenes take the kernel's SIMD path where the CPU
+(tests/envs/highway/test_highway_frame_kernel.py). float64 scenes take the kernel's SIMD path where the CPU
 has AVX-512 (8 scenes per vector) or AVX2 (4), with glibc's libmvec (<= 4 ulp); elsewhere,
 for float32 and with ``simd=False`` the scalar path, scene by scene, with libm.
 
@@ -76,7 +76,8 @@ class KernelUnavailable(RuntimeError):
 
 
 def _constants() -> dict[str, float]:
-    """The simulator's numeric constants (upper-case module globals of ``_highway_batched_sim``), and pi."""
+    """The simulator's numeric constants (upper-case module globals of
+    :mod:`~torchrl_srpo.envs.highway.simulator`), and pi."""
     values = {"PI": math.pi}
     for name, value in vars(sim).items():
         if name.lstrip("_").isupper() and isinstance(value, (int, float)) and not isinstance(value, bool):

@@ -24,7 +24,7 @@ short lookahead would prefer a crash whenever the coming steps cost more than ``
 
 Exactness: in nominal traffic the other vehicles are deterministic given the scene, so the
 lookahead is exact and the executed actions, replayed on highway-env from the same reset,
-reproduce the planner's returns (tests/test_highway_planner.py). Under the adversary the
+reproduce the planner's returns (tests/envs/highway/test_highway_planner.py). Under the adversary the
 lookahead's traffic noise is ``noise="sampled"`` (default: the planner's own draws,
 ``noise_samples`` realisations per candidate whose returns it averages: it knows the noise's
 law, not its values), ``"known"``

@@ -5,7 +5,9 @@
 # ACC: the adversary adds up to 1 m/s^2 to the lead's acceleration (the lead's own controller
 # uses up to 1 m/s^2, so it can at most double the lead's braking or acceleration). One PPO
 # iteration per turn (64 sub-envs x 200 steps = 12,800 frames): the protagonist gets half of
-# the 1M frames, the adversary the other half; same PPO hyper-parameters as recipes/ppo.py.
+# the 1M frames, the adversary the other half. PPO as in recipes/ppo.py (lr, clip, GAE, the
+# networks) but for the update's size: 4 epochs of 2,048-frame minibatches over the 12,800-frame
+# batch (recipes/ppo.py: 10 epochs of 256 over 16 x 200 = 3,200 frames).
 recipe: rarl
 seed: 0
 compile: false  # true: torch.compile the PPO loss (15-40 s to compile: pays off only in long runs)
