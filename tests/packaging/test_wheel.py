@@ -1,10 +1,11 @@
 """The built wheel is the whole package: installed outside the checkout, it runs the main job and a study.
 
-Nothing of the checkout is copied in: the recipes are modules of the package
+No script of the checkout is copied beside it: the recipes are modules of the package
 (``python -m torchrl_srpo.recipes.<name>``), and a study starts its runs the same way.
 """
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -18,11 +19,19 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.mark.slow
 def test_an_installed_wheel_runs_the_main_job_and_a_study(tmp_path):
+    # built from a copy of what the wheel is made of: a build/ folder of the checkout (setuptools
+    # keeps one, with modules since deleted) cannot leak into it, and the checkout is left as it was
+    source = tmp_path / "source"
+    shutil.copytree(ROOT / "torchrl_srpo", source / "torchrl_srpo", ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     dist = tmp_path / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(dist),
-                    str(ROOT)], check=True, capture_output=True)
+                    str(source)], check=True, capture_output=True)
     (wheel,) = dist.glob("torchrl_srpo-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
+    modules = {str(path.relative_to(ROOT)) for path in (ROOT / "torchrl_srpo").rglob("*.py")}
+    assert {name for name in names if name.endswith(".py")} == modules  # the package's modules, no others
     assert "torchrl_srpo/training/configs/ppo_srpo.yaml" in names
     assert "torchrl_srpo/envs/highway/frame_kernel.cpp" in names
     assert {f"torchrl_srpo/recipes/{name}.py" for name in ("ppo_srpo", "ppo", "sac_srpo", "sac", "rarl", "evaluate",

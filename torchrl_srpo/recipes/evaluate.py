@@ -4,6 +4,7 @@
     python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
     python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
     python recipes/evaluate.py runs/<run dir> render_episodes=2      # + what the policy does, drawn
+    python -m torchrl_srpo.recipes.evaluate runs/<run dir>          # the same, from an installed package
 
 ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
 environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the

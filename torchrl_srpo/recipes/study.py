@@ -7,6 +7,7 @@
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
     python recipes/study.py acc backend=pool workers=2                # 2 runs at once on this machine
     python recipes/study.py highway backend=ray ray.address=10.0.0.1:6379   # one Ray task per run
+    python -m torchrl_srpo.recipes.study acc          # the same, from an installed package
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
 ``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
@@ -37,7 +38,7 @@ Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``me
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
 dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
-method's config).
+method's config), but ``srpo.*`` keys only to the methods that train with SRPO (the study says so).
 
 Where the runs train (:mod:`torchrl_srpo.studies.backends`): ``backend=inprocess`` (the
 default: one after another), ``pool`` (``workers`` at once on this machine, default its CPU

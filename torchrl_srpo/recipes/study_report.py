@@ -3,6 +3,7 @@
     python recipes/study_report.py studies/acc                  # -> studies/acc/report/
     python recipes/study_report.py studies/highway out=docs/results/study_highway reps=10000
     python recipes/study_report.py docs/results/study_highway out=docs/results/study_highway   # rebuilt from the rows
+    python -m torchrl_srpo.recipes.study_report studies/acc     # the same, from an installed package
 
 The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval.csv`` (from
 ``recipes/evaluate.py``), the run directories ``<method>-seed<k>/`` with their ``metrics.csv``
