@@ -74,5 +74,7 @@ def test_an_installed_wheel_runs_the_main_job_and_a_study(tmp_path):
     study = tmp_path / "studies" / "acc"
     for name in ("srpo-seed0/summary.json", "ppo-seed0/summary.json", "eval.csv", "report/report.md"):
         assert (study / name).is_file(), name
-    assert "PPO+SRPO vs PPO" in (study / "report" / "report.md").read_text()
+    report = (study / "report" / "report.md").read_text()
+    assert "PPO+SRPO vs PPO" in report  # the reference read from study.json's command, as from a checkout's
+    assert f"python -m torchrl_srpo.recipes.study acc root={tmp_path / 'studies'}" in report  # the command as run
     assert sorted(path.name for path in elsewhere.iterdir()) == []  # no script copied in, nothing left behind

@@ -20,3 +20,23 @@ module              what it does
 The recipe registry (:mod:`torchrl_srpo.training.registry`) names the module that trains each
 recipe; a study starts it as ``python -m <module>``, in its own process.
 """
+from __future__ import annotations
+
+import sys
+
+__all__ = ["command"]
+
+
+def command(name: str) -> str:
+    """The command that runs recipe module ``name`` as this process was started, for what a
+    study records and prints: ``python -m torchrl_srpo.recipes.<name>`` when it runs as that
+    module, else the source checkout's ``python recipes/<name>.py`` (also for an in-process call).
+
+    Examples:
+        >>> command("study")
+        'python recipes/study.py'
+    """
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name == f"{__name__}.{name}":
+        return f"python -m {__name__}.{name}"
+    return f"python recipes/{name}.py"

@@ -59,6 +59,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from torchrl_srpo.recipes import command as recipe_command
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
 from torchrl_srpo.studies.report import record_invocation, write_study_report
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     without_srpo = methods_without_srpo(study, options["methods"], extra) if srpo_keys else []
     if without_srpo:
         print(f"{', '.join(srpo_keys)}: given to the SRPO methods only ({', '.join(without_srpo)} train without SRPO)")
-    command = f"python recipes/study.py {' '.join(argv)}"
+    command = f"{recipe_command('study')} {' '.join(argv)}"
     # recorded once the backend runs: an invocation it refused (e.g. ray.init failing) trained nothing
     run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells),
              on_start=lambda: record_invocation(root, command))
@@ -159,7 +160,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                  command=f"written by `{command}` after its evaluation",
                                  run_dirs=[*planned, *earlier])
     print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
-          f"rewrite it with python recipes/study_report.py {root})")
+          f"rewrite it with {recipe_command('study_report')} {root})")
     return rows
 
 

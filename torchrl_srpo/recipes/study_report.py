@@ -34,6 +34,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from torchrl_srpo.recipes import command as recipe_command
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
 from torchrl_srpo.studies.report import REPORT_FILE, publish_study_rows, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         print(f"per-run rows: {len(copied)} files copied into {options['out']}")
         folder = Path(options["out"])
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
-                                 command=f"`python recipes/study_report.py {' '.join(argv)}`",
+                                 command=f"`{recipe_command('study_report')} {' '.join(argv)}`",
                                  reference=options["reference"] or None,
                                  seeds=options["seeds"], partial=options["partial"])
     report = next(path for path in written if path.name == REPORT_FILE)
