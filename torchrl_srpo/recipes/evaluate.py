@@ -4,6 +4,7 @@
     python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
     python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
     python recipes/evaluate.py runs/<run dir> render_episodes=2      # + what the policy does, drawn
+    python -m torchrl_srpo.recipes.evaluate runs/<run dir>          # the same, from an installed package
 
 ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
 environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the
@@ -27,7 +28,8 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
 ``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
 planner), ``seed`` (10000, of the evaluation
-scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
+scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (default: beside the
+runs, ``<run dir>/eval.csv`` for one run, ``eval.csv`` in the runs' common folder for several),
 ``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``),
 ``workers`` (1: highway-env episodes of that many runs at once, one process each),
 ``planner_only`` (false; true: rewrite only the planner columns of the runs' rows already in

@@ -7,6 +7,7 @@
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
     python recipes/study.py acc backend=pool workers=2                # 2 runs at once on this machine
     python recipes/study.py highway backend=ray ray.address=10.0.0.1:6379   # one Ray task per run
+    python -m torchrl_srpo.recipes.study acc          # the same, from an installed package
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
 ``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
@@ -37,7 +38,7 @@ Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``me
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
 dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
-method's config).
+method's config), but ``srpo.*`` keys only to the methods that train with SRPO (the study says so).
 
 Where the runs train (:mod:`torchrl_srpo.studies.backends`): ``backend=inprocess`` (the
 default: one after another), ``pool`` (``workers`` at once on this machine, default its CPU
@@ -58,13 +59,14 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from torchrl_srpo.recipes import command as recipe_command
 from torchrl_srpo.studies import evaluation as evaluate
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
 from torchrl_srpo.studies.report import record_invocation, write_study_report
 from torchrl_srpo.training.checkpoints import load_run
 from torchrl_srpo.training.config import ConfigError, parse_options
 from torchrl_srpo.training.run import run_cli
-from torchrl_srpo.studies.definitions import STUDIES, finished_runs, plan_runs
+from torchrl_srpo.studies.definitions import STUDIES, finished_runs, methods_without_srpo, plan_runs
 from torchrl_srpo.studies.backends import (
     BACKEND_OPTIONS,
     grid_cells,
@@ -132,7 +134,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     backend = make_backend(options["grid"], cells)  # Ray importable, its address answering
     print(f"study '{name}': {study.description}")
     print(f"{len(plans)} runs in {root}: " + ", ".join(f"{p.run_dir.name} ({p.action})" for p in plans))
-    command = f"python recipes/study.py {' '.join(argv)}"
+    srpo_keys = [a.split("=", 1)[0] for a in extra if a.startswith("srpo.")]
+    without_srpo = methods_without_srpo(study, options["methods"], extra) if srpo_keys else []
+    if without_srpo:
+        print(f"{', '.join(srpo_keys)}: given to the SRPO methods only ({', '.join(without_srpo)} train without SRPO)")
+    command = f"{recipe_command('study')} {' '.join(argv)}"
     # recorded once the backend runs: an invocation it refused (e.g. ray.init failing) trained nothing
     run_grid(cells, backend, f"study {name} ({backend.name})", finished=len(plans) - len(cells),
              on_start=lambda: record_invocation(root, command))
@@ -154,7 +160,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                  command=f"written by `{command}` after its evaluation",
                                  run_dirs=[*planned, *earlier])
     print(f"statistics report: {written[0]} ({len(written) - 1} tables and figures beside it; "
-          f"rewrite it with python recipes/study_report.py {root})")
+          f"rewrite it with {recipe_command('study_report')} {root})")
     return rows
 
 

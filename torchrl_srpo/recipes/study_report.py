@@ -3,6 +3,7 @@
     python recipes/study_report.py studies/acc                  # -> studies/acc/report/
     python recipes/study_report.py studies/highway out=docs/results/study_highway reps=10000
     python recipes/study_report.py docs/results/study_highway out=docs/results/study_highway   # rebuilt from the rows
+    python -m torchrl_srpo.recipes.study_report studies/acc     # the same, from an installed package
 
 The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval.csv`` (from
 ``recipes/evaluate.py``), the run directories ``<method>-seed<k>/`` with their ``metrics.csv``
@@ -35,6 +36,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from torchrl_srpo.recipes import command as recipe_command
 from torchrl_srpo.studies.statistics import DEFAULT_REPS
 from torchrl_srpo.studies.report import REPORT_FILE, check_publication_folder, publish_study_rows, write_study_report
 from torchrl_srpo.training.config import ConfigError, parse_options
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         print(f"per-run rows: {len(copied)} files copied into {options['out']}")
         folder = Path(options["out"])
     written = write_study_report(folder, options["out"] or None, reps=options["reps"], seed=options["seed"],
-                                 command=f"`python recipes/study_report.py {' '.join(argv)}`",
+                                 command=f"`{recipe_command('study_report')} {' '.join(argv)}`",
                                  reference=options["reference"] or None,
                                  seeds=options["seeds"], partial=options["partial"])
     report = next(path for path in written if path.name == REPORT_FILE)
