@@ -119,6 +119,40 @@ def test_three_seeds_cannot_pass_the_permutation_test():
     assert none.verdict() == "not resolved"
 
 
+def test_holm_matches_a_hand_example_and_statsmodels():
+    # m = 5, sorted 0.001 0.01 0.02 0.03 0.5: x5, x4, x3, x2, x1 = 0.005 0.04 0.06 0.06 (monotone) 0.5
+    assert st.holm([0.03, 0.001, 0.5, 0.02, 0.01]) == pytest.approx([0.06, 0.005, 0.5, 0.06, 0.04])
+    assert st.holm([0.6, 0.7]).tolist() == [1.0, 1.0]  # capped at 1
+    assert np.isnan(st.holm([float("nan")])).all() and st.holm([]).size == 0
+    with pytest.raises(ValueError, match="p-values must lie in"):
+        st.holm([1.5])
+    multipletests = pytest.importorskip("statsmodels.stats.multitest").multipletests
+    rng = np.random.default_rng(3)
+    for size in (1, 2, 7, 40):
+        p = np.round(rng.uniform(0, 0.2, size) ** 2, 3)  # ties included
+        assert st.holm(p) == pytest.approx(multipletests(p, method="holm")[1], abs=1e-15)
+        with_gaps = np.concatenate([p, [np.nan, np.nan]])  # NaN: no test, out of the family
+        assert st.holm(with_gaps)[:size] == pytest.approx(multipletests(p, method="holm")[1], abs=1e-15)
+
+
+def test_adjusted_comparisons_keep_the_raw_p_and_judge_on_the_adjusted():
+    x, y = normal(20, 10, tasks=6, loc=0.9), normal(21, 10, tasks=6)
+    raw = st.compare(x, y, reps=REPS)
+    adjusted = st.adjust_comparisons(raw)
+    assert [c.welch_p for c in adjusted] == [c.welch_p for c in raw]  # the raw p stays
+    assert [c.welch_p_adjusted for c in adjusted] == pytest.approx(st.holm([c.welch_p for c in raw]).tolist())
+    assert [c.permutation_p_adjusted for c in adjusted] == pytest.approx(
+        st.holm([c.permutation_p for c in raw]).tolist())
+    assert all(c.family == 6 and c.welch_p_judged >= c.welch_p for c in adjusted)
+    assert all(c.family == 1 and c.welch_p_judged == c.welch_p for c in raw)
+    assert adjusted[0].min_permutation_p_judged == pytest.approx(6 * raw[0].min_permutation_p)
+    # the correction only ever removes a verdict
+    ranks = {"resolved": 2, "welch only": 1, "not resolved": 0}
+    assert all(ranks[a.verdict()] <= ranks[r.verdict()] for a, r in zip(adjusted, raw))
+    assert st.permutation_resamples(1) == st.DEFAULT_REPS and st.permutation_resamples(200) == 79_999
+    assert 2 / (st.permutation_resamples(84) + 1) * 84 <= st.ALPHA / 10
+
+
 def test_lower_is_better_comparison():
     srpo, baseline = np.array([[0.10], [0.12], [0.11], [0.09]]), np.array([[0.20], [0.22], [0.21], [0.23]])
     (c,) = st.compare(srpo, baseline, higher_is_better=False, reps=REPS)
@@ -225,7 +259,8 @@ def read_stats(path):
 
 
 def test_acc_report_writes_tables_figures_and_sentences(tmp_path):
-    folder = fake_study(tmp_path / "acc")
+    seeds = tuple(range(7))  # 7 a side: the permutation test survives Holm over the report's 28 comparisons
+    folder = fake_study(tmp_path / "acc", seeds=seeds)
     written = write_study_report(folder, reps=50, command="the test")
     out = folder / "report"
     names = {p.name for p in written}
@@ -243,7 +278,8 @@ def test_acc_report_writes_tables_figures_and_sentences(tmp_path):
     vs_sac = [r for r in rows if r["method"] == "SAC" and r["cell"] == "noise_var_0"][0]
     assert vs_sac["verdict"] == "not resolved" and float(vs_sac["mde_80"]) > 0
     srpo = [r for r in rows if r["method"] == "PPO+SRPO" and r["cell"] == "noise_var_0"][0]
-    assert srpo["runs"] == "4" and srpo["seeds"] == "0 1 2 3" and srpo["verdict"] == ""
+    assert srpo["runs"] == "7" and srpo["seeds"] == "0 1 2 3 4 5 6" and srpo["verdict"] == ""
+    assert vs_ppo["family"] == "28" and float(vs_ppo["welch_p"]) <= float(vs_ppo["welch_p_holm"]) < 0.05
     assert float(srpo["mean_low"]) <= float(srpo["mean"]) <= float(srpo["mean_high"])
     ood = read_stats(out / "stats_acc_ood.csv")
     assert [r["paper_mean"] for r in ood if r["cell"] == "env1_low_friction"] == ["-7.99", "-8.71", "-8.35"]
@@ -251,7 +287,8 @@ def test_acc_report_writes_tables_figures_and_sentences(tmp_path):
     report = (out / "report.md").read_text()
     for text in ("Table II", "Fig. 6", "Fig. 5", "the test", "PPO+SRPO vs PPO", "PPO+SRPO vs SAC",
                  "the difference is resolved", "the difference is not resolved",
-                 "cannot be detected with these seeds", "−7.99 ± 0.20", "_Seeds 0, 1, 2, 3;",
+                 "cannot be detected with these seeds", "−7.99 ± 0.20", "_Seeds 0, 1, 2, 3, 4, 5, 6;",
+                 "Holm–Bonferroni over all 28 comparisons of this report", "- Seed split:",
                  "![training curves](sample_efficiency.png)"):
         assert text in report, text
     noise_section = report.split("## Fig. 6 — ")[1].split("\n## ")[0]
@@ -491,3 +528,27 @@ def test_acc_collision_rates_get_their_table_lower_is_better(tmp_path):
     bare = fake_study(tmp_path / "bare" / "acc", curves=False)  # evaluated without collision rates: no table
     write_study_report(bare, tmp_path / "bare_out", reps=20)
     assert not (tmp_path / "bare_out" / "stats_acc_collisions.csv").exists()
+
+
+def test_a_p_resolved_uncorrected_is_not_after_holm(tmp_path):
+    """One condition's difference passes both tests at 0.05 on its own, not among the report's 14 comparisons."""
+    folder = tmp_path / "acc"
+    folder.mkdir()
+    rows = []
+    for seed in range(10):
+        for method, shift in (("PPO+SRPO", 4.0), ("PPO", 0.0)):
+            for condition in ACC_CONDITIONS:
+                value = float(seed) + (shift if condition == "noise_var_0" else 0.0)
+                rows.append({"run": f"/elsewhere/{method}-seed{seed}", "method": method, "seed": seed, "env": "acc",
+                             "condition": condition, "return_mean": value, "normalized": 0.5 + value / 100})
+    write_rows(folder / "eval.csv", rows)
+    write_study_report(folder, reps=200)
+    row = next(r for r in read_stats(folder / "report" / "stats_acc_noise.csv")
+               if r["cell"] == "noise_var_0" and r["method"] == "PPO")
+    assert float(row["welch_p"]) < 0.01 and float(row["permutation_p"]) < 0.02  # resolved uncorrected ...
+    assert row["family"] == "14" and float(row["welch_p_holm"]) > 0.05  # ... not over 4 + 3 + 7 comparisons
+    assert row["verdict"] == "not resolved"
+    assert float(row["welch_p_holm"]) == pytest.approx(min(1.0, 14 * float(row["welch_p"])))  # the smallest p: x m
+    report = (folder / "report" / "report.md").read_text()
+    assert "Holm–Bonferroni over all 14 comparisons of this report" in report
+    assert "not resolved (Welch p" in report and "uncorrected it would be resolved" in report

@@ -76,6 +76,13 @@ class Study:
         evaluation: options of ``recipes/evaluate.py``.
         seeds: the seeds a study runs unless told otherwise (``seeds=`` on the command line).
         reference: the method (its name in ``methods``) the report compares with every other one.
+        screening_seeds: the seeds on which this study is a screen (a sensitivity grid: its best
+            settings were picked on them); a report calls its verdicts on these seeds
+            exploratory and names the other seeds as the fresh ones.
+        chosen_on: per method label (as the rows carry it, e.g. ``"PPO+SRPO (lambda=10 sigma_J)"``),
+            the seeds on which that setting was picked as a default (in another study, on runs
+            with the same config and seeds as this one's); a report treats them as that
+            method's screening seeds.
     """
 
     description: str
@@ -85,6 +92,8 @@ class Study:
     evaluation: tuple[str, ...] = ()
     seeds: tuple[int, ...] = tuple(range(10))
     reference: str = "srpo"
+    screening_seeds: tuple[int, ...] = ()
+    chosen_on: Mapping[str, tuple[int, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.reference not in self.methods:
@@ -134,6 +143,8 @@ STUDIES: dict[str, Study] = {
         "lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD environments (Table II)",
         env="acc",
         evaluation=("conditions=all",),
+        # lambda = 10 sigma_J, the ACC default for a while, was picked on the 150k sensitivity grid's seeds
+        chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(5))},
     ),
     "highway": Study(
         "Sec. VI-A (highway-v0): training curves (Fig. 3) and the Table I violation metrics on the "
@@ -144,6 +155,9 @@ STUDIES: dict[str, Study] = {
         # 20 highway-env episodes per policy and test env, 200 per method over the 10 seeds: highway-env
         # steps one scene at a time (about 1.3 s a nominal, 3.6 s an adversarial episode on one core)
         evaluation=("highway_episodes=20",),
+        # PPO+SRPO's highway default, lambda = 10 sigma_J, was made so by its 10-seed comparison with PPO in
+        # highway_sensitivity (seeds 0-9, the same configs and seeds as this study's runs)
+        chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(10))},
     ),
     "acc_sensitivity": Study(
         "SRPO's sensitivity on ACC: lambda at 0.1/1/10 in reward units and in sigma_J units, and the "
@@ -155,6 +169,7 @@ STUDIES: dict[str, Study] = {
         evaluation=("conditions=all",),
         seeds=tuple(range(5)),
         reference="ppo",  # every setting against PPO
+        screening_seeds=tuple(range(5)),  # a screen: settings were picked on its first five seeds
     ),
     "highway_recipe": Study(
         "What makes PPO and SAC drive on highway-v0: the initial action spread, the frame budget, "
@@ -165,6 +180,7 @@ STUDIES: dict[str, Study] = {
         evaluation=("highway_episodes=30",),
         seeds=tuple(range(3)),
         reference="ppo-base",
+        screening_seeds=tuple(range(3)),  # a screen: the highway recipes' defaults were picked on it
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "
@@ -174,6 +190,7 @@ STUDIES: dict[str, Study] = {
         evaluation=("highway_episodes=10",),  # a screen: 50 episodes per setting and env over the 5 seeds
         seeds=tuple(range(5)),
         reference="ppo",  # every setting against PPO
+        screening_seeds=tuple(range(5)),  # a screen: settings were picked on its first five seeds
     ),
 }
 

@@ -26,9 +26,16 @@ expected are every method x seed the file mentions for an env, and every run dir
 study folder with a ``summary.json`` (or the run directories given).
 
 The statistics are those of :mod:`torchrl_srpo.studies.statistics` (rliable and ``scipy.stats``).
-A comparison is *resolved* when both Welch's t-test and the permutation test reject equal
-means at two-sided 0.05; *Welch only* when Welch's test alone does (it assumes roughly normal
-scores, which a handful of seeds cannot check); otherwise *not resolved*.
+Every comparison of one report (each condition or metric of each table, against each method)
+is one family: Welch's p-values and the permutation test's are each Holm-adjusted over it
+(:func:`~torchrl_srpo.studies.statistics.adjust_comparisons`), the raw p kept beside the
+adjusted one, and the permutation test draws enough relabellings that the correction can still
+reject (:func:`~torchrl_srpo.studies.statistics.permutation_resamples`). A comparison is
+*resolved* when both adjusted p-values are below two-sided 0.05; *Welch only* when Welch's
+alone is (it assumes roughly normal scores, which a handful of seeds cannot check); otherwise
+*not resolved*. The report also says which of its seeds chose the setting it tests (the
+screening seeds its study's definition names, :attr:`~torchrl_srpo.studies.definitions.Study.screening_seeds`)
+and which are fresh: only the fresh ones carry a confirmatory claim.
 """
 from __future__ import annotations
 
@@ -39,7 +46,7 @@ import os
 import platform
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -57,9 +64,11 @@ from torchrl_srpo.studies.statistics import (
     POWER,
     Comparison,
     Estimate,
+    adjust_comparisons,
     aggregate_estimates,
     compare,
     performance_profiles,
+    permutation_resamples,
     probability_of_improvement,
     sample_efficiency,
     task_estimates,
@@ -202,8 +211,8 @@ CURVE_SOURCE = {"acc": "Fig. 5", "highway": "Fig. 3"}
 STATS_COLUMNS = (
     "table", "cell", "condition", "metric", "better", "method", "runs", "seeds", "mean", "mean_low", "mean_high",
     "iqm", "iqm_low", "iqm_high", "paper_mean", "paper_std", "reference", "difference", "p_reference_better",
-    "p_reference_better_low", "p_reference_better_high", "welch_p", "permutation_p", "mde_80", "runs_for_80",
-    "verdict",
+    "p_reference_better_low", "p_reference_better_high", "welch_p", "permutation_p", "welch_p_holm",
+    "permutation_p_holm", "family", "mde_80", "runs_for_80", "verdict",
 )
 ALL_CELLS = "all"  # the row pooling a table's cells
 
@@ -242,22 +251,42 @@ def record_invocation(study_dir: Path, command: str) -> Path:
     return path
 
 
-def _default_reference(study_dir: Path, rows: Sequence[Mapping[str, Any]]) -> str:
-    """The reference of the study that made ``study_dir`` (named by the commands in its
-    ``study.json``), under the label its runs carry in ``rows``; else :data:`REFERENCE_METHOD`."""
+def _study_names(study_dir: Path) -> list[str]:
+    """The studies (names in :data:`~torchrl_srpo.studies.definitions.STUDIES`) that the commands
+    in ``study_dir``'s ``study.json`` ran, in order."""
     from torchrl_srpo.studies.definitions import STUDIES
 
     try:
         commands = [str(entry["command"]) for entry in json.loads((study_dir / STUDY_FILE).read_text())["invocations"]]
     except (OSError, ValueError, KeyError, TypeError):
         commands = []
+    names = []
     for command in commands:
         words = command.split()
         if "recipes/study.py" in words:
             name = next((w for w in words[words.index("recipes/study.py") + 1:] if "=" not in w), None)
-            label = STUDIES[name].reference_label(rows) if name in STUDIES else None
-            if label is not None:
-                return label
+            if name in STUDIES:
+                names.append(name)
+    return names
+
+
+def _study_definition(study_dir: Path) -> tuple[str, Any] | None:
+    """``(name, Study)`` of the study that made ``study_dir`` (its ``study.json``'s last study command)."""
+    from torchrl_srpo.studies.definitions import STUDIES
+
+    names = _study_names(study_dir)
+    return (names[-1], STUDIES[names[-1]]) if names else None
+
+
+def _default_reference(study_dir: Path, rows: Sequence[Mapping[str, Any]]) -> str:
+    """The reference of the study that made ``study_dir`` (named by the commands in its
+    ``study.json``), under the label its runs carry in ``rows``; else :data:`REFERENCE_METHOD`."""
+    from torchrl_srpo.studies.definitions import STUDIES
+
+    for name in _study_names(study_dir):
+        label = STUDIES[name].reference_label(rows)
+        if label is not None:
+            return label
     return REFERENCE_METHOD
 
 
@@ -471,7 +500,27 @@ class _TableStats:
     average_improvement: dict[str, Estimate]  # baseline -> P(SRPO better) averaged over cells
 
 
-def _table_stats(table: _Table, reference_method: str, reps: int, seed: int) -> _TableStats:
+def _comparisons_in(table: _Table, reference_method: str) -> int:
+    """How many comparisons ``table`` tests: each cell against each method but the reference (none
+    without the reference)."""
+    if reference_method not in table.scores:
+        return 0
+    return len(table.spec.cells) * (len(table.scores) - 1)
+
+
+def _adjust_family(all_stats: Sequence[_TableStats]) -> int:
+    """Holm-adjusts the comparisons of all the tables together (one report, one family), in place;
+    returns the family's size."""
+    flat = [(stats, method, index) for stats in all_stats for method, comparisons in stats.comparisons.items()
+            for index in range(len(comparisons))]
+    adjusted = adjust_comparisons([stats.comparisons[method][index] for stats, method, index in flat])
+    for (stats, method, index), comparison in zip(flat, adjusted):
+        stats.comparisons[method][index] = comparison
+    return len(flat)
+
+
+def _table_stats(table: _Table, reference_method: str, reps: int, seed: int,
+                 permutation_reps: int | None = None) -> _TableStats:
     directions = [cell.higher_is_better for cell in table.spec.cells]
     per_cell = task_estimates(table.scores, reps=reps, seed=seed)
     pooled = aggregate_estimates(table.scores, reps=reps, seed=seed) if table.spec.pooled else None
@@ -481,7 +530,8 @@ def _table_stats(table: _Table, reference_method: str, reps: int, seed: int) -> 
         for method, scores in table.scores.items():
             if method == reference_method:
                 continue
-            comparisons[method] = compare(reference, scores, directions, reps=reps, seed=seed)
+            comparisons[method] = compare(reference, scores, directions, reps=reps, seed=seed,
+                                          permutation_reps=permutation_reps)
             average[method] = probability_of_improvement(reference, scores, directions, reps=reps, seed=seed)[0]
     return _TableStats(reference_method, table, per_cell, pooled, comparisons, average)
 
@@ -556,6 +606,8 @@ def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
                             "p_reference_better_low": _csv_number(c.improvement.low),
                             "p_reference_better_high": _csv_number(c.improvement.high),
                             "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
+                            "welch_p_holm": _csv_number(c.welch_p_judged),
+                            "permutation_p_holm": _csv_number(c.permutation_p_judged), "family": c.family,
                             "mde_80": _csv_number(c.mde), "runs_for_80": "" if c.runs_needed is None else c.runs_needed,
                             "verdict": c.verdict()})
             rows.append(row)
@@ -688,15 +740,28 @@ def _difference_words(c: Comparison, reference: str, baseline: str) -> str:
             f"({'higher' if c.higher_is_better else 'lower'} is better)")
 
 
+def _tests_clause(c: Comparison) -> str:
+    """``"Welch p = 0.03, Holm 0.41; permutation p = 0.02, Holm 0.3"`` (raw, then adjusted)."""
+    def one(name: str, raw: float, judged: float) -> str:
+        adjusted = f", Holm {_fmt_p(judged)}" if c.family > 1 else ""
+        return f"{name} p {_p_clause(raw)}{adjusted}"
+    return f"{one('Welch', c.welch_p, c.welch_p_judged)}; {one('permutation', c.permutation_p, c.permutation_p_judged)}"
+
+
 def _sentence(cell: Cell, reference: str, baseline: str, c: Comparison) -> str:
     verdict = c.verdict()
-    tests = f"Welch p {_p_clause(c.welch_p)}, permutation p {_p_clause(c.permutation_p)}"
+    tests = _tests_clause(c)
+    uncorrected = replace(c, welch_p_adjusted=None, permutation_p_adjusted=None).verdict()
+    if uncorrected != verdict:
+        tests += f"; uncorrected it would be {uncorrected}"
     if verdict == "resolved":
         judged = f"the difference is resolved ({tests})"
     elif verdict == "welch only":
+        floor = c.min_permutation_p_judged
         judged = (f"the difference is resolved only under Welch's normality assumption ({tests}; the permutation "
-                  f"test cannot go below p = {_fmt_p(c.min_permutation_p)} with {c.runs[0]} and {c.runs[1]} runs)"
-                  if c.min_permutation_p >= ALPHA else f"the difference is resolved by Welch's test only ({tests})")
+                  f"test cannot go below p = {_fmt_p(floor)}{' after the correction' if c.family > 1 else ''} "
+                  f"with {c.runs[0]} and {c.runs[1]} runs)"
+                  if floor >= ALPHA else f"the difference is resolved by Welch's test only ({tests})")
     else:
         judged = f"the difference is not resolved ({tests})"
     if math.isnan(c.mde):
@@ -751,23 +816,30 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
     lines += [f"{reference} against each baseline (difference = {reference} − baseline; "
               f"MDE = the smallest difference Welch's test detects with {POWER:.0%} power at two-sided "
               f"α = {ALPHA}, for these runs and spreads):", ""]
-    header = [row_name, "baseline", "difference", f"P({reference} better) [95 % CI]", "Welch p",
-              "permutation p", "MDE (80 %)", "verdict"]
+    header = [row_name, "baseline", "difference", f"P({reference} better) [95 % CI]", "Welch p", "Welch p, Holm",
+              "permutation p", "permutation p, Holm", "MDE (80 %)", "verdict (Holm)"]
     body = []
     for index, cell in enumerate(spec.cells):
         for baseline, comparisons in stats.comparisons.items():
             c = comparisons[index]
             body.append([cell.label, baseline, _fmt(c.difference), _fmt_interval(c.improvement, PROBABILITY_DECIMALS),
-                         _fmt_p(c.welch_p), _fmt_p(c.permutation_p), _fmt(c.mde), c.verdict()])
+                         _fmt_p(c.welch_p), _fmt_p(c.welch_p_judged), _fmt_p(c.permutation_p),
+                         _fmt_p(c.permutation_p_judged), _fmt(c.mde), c.verdict()])
     for baseline, estimate in stats.average_improvement.items():
         body.append([f"{ALL_CELLS} (average)", baseline, "", _fmt_interval(estimate, PROBABILITY_DECIMALS),
-                     "", "", "", ""])
+                     "", "", "", "", "", ""])
     lines += _markdown_table(header, body) + [""]
     floor = next(iter(stats.comparisons.values()))[0]
     if floor.min_permutation_p >= ALPHA:
         lines += [f"With {floor.runs[0]} and {floor.runs[1]} runs the permutation test cannot give a p-value below "
                   f"{_fmt_p(floor.min_permutation_p)}, so it resolves nothing at α = {ALPHA}: more seeds are needed "
                   "before any difference here counts as resolved without Welch's normality assumption.", ""]
+    elif floor.min_permutation_p_judged >= ALPHA:
+        lines += [f"With {floor.runs[0]} and {floor.runs[1]} runs the permutation test cannot give a p-value below "
+                  f"{_fmt_p(floor.min_permutation_p)}, and Holm's correction over the report's {floor.family} "
+                  f"comparisons lifts that to {_fmt_p(floor.min_permutation_p_judged)}, so it resolves nothing at "
+                  f"α = {ALPHA}: more seeds are needed before any difference here counts as resolved without "
+                  "Welch's normality assumption.", ""]
     lines += [_sentence(cell, reference, baseline, comparisons[index])
               for index, cell in enumerate(spec.cells) for baseline, comparisons in stats.comparisons.items()]
     return lines + [""] + _figure_lines(figures)
@@ -796,13 +868,57 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
         f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}.",
         f"- Statistics: {CONFIDENCE:.0%} stratified-bootstrap intervals over runs (rliable, {reps} replications, "
         f"seed {seed}); Welch's t-test and the permutation test of the difference of means (scipy.stats, "
-        f"exact when the relabellings fit in {reps}); power from the noncentral t distribution.",
-        f"- Verdicts: *resolved* = both tests reject equal means at two-sided α = {ALPHA}; *welch only* = Welch's "
-        "test alone does (it assumes roughly normal scores, which a few seeds cannot check); otherwise "
-        "*not resolved*. With fewer than 4 runs the IQM trims nothing and equals the mean.",
+        "exact when all relabellings fit in the resamples named below); power from the noncentral t distribution.",
+        f"- Verdicts: *resolved* = both tests reject equal means at two-sided α = {ALPHA} on their Holm-adjusted "
+        "p-values; *welch only* = Welch's test alone does (it assumes roughly normal scores, which a few seeds "
+        "cannot check); otherwise *not resolved*. With fewer than 4 runs the IQM trims nothing and equals the mean.",
     ]
     line = f"_Seeds {', '.join(map(str, seeds)) or 'none'}; study command {study_command}; machine: {study_machine}._"
     return header, line
+
+
+def _correction_lines(family: int, resamples: int, reps: int) -> list[str]:
+    """The report's statement of its multiple-comparison correction."""
+    if family == 0:
+        return ["- Multiple comparisons: none tested (no reference runs), no correction."]
+    draws = (f"the permutation test draws {resamples:,} relabellings where it is not exact (more than the "
+             f"{reps:,} bootstrap replications, so that Holm's smallest attainable adjusted p stays at α / 10)"
+             if resamples > reps else f"the permutation test draws {resamples:,} relabellings where it is not exact")
+    return [f"- Multiple comparisons: Holm–Bonferroni over all {family} comparisons of this report (every "
+            "condition or metric of every table, against every method), for Welch's and for the permutation "
+            "test's p-values separately; the verdicts use the adjusted p-values, and the raw ones stand beside "
+            f"them (`welch_p`, `permutation_p` and `*_holm` in the CSVs); {draws}."]
+
+
+def _seed_range(seeds: Sequence[int]) -> str:
+    return ", ".join(map(str, seeds)) if seeds else "none"
+
+
+def _seed_split_lines(study: tuple[str, Any] | None, seeds: Sequence[int], methods: Sequence[str]) -> list[str]:
+    """Which of the report's seeds chose the settings it tests (exploratory) and which are fresh."""
+    rule = "confirmatory claims rest only on seeds that did not choose the setting they test"
+    if study is None:
+        return [f"- Seed split: {rule}; this study's definition is not known (no `{STUDY_FILE}` naming one), so "
+                "the report cannot say which of its seeds were screening seeds."]
+    name, definition = study
+    screens = [("every method", sorted(set(definition.screening_seeds)))] if definition.screening_seeds else []
+    screens += [(f"{label}'s setting", sorted(set(chosen))) for label, chosen in definition.chosen_on.items()
+                if label in methods]
+    if not screens:
+        return [f"- Seed split: {rule}; the definition of study `{name}` names no screening seeds for the methods "
+                f"here, so all of this report's seeds ({_seed_range(seeds)}) are fresh."]
+    lines = [f"- Seed split: {rule} (screening seeds as the definition of study `{name}` names them):"]
+    for what, screening in screens:
+        used = [s for s in seeds if s in screening]
+        fresh = [s for s in seeds if s not in screening]
+        if not used:
+            lines.append(f"  - {what}: chosen on seeds {_seed_range(screening)}, none of them in this report; "
+                         f"its seeds here ({_seed_range(seeds)}) are fresh and its verdicts confirmatory.")
+        else:
+            lines.append(f"  - {what}: chosen on seeds {_seed_range(screening)}; verdicts over seeds {_seed_range(used)} "
+                         f"are exploratory. Fresh seeds: {_seed_range(fresh)}"
+                         + (f" (`seeds={','.join(map(str, fresh))}` reports them alone)." if fresh else "."))
+    return lines
 
 
 def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
@@ -893,14 +1009,23 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     written, sections = [], []
     first_table = None
     omitted = []
+    tables_of: dict[str, list[_Table]] = {}
     for env in envs:
-        tables = []
+        tables_of[env] = []
         for spec in TABLES[env]:
             table = _build_table(spec, rows, methods)
             if table is not None:
-                tables.append(table)
+                tables_of[env].append(table)
             elif spec.name in gaps:
                 omitted.append(spec)
+    # one family: every comparison of the report, Holm-adjusted together before any verdict is written
+    family = sum(_comparisons_in(table, reference) for tables in tables_of.values() for table in tables)
+    resamples = permutation_resamples(max(family, 1), reps)
+    stats_of = {table.spec.name: _table_stats(table, reference, reps, seed, permutation_reps=resamples)
+                for tables in tables_of.values() for table in tables}
+    _adjust_family(list(stats_of.values()))
+    for env in envs:
+        tables = tables_of[env]
         first_table = first_table or (tables[0] if tables else None)
         _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
         logs = _run_metrics(study_dir, rows, env, methods)
@@ -923,7 +1048,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         else:
             sections += [f"No training curves: no run directory with {RunFiles.METRICS} next to {EVAL_FILE}.", ""]
         for table in tables:
-            stats = _table_stats(table, reference, reps, seed)
+            stats = stats_of[table.spec.name]
             name = table.spec.name
             written.append(_write_csv(out / f"stats_{name}.csv", _stats_rows(stats)))
             figures = [_plot_intervals(stats, colors, out / f"interval_{name}.png")]
@@ -941,6 +1066,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
             sections += _shaping_section(scale)
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
+    header += _correction_lines(family, resamples, reps)
+    header += _seed_split_lines(_study_definition(study_dir), sorted({int(r[SEED]) for r in rows}), methods)
     if gaps or malformed:
         header += [f"- **Partial report**: `{EVAL_FILE}` is incomplete; the statistics use the scores that are there."]
         if malformed:

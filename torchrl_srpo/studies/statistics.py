@@ -11,6 +11,12 @@ methods and task, :func:`compare` adds Welch's t-test and an exact/Monte-Carlo p
 (``scipy.stats``) and the smallest difference of means detectable at 80 % power with these run
 counts and the observed spreads (Welch's t under the alternative is noncentral t).
 
+Multiple comparisons: a report tests many (condition or metric) x (method pair) comparisons at
+once, so its verdicts use p-values adjusted by Holm's step-down procedure (Holm 1979,
+:func:`holm`), which controls the family-wise error rate at ``alpha`` over all of them, for
+any dependence between the tests; :func:`adjust_comparisons` applies it to Welch's and to the
+permutation test's p-values separately, over one family, and keeps the raw p beside the adjusted.
+
 Direction: every function that ranks (``probability_of_improvement``, :func:`compare`) takes
 ``higher_is_better`` (a violation metric or a crash rate is better low); the estimates of
 means and IQMs are in the metric's own units and need no direction.
@@ -24,7 +30,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Iterator, Mapping, Sequence
 
 import numpy as np
@@ -42,14 +48,17 @@ __all__ = [
     "Comparison",
     "Curve",
     "Estimate",
+    "adjust_comparisons",
     "aggregate_estimates",
     "align_curves",
     "compare",
+    "holm",
     "improvement_per_task",
     "iqm_per_column",
     "minimum_detectable_difference",
     "performance_profiles",
     "permutation_pvalues",
+    "permutation_resamples",
     "probability_of_improvement",
     "runs_for_power",
     "sample_efficiency",
@@ -67,6 +76,7 @@ POWER = 0.8  # power of the minimum detectable difference
 IQM_TRIM = 0.25  # rliable's IQM: scipy.stats.trim_mean(scores, 0.25), as metrics.aggregate_iqm
 ESTIMATORS = ("mean", "iqm")
 MAX_RUNS = 100_000  # runs_for_power's search bound (beyond it: "more than")
+PERMUTATION_BATCH = 10_000  # relabellings scored at once (bounds the permutation test's memory)
 
 
 @dataclass(frozen=True)
@@ -114,6 +124,10 @@ class Comparison:
             that power (``None``: no difference observed; ``MAX_RUNS + 1``: more than ``MAX_RUNS``).
         runs: ``(n_x, n_y)``.
         higher_is_better: the metric's direction.
+        welch_p_adjusted: Welch's p adjusted for the family of comparisons it was judged in
+            (:func:`adjust_comparisons`, Holm); ``None``: not adjusted (a family of one), the raw p.
+        permutation_p_adjusted: the permutation test's p, adjusted likewise.
+        family: how many comparisons the adjustment was over (1: none).
     """
 
     improvement: Estimate
@@ -125,17 +139,37 @@ class Comparison:
     runs_needed: int | None
     runs: tuple[int, int]
     higher_is_better: bool
+    welch_p_adjusted: float | None = None
+    permutation_p_adjusted: float | None = None
+    family: int = 1
 
     @property
     def x_better(self) -> bool:
         """Whether X's mean is the better one (ties: no)."""
         return self.difference > 0 if self.higher_is_better else self.difference < 0
 
+    @property
+    def welch_p_judged(self) -> float:
+        """The Welch p the verdict uses: the adjusted one where there is one, else the raw one."""
+        return self.welch_p if self.welch_p_adjusted is None else self.welch_p_adjusted
+
+    @property
+    def permutation_p_judged(self) -> float:
+        """The permutation p the verdict uses: the adjusted one where there is one, else the raw one."""
+        return self.permutation_p if self.permutation_p_adjusted is None else self.permutation_p_adjusted
+
+    @property
+    def min_permutation_p_judged(self) -> float:
+        """The smallest permutation p the verdict can see: the raw floor times the family (Holm
+        multiplies the smallest p of ``family`` by ``family``)."""
+        return min(1.0, self.min_permutation_p * self.family)
+
     def verdict(self, alpha: float = ALPHA) -> str:
         """``"resolved"`` (both tests below ``alpha``), ``"welch only"`` (Welch's test alone,
-        which rests on normal scores), or ``"not resolved"``."""
-        welch = self.welch_p < alpha
-        if welch and self.permutation_p < alpha:
+        which rests on normal scores), or ``"not resolved"``, on the adjusted p-values where the
+        comparison was adjusted for its family (:func:`adjust_comparisons`), else on the raw ones."""
+        welch = self.welch_p_judged < alpha
+        if welch and self.permutation_p_judged < alpha:
             return "resolved"
         return "welch only" if welch else "not resolved"
 
@@ -414,7 +448,7 @@ def permutation_pvalues(x: np.ndarray, y: np.ndarray, reps: int = DEFAULT_REPS, 
         return np.full(x.shape[1], np.nan)
     result = scipy.stats.permutation_test((x, y), _difference_of_means, permutation_type="independent",
                                           vectorized=True, n_resamples=reps, alternative="two-sided", axis=0,
-                                          rng=np.random.default_rng(seed))
+                                          batch=PERMUTATION_BATCH, rng=np.random.default_rng(seed))
     return np.atleast_1d(result.pvalue)
 
 
@@ -511,18 +545,23 @@ def runs_for_power(difference: float, sd_x: float, sd_y: float, power: float = P
 def compare(
     x: np.ndarray, y: np.ndarray, higher_is_better: bool | Sequence[bool] = True, reps: int = DEFAULT_REPS,
     seed: int = 0, alpha: float = ALPHA, power: float = POWER, confidence: float = CONFIDENCE,
+    permutation_reps: int | None = None,
 ) -> list[Comparison]:
     """X against Y on every task: P(improvement), Welch and permutation tests, power.
+
+    The p-values are each comparison's own: a set of comparisons judged together goes through
+    :func:`adjust_comparisons` before its verdicts count.
 
     Args:
         x: ``[runs_x, tasks]`` scores of X.
         y: ``[runs_y, tasks]`` scores of Y.
         higher_is_better: the direction, one for all tasks or one per task.
-        reps: bootstrap replications and permutation resamples.
+        reps: bootstrap replications (and permutation resamples unless ``permutation_reps``).
         seed: seed of both.
         alpha: two-sided significance level.
         power: the power of the detectable difference.
         confidence: coverage of the P(improvement) interval.
+        permutation_reps: permutation resamples (default ``reps``; see :func:`permutation_resamples`).
 
     Returns:
         One :class:`Comparison` per task.
@@ -536,10 +575,11 @@ def compare(
     directions = np.broadcast_to(np.asarray(higher_is_better, dtype=bool), (x.shape[1],))
     _, improvements = probability_of_improvement(x, y, directions, reps=reps, seed=seed, confidence=confidence)
     welch = welch_pvalues(x, y)
-    permutation = permutation_pvalues(x, y, reps=reps, seed=seed)
+    resamples = reps if permutation_reps is None else permutation_reps
+    permutation = permutation_pvalues(x, y, reps=resamples, seed=seed)
     n_x, n_y = len(x), len(y)
     relabellings = math.comb(n_x + n_y, n_x)
-    min_permutation = 2 / relabellings if relabellings <= reps else 2 / (reps + 1)  # scipy's two-sided p
+    min_permutation = 2 / relabellings if relabellings <= resamples else 2 / (resamples + 1)  # scipy's two-sided p
     ddof = 1 if min(n_x, n_y) > 1 else 0
     sd_x, sd_y = (np.where(np.ptp(a, axis=0) > 0, a.std(axis=0, ddof=ddof), 0.0) for a in (x, y))
     out = []
@@ -557,6 +597,78 @@ def compare(
             higher_is_better=bool(directions[task]),
         ))
     return out
+
+
+# ---------------------------------------------------------------------------------------- multiple comparisons
+def holm(pvalues: np.ndarray | Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p-values (Holm 1979): family-wise error control at any level.
+
+    With the ``m`` p-values sorted, ``p_(1) <= ... <= p_(m)``, the adjusted ``p_(i)`` is
+    ``max_{j <= i} min(1, (m - j + 1) p_(j))``; rejecting where the adjusted p is below
+    ``alpha`` is Holm's procedure at ``alpha``. NaN entries (no test: e.g. no spread on
+    either side) stay NaN and are not counted in ``m``. Equal to statsmodels'
+    ``multipletests(method="holm")[1]`` on the finite entries (the tests check it).
+
+    Examples:
+        >>> holm([0.01, 0.04, 0.03, 0.005]).tolist()  # m = 4: 0.005*4, 0.01*3, max(0.03*2, .), max(0.04, .)
+        [0.03, 0.06, 0.06, 0.02]
+        >>> holm([0.2, float("nan")]).tolist()
+        [0.2, nan]
+    """
+    p = np.asarray(pvalues, dtype=float).reshape(-1)
+    out = np.full(p.shape, np.nan)
+    tested = np.flatnonzero(np.isfinite(p))
+    if tested.size == 0:
+        return out
+    if (p[tested] < 0).any() or (p[tested] > 1).any():
+        raise ValueError(f"holm: p-values must lie in [0, 1], got {p[tested].tolist()}")
+    order = tested[np.argsort(p[tested], kind="stable")]
+    m = order.size
+    stepped = (m - np.arange(m)) * p[order]
+    out[order] = np.minimum(1.0, np.maximum.accumulate(stepped))
+    return out
+
+
+def adjust_comparisons(comparisons: Sequence[Comparison]) -> list[Comparison]:
+    """The comparisons with their p-values Holm-adjusted over all of them (one family).
+
+    Welch's p-values are adjusted among themselves and the permutation test's among
+    themselves (the verdict asks both to reject), each over the comparisons that have one;
+    the raw p-values are kept beside the adjusted ones, and ``family`` records the size.
+
+    Examples:
+        >>> x, y = [[0.0, 0.0], [0.1, 0.2], [0.2, 0.1]], [[0.28, 0.3], [0.38, 0.4], [0.3, 0.33]]
+        >>> raw = compare(x, y, reps=100)
+        >>> [round(c.welch_p, 3) for c in raw], [c.verdict() for c in raw]
+        ([0.043, 0.033], ['welch only', 'welch only'])
+        >>> adjusted = adjust_comparisons(raw)
+        >>> [round(c.welch_p_adjusted, 3) for c in adjusted], [c.verdict() for c in adjusted]
+        ([0.067, 0.067], ['not resolved', 'not resolved'])
+    """
+    welch = holm([c.welch_p for c in comparisons])
+    permutation = holm([c.permutation_p for c in comparisons])
+    family = len(comparisons)
+    return [replace(c, welch_p_adjusted=float(w), permutation_p_adjusted=float(q), family=family)
+            for c, w, q in zip(comparisons, welch, permutation)]
+
+
+def permutation_resamples(family: int, reps: int = DEFAULT_REPS, alpha: float = ALPHA) -> int:
+    """Random relabellings a permutation test needs so that Holm over ``family`` tests can still reject.
+
+    A Monte-Carlo permutation p is at least ``2 / (resamples + 1)`` (two-sided), and Holm
+    multiplies the smallest of ``family`` p-values by ``family``: with too few resamples no
+    comparison could be resolved at all. This is the least count (at least ``reps``) that puts
+    that corrected floor at ``alpha / 10`` or below.
+
+    Examples:
+        >>> permutation_resamples(1)
+        2000
+        >>> permutation_resamples(84)  # 84 comparisons: 2 / 33600 * 84 = 0.005
+        33599
+    """
+    if family < 1:
+        raise ValueError(f"permutation_resamples: family must be >= 1, got {family}")
+    return max(int(reps), math.ceil(round(20 * family / alpha, 9)) - 1)
 
 
 # ---------------------------------------------------------------------------------------- curves
