@@ -27,7 +27,9 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
 ``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
 planner), ``seed`` (10000, of the evaluation
-scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``out`` (``eval.csv``),
+scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``highway_conditions`` (``test``:
+nominal and adversarial, ``ood``: the out-of-distribution test envs of docs/highway.md, or ``all``;
+highway), ``out`` (``eval.csv``),
 ``progress`` (true), ``render_episodes`` (0), ``video_format`` (``mp4`` or ``gif``),
 ``workers`` (1: highway-env episodes of that many runs at once, one process each),
 ``planner_only`` (false; true: rewrite only the planner columns of the runs' rows already in

@@ -239,6 +239,32 @@ def test_sac_and_rarl_runs_are_rebuilt_by_their_builders(tmp_path):
     assert len(rows) == 2 * 4
 
 
+def test_highway_out_of_distribution_conditions_are_evaluated_on_their_own_configs(tmp_path, monkeypatch, capsys):
+    from torchrl_srpo.eval.highway import HIGHWAY_CONDITION_SETS, HIGHWAY_CONDITIONS
+    import torchrl_srpo.eval.highway as highway_eval
+
+    run = str(untrained_highway_run(tmp_path / "run3"))
+    options = ["highway_episodes=1", "planner_episodes=0", "progress=false", f"out={tmp_path / 'hw.csv'}"]
+    calls = []
+    real = highway_eval.evaluate_highway
+    monkeypatch.setattr(highway_eval, "evaluate_highway", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
+    rows = evaluate.main([run, *options, "highway_conditions=all"])
+    assert [r["condition"] for r in rows] == list(HIGHWAY_CONDITION_SETS["all"])
+    for (args, kwargs), name in zip(calls, HIGHWAY_CONDITION_SETS["all"]):
+        assert kwargs["adversarial"] == HIGHWAY_CONDITIONS[name].adversarial, name
+        for key, value in HIGHWAY_CONDITIONS[name].changes.items():  # the condition's settings reach the env
+            holder = args[1].adversary if key.startswith("adversary.") else args[1]
+            assert getattr(holder, key.split(".")[-1]) == value, (name, key)
+    assert args[1].duration == 2  # on top of the run's own task
+    printed = capsys.readouterr().out
+    assert "out-of-distribution test envs" in printed and "crash_rate (three_lanes)" in printed
+    calls.clear()  # the paper's two envs keep their keys: a "test" evaluation reuses what was saved
+    again = evaluate.main([run, *options, "highway_conditions=test"])
+    assert calls == [] and [r["condition"] for r in again] == ["nominal", "adversarial"]
+    with pytest.raises(ConfigError, match="option 'highway_conditions' = 'most'"):
+        evaluate.main([run, *options, "highway_conditions=most"])
+
+
 @pytest.mark.slow
 def test_command_line_error_is_one_line(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(tmp_path / "missing")],

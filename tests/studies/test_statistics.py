@@ -552,3 +552,46 @@ def test_a_p_resolved_uncorrected_is_not_after_holm(tmp_path):
     report = (folder / "report" / "report.md").read_text()
     assert "Holm–Bonferroni over all 14 comparisons of this report" in report
     assert "not resolved (Welch p" in report and "uncorrected it would be resolved" in report
+
+
+def test_the_seed_split_names_screening_and_fresh_seeds(tmp_path):
+    from torchrl_srpo.studies.definitions import STUDIES
+    from torchrl_srpo.studies.report import _seed_split_lines
+
+    grid = ("highway_sensitivity", STUDIES["highway_sensitivity"])
+    both = "\n".join(_seed_split_lines(grid, list(range(10)), ["PPO"]))
+    assert "verdicts over seeds 0, 1, 2, 3, 4 are exploratory" in both and "`seeds=5,6,7,8,9`" in both
+    fresh = "\n".join(_seed_split_lines(grid, [5, 6, 7, 8, 9], ["PPO"]))
+    assert "none of them in this report" in fresh and "confirmatory" in fresh
+    study = ("highway", STUDIES["highway"])  # a setting chosen on all of its seeds: nothing fresh
+    chosen = "\n".join(_seed_split_lines(study, [0, 1, 2], ["PPO", "PPO+SRPO (lambda=10 sigma_J)"]))
+    assert "PPO+SRPO (lambda=10 sigma_J)'s setting: chosen on seeds 0, 1, 2, 3, 4, 5, 6, 7, 8, 9" in chosen
+    assert "Fresh seeds: none." in chosen
+    assert "are fresh" in _seed_split_lines(study, [0, 1], ["PPO", "PPO+SRPO"])[0]  # the paper's lambda: no screen
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1))  # no study.json: the split cannot be named
+    write_study_report(folder, reps=20)
+    assert "this study's definition is not known" in (folder / "report" / "report.md").read_text()
+
+
+def test_highway_report_has_an_ood_table_only_where_the_ood_envs_were_evaluated(tmp_path):
+    from torchrl_srpo.eval.highway import HIGHWAY_OOD_CONDITIONS
+
+    paper_only = fake_study(tmp_path / "two", env="highway", seeds=(0, 1, 2), methods=HIGHWAY_METHODS, curves=False)
+    names = {p.name for p in write_study_report(paper_only, reps=20)}
+    assert "stats_highway_table1.csv" in names and "stats_highway_ood.csv" not in names  # nothing to report, no gap
+    folder = fake_study(tmp_path / "all", env="highway", seeds=(0, 1, 2), methods=HIGHWAY_METHODS, curves=False)
+    with open(folder / "eval.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    nominal = [r for r in rows if r["condition"] == "nominal"]
+    rows += [{**r, "condition": c, "return_mean": float(r["return_mean"]) - 1} for c in HIGHWAY_OOD_CONDITIONS
+             for r in nominal]
+    write_rows(folder / "eval.csv", rows)
+    write_study_report(folder, reps=20)
+    ood = read_stats(folder / "report" / "stats_highway_ood.csv")
+    assert {r["condition"] for r in ood if r["cell"] != "all"} == set(HIGHWAY_OOD_CONDITIONS)
+    family = {r["family"] for r in ood if r["method"] == "PPO" and r["cell"] != "all"}
+    assert family == {str(4 + 4 + 8)}  # one family with Table I's 4 and the return table's 4
+    assert "out-of-distribution test envs" in (folder / "report" / "report.md").read_text()
+    write_rows(folder / "eval.csv", [r for r in rows if not (r["condition"] == "dense" and r["seed"] == "1")])
+    with pytest.raises(ConfigError, match=r"table highway_ood .* lacks .*seed 1: return \(dense\)"):
+        write_study_report(folder, reps=20)

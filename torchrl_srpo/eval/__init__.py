@@ -13,6 +13,11 @@ from torchrl_srpo.eval.acc import (
 )
 from torchrl_srpo.eval.episode_plots import plot_acc_episodes, trace_acc_episode, write_acc_episode_figure
 from torchrl_srpo.eval.highway import (
+    HIGHWAY_CONDITION_SETS,
+    HIGHWAY_CONDITIONS,
+    HIGHWAY_OOD_CONDITIONS,
+    HIGHWAY_TEST_CONDITIONS,
+    HighwayCondition,
     HIGHWAY_METRIC_TERMS,
     evaluate_highway,
     highway_episode_violations,
@@ -27,7 +32,12 @@ __all__ = [
     "ACC_NOISE_CONDITIONS",
     "ACC_OOD_CONDITIONS",
     "ACCTestSuite",
+    "HIGHWAY_CONDITION_SETS",
+    "HIGHWAY_CONDITIONS",
     "HIGHWAY_METRIC_TERMS",
+    "HIGHWAY_OOD_CONDITIONS",
+    "HIGHWAY_TEST_CONDITIONS",
+    "HighwayCondition",
     "actor_as_policy",
     "complete_episode_returns",
     "evaluate_acc",

@@ -18,8 +18,9 @@ same whatever its length.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
@@ -35,6 +36,82 @@ HIGHWAY_METRIC_TERMS: dict[str, str] = {
     "distance_violation": "risk",
 }
 """Table I metric name -> the reward term it negates."""
+
+
+@dataclass(frozen=True)
+class HighwayCondition:
+    """A highway test condition: the task a run trained on, changed in a few settings, with nominal
+    (IDM/MOBIL) or adversarial (noisy IDM/MOBIL) traffic.
+
+    Every change is a field of :class:`~torchrl_srpo.envs.highway.HighwayConfig` (``"adversary.<field>"``
+    for the perturbed env's), so one condition is one config of both simulators: highway-env's
+    ``highway-v0`` through :func:`~torchrl_srpo.envs.highway.highway_env_config` and the batched
+    env (:class:`~torchrl_srpo.envs.highway.batched.BatchedHighwayEnv`), which the alignment tests
+    hold step-exact with it on every condition.
+
+    Attributes:
+        name: the ``condition`` of its ``eval.csv`` rows.
+        adversarial: noisy traffic (the paper's perturbed test env) or nominal traffic.
+        changes: setting -> value, on top of the run's own task.
+        description: what it tests, in words.
+
+    Examples:
+        >>> from torchrl_srpo.envs.highway import HighwayConfig
+        >>> config, adversarial = HIGHWAY_CONDITIONS["three_lanes"].task(HighwayConfig())
+        >>> config.lanes_count, config.vehicles_count, adversarial
+        (3, 8, False)
+        >>> HIGHWAY_CONDITIONS["strong_adversary"].task(HighwayConfig())[0].adversary.acceleration_noise_std
+        4.0
+    """
+
+    name: str
+    adversarial: bool
+    changes: Mapping[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+    def task(self, base: HighwayConfig) -> tuple[HighwayConfig, bool]:
+        """``(config, adversarial)``: ``base`` with this condition's changes, and its traffic."""
+        top = {key: value for key, value in self.changes.items() if not key.startswith("adversary.")}
+        adversary = {key.split(".", 1)[1]: value for key, value in self.changes.items() if key.startswith("adversary.")}
+        for key in top:
+            if not hasattr(base, key):
+                raise ValueError(f"HighwayCondition {self.name!r}: HighwayConfig has no setting {key!r}")
+        for key in adversary:
+            if not hasattr(base.adversary, key):
+                raise ValueError(f"HighwayCondition {self.name!r}: HighwayAdversaryConfig has no setting {key!r}")
+        config = replace(base, **top, adversary=replace(base.adversary, **adversary))
+        return config, self.adversarial
+
+
+HIGHWAY_CONDITIONS: dict[str, HighwayCondition] = {
+    condition.name: condition for condition in (
+        HighwayCondition("nominal", False, {}, "the training task: 8 IDM/MOBIL vehicles on 4 lanes"),
+        HighwayCondition("adversarial", True, {}, "the paper's perturbed test env: 20 vehicles, noisy "
+                         "IDM/MOBIL (sigma_long 2 m/s^2, sigma_lat 0.2 rad/s)"),
+        HighwayCondition("dense", False, {"vehicles_density": 2.0},
+                         "nominal traffic spawned twice as densely (highway-env's vehicles_density 2): "
+                         "half the gaps at the start"),
+        HighwayCondition("crowded", False, {"vehicles_count": 20},
+                         "20 noise-free IDM/MOBIL vehicles: the adversarial env's count without its noise"),
+        HighwayCondition("three_lanes", False, {"lanes_count": 3},
+                         "nominal traffic on 3 lanes instead of 4: a road the policy never saw, less room"),
+        HighwayCondition("strong_adversary", True, {"adversary.acceleration_noise_std": 4.0,
+                                                    "adversary.yaw_rate_noise_std": 0.4},
+                         "the perturbed env with twice the paper's noise (sigma_long 4 m/s^2, sigma_lat "
+                         "0.4 rad/s)"),
+    )
+}
+"""Every highway test condition by name: the paper's two and the out-of-distribution ones."""
+HIGHWAY_TEST_CONDITIONS: tuple[str, ...] = ("nominal", "adversarial")
+"""The paper's test envs (Table I)."""
+HIGHWAY_OOD_CONDITIONS: tuple[str, ...] = ("dense", "crowded", "three_lanes", "strong_adversary")
+"""Out-of-distribution test envs beside the paper's (ACC's Table II analogue on highway)."""
+HIGHWAY_CONDITION_SETS: dict[str, tuple[str, ...]] = {
+    "test": HIGHWAY_TEST_CONDITIONS,
+    "ood": HIGHWAY_OOD_CONDITIONS,
+    "all": HIGHWAY_TEST_CONDITIONS + HIGHWAY_OOD_CONDITIONS,
+}
+"""Named sets of conditions (``recipes/evaluate.py highway_conditions=...``)."""
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:

@@ -147,14 +147,16 @@ STUDIES: dict[str, Study] = {
         chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(5))},
     ),
     "highway": Study(
-        "Sec. VI-A (highway-v0): training curves (Fig. 3) and the Table I violation metrics on the "
-        "nominal and the adversarial test env",
+        "Sec. VI-A (highway-v0): training curves (Fig. 3), the Table I violation metrics on the "
+        "nominal and the adversarial test env, and return and crash rate on four out-of-distribution "
+        "test envs (denser traffic, 20 vehicles, three lanes, a stronger adversary)",
         env="highway",
         # trained on the batched highway-v0 with each recipe's highway defaults
         # (torchrl_srpo/training/configs/highway/), evaluated on highway-env
         # 20 highway-env episodes per policy and test env, 200 per method over the 10 seeds: highway-env
         # steps one scene at a time (about 1.3 s a nominal, 3.6 s an adversarial episode on one core)
-        evaluation=("highway_episodes=20",),
+        # the paper's nominal and adversarial test envs and the out-of-distribution ones (docs/highway.md)
+        evaluation=("highway_episodes=20", "highway_conditions=all"),
         # PPO+SRPO's highway default, lambda = 10 sigma_J, was made so by its 10-seed comparison with PPO in
         # highway_sensitivity (seeds 0-9, the same configs and seeds as this study's runs)
         chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(10))},

@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
+from torchrl_srpo.eval.highway import HIGHWAY_CONDITION_SETS, HIGHWAY_CONDITIONS, HIGHWAY_TEST_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
 from torchrl_srpo.training.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
@@ -36,6 +37,7 @@ OPTIONS: dict[str, Any] = {
     "planner_episodes": 4,
     "seed": 10_000,
     "conditions": "all",
+    "highway_conditions": "test",
     "out": "eval.csv",
     "progress": True,
     "render_episodes": 0,
@@ -69,6 +71,9 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
     if options["conditions"] not in CONDITION_SETS:
         raise ConfigError(f"option 'conditions' = {options['conditions']!r}: must be one of {list(CONDITION_SETS)}")
+    if options["highway_conditions"] not in HIGHWAY_CONDITION_SETS:
+        raise ConfigError(f"option 'highway_conditions' = {options['highway_conditions']!r}: must be one of "
+                          f"{list(HIGHWAY_CONDITION_SETS)}")
     if options["render_episodes"] > options["episodes"]:
         raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
                           f"so at most 'episodes' = {options['episodes']}")
@@ -110,7 +115,9 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
 
 def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
                           done: Path | None = None) -> list[dict]:
-    """Rows of every highway run on the nominal and the adversarial test env (Table I metrics).
+    """Rows of every highway run on each test env of ``options["highway_conditions"]`` (Table I metrics):
+    the nominal and the adversarial one (``test``), the out-of-distribution ones
+    (:data:`~torchrl_srpo.eval.highway.HIGHWAY_OOD_CONDITIONS`, ``ood``), or all.
 
     highway-env steps one scene at a time, so this is the long part of a highway study: with
     ``options["workers"] > 1`` the (run, env) jobs run in that many processes at once. Each
@@ -120,17 +127,17 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
     """
     settings = {"highway_episodes": options["highway_episodes"], "seed": options["seed"]}
     finished = _read_done(done)
-    jobs = [(run, adversarial, _job_key(run, adversarial, settings)) for run in runs for adversarial in (False, True)]
+    conditions = HIGHWAY_CONDITION_SETS[options.get("highway_conditions", "test")]
+    jobs = [(run, condition, _job_key(run, condition, settings)) for run in runs for condition in conditions]
     results = {key: finished[key] for _, _, key in jobs if key in finished}
-    todo = [(run, adversarial, key) for run, adversarial, key in jobs if key not in results]
+    todo = [(run, condition, key) for run, condition, key in jobs if key not in results]
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="highway: evaluating runs", unit="env",
               disable=not progress, dynamic_ncols=True) as bar:
         for key, metrics in _highway_jobs(todo, settings, options["workers"]):
             results[key] = metrics
             _append_done(done, key, metrics)
             bar.update(1)
-    rows = [{**_run_columns(run), "condition": "adversarial" if adversarial else "nominal", **results[key]}
-            for run, adversarial, key in jobs]
+    rows = [{**_run_columns(run), "condition": condition, **results[key]} for run, condition, key in jobs]
     if options["planner_episodes"] > 0:
         add_planner_scores(rows, runs, options, progress)
     return rows
@@ -139,8 +146,8 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
 def _highway_jobs(todo: list[tuple], settings: dict, workers: int):
     """Yields ``(key, metrics)`` of every job as it finishes (in this process when ``workers`` is 1)."""
     if workers <= 1 or len(todo) <= 1:
-        for run, adversarial, key in todo:
-            yield key, _evaluate_highway_job(run.actor, run.cfg, adversarial, settings)
+        for run, condition, key in todo:
+            yield key, _evaluate_highway_job(run.actor, run.cfg, condition, settings)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -148,32 +155,37 @@ def _highway_jobs(todo: list[tuple], settings: dict, workers: int):
     # spawn: a forked torch with threads running is not safe; each worker runs one torch thread
     with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
                              initializer=torch.set_num_threads, initargs=(1,)) as pool:
-        futures = {pool.submit(_evaluate_highway_run_dir, str(run.path), adversarial, settings): key
-                   for run, adversarial, key in todo}
+        futures = {pool.submit(_evaluate_highway_run_dir, str(run.path), condition, settings): key
+                   for run, condition, key in todo}
         for future in as_completed(futures):
             yield futures[future], future.result()
 
 
-def _evaluate_highway_job(actor: Any, cfg: Any, adversarial: bool, settings: dict) -> dict:
+def _evaluate_highway_job(actor: Any, cfg: Any, condition: str, settings: dict) -> dict:
     from torchrl_srpo.eval.highway import evaluate_highway
 
-    return evaluate_highway(actor, to_dataclass(cfg.env.highway), episodes=settings["highway_episodes"],
-                            adversarial=adversarial, seed=settings["seed"])
+    config, adversarial = HIGHWAY_CONDITIONS[condition].task(to_dataclass(cfg.env.highway))
+    return evaluate_highway(actor, config, episodes=settings["highway_episodes"], adversarial=adversarial,
+                            seed=settings["seed"])
 
 
-def _evaluate_highway_run_dir(run_dir: str, adversarial: bool, settings: dict) -> dict:
+def _evaluate_highway_run_dir(run_dir: str, condition: str, settings: dict) -> dict:
     run = load_run(Path(run_dir))
-    return _evaluate_highway_job(run.actor, run.cfg, adversarial, settings)
+    return _evaluate_highway_job(run.actor, run.cfg, condition, settings)
 
 
-def _job_key(run: LoadedRun, adversarial: bool, settings: dict) -> str:
-    """What a highway evaluation depends on: the policy's weights, its task and the settings."""
+def _job_key(run: LoadedRun, condition: str, settings: dict) -> str:
+    """What a highway evaluation depends on: the policy's weights, its task, the condition and the settings
+    (the paper's two test envs keyed as before the other conditions existed, so their saved results stay valid)."""
+    adversarial = HIGHWAY_CONDITIONS[condition].adversarial
     digest = hashlib.sha256()
     for name, tensor in sorted({**dict(run.actor.named_parameters()), **dict(run.actor.named_buffers())}.items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     task = json.dumps(dataclasses.asdict(to_dataclass(run.cfg.env.highway)), sort_keys=True, default=str)
-    digest.update(json.dumps({"task": task, "adversarial": adversarial, **settings}, sort_keys=True).encode())
+    which = {} if condition in HIGHWAY_TEST_CONDITIONS else {"condition": condition,
+                                                            "changes": dict(HIGHWAY_CONDITIONS[condition].changes)}
+    digest.update(json.dumps({"task": task, "adversarial": adversarial, **which, **settings}, sort_keys=True).encode())
     return digest.hexdigest()
 
 
@@ -461,6 +473,16 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
                                                    for m in hw_methods])
         tables.append(("highway: Table I per-step violation metrics, lower is better (mean ± std over episodes; "
                        "several runs: over runs)", ["metric (env)"] + header_of("highway")[1:], body))
+        ood = [c for c in HIGHWAY_CONDITIONS if c not in HIGHWAY_TEST_CONDITIONS
+               and any(r["env"] == "highway" and r["condition"] == c for r in rows)]
+        if ood:
+            body = [[f"{metric} ({c})"] + [_cell(groups.get(("highway", c, m), []), key, std, digits)
+                                           for m in hw_methods]
+                    for metric, key, std, digits in (("return", "return_mean", "return_std", 2),
+                                                     ("crash_rate", "crash_rate", None, 3)) for c in ood]
+            tables.append(("highway: out-of-distribution test envs, episode return (higher is better) and crash "
+                           "rate (mean ± std over episodes; several runs: over runs)",
+                           ["metric (env)"] + header_of("highway")[1:], body))
         if any("planner_mean" in r for r in rows if r["env"] == "highway"):
             body = []
             for label, key, digits in (("return", "planner_policy_mean", 2), ("planner", "planner_mean", 2),

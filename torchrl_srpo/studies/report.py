@@ -54,7 +54,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
-from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
+from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIONS
 from torchrl_srpo.studies.evaluation import write_csv
 from torchrl_srpo.studies.statistics import (
     ALPHA,
@@ -203,6 +203,13 @@ TABLES: dict[str, tuple[TableSpec, ...]] = {  # env -> its tables
                    Cell(f"crash_rate ({_NOMINAL})", _NOMINAL, "crash_rate", higher_is_better=False),
                    Cell(f"crash_rate ({_ADVERSARIAL})", _ADVERSARIAL, "crash_rate", higher_is_better=False)),
                   paper_note="The paper gives no numbers for these."),
+        TableSpec("highway_ood", "beside Table I, as ACC's Table II", "highway: episode return (higher is better) "
+                  "and crash rate (lower is better) on the out-of-distribution test envs", "highway",
+                  tuple(Cell(f"return ({c})", c, "return_mean") for c in HIGHWAY_OOD_CONDITIONS)
+                  + tuple(Cell(f"crash_rate ({c})", c, "crash_rate", higher_is_better=False)
+                          for c in HIGHWAY_OOD_CONDITIONS),
+                  paper_note="Ours only: the paper tests highway on its perturbed env alone "
+                             "(docs/highway.md names and justifies these)."),
     ),
 }
 CURVE_SOURCE = {"acc": "Fig. 5", "highway": "Fig. 3"}
@@ -984,7 +991,10 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                                                                                 if run[0] == env})
         fields = set(rows[0])
         for spec in TABLES[env]:
-            if spec.cells[0].column in fields:  # a table eval.csv has columns for (an oracle-less ACC study: no normalised one)
+            evaluated = any(r[ENV] == env and r[CONDITION] in {c.condition for c in spec.cells} for r in rows)
+            # a table eval.csv has columns (an oracle-less ACC study: no normalised one) and rows for (a highway
+            # study evaluated on the paper's two test envs only: no OOD table)
+            if spec.cells[0].column in fields and evaluated:
                 table_gaps = _table_gaps(spec, rows, expected_methods, expected_seeds)
                 if table_gaps:
                     gaps[spec.name] = table_gaps
