@@ -6,7 +6,7 @@
 Reads the report's ``stats_acc_normalized.csv`` (the normalised score, 0 = random, 1 = oracle:
 every method's mean over runs pooled over the 7 test conditions with its 95 % stratified-bootstrap
 interval; per condition, the probability that the report's reference is better and the Welch and
-permutation verdicts), its ``shaping_scale.csv`` (per-step |lambda g w| / |A|, median over runs)
+permutation verdicts, Holm-adjusted over the report), its ``shaping_scale.csv`` (per-step |lambda g w| / |A|, median over runs)
 and the per-run rows of ``eval.csv`` (the collision rate over all conditions, mean over runs;
 ``--rows`` names the folder that holds them when the report is elsewhere, e.g. a replication
 on a subset of seeds, whose runs are those of its ``seeds``).
@@ -43,7 +43,7 @@ def main(folder: Path, rows_folder: Path | None = None) -> None:
     methods = list(dict.fromkeys(row["method"] for row in stats))
     print(f"Normalised score (0 = random, 1 = oracle), {folder / 'stats_acc_normalized.csv'}; reference {reference}\n")
     print(f"| method | runs | normalised score, all conditions | P({reference} better), mean over conditions "
-          "| conditions resolved (Welch and permutation) | collision rate, all conditions | \\|λ g w\\| / \\|A\\| |")
+          "| conditions resolved (Welch and permutation, Holm) | collision rate, all conditions | \\|λ g w\\| / \\|A\\| |")
     print("|---|---|---|---|---|---|---|")
     for method in methods:
         pooled = next(row for row in stats if row["method"] == method and row["cell"] == "all")
