@@ -104,7 +104,7 @@ def test_without_out_the_rows_go_beside_the_runs(runs, tmp_path, monkeypatch, ca
     assert {row["method"] for row in read_csv(tmp_path / "runs" / "eval.csv")} == {"PPO+SRPO", "PPO"}
     assert not (tmp_path / "eval.csv").exists()  # not in whatever folder the command ran from
     printed = capsys.readouterr().out
-    assert "evaluation scenarios: seed 10000, 2 episodes per ACC condition, no oracle\n" in printed
+    assert "evaluation scenarios: seed 10000 + the run seed, 2 episodes per ACC condition, no oracle\n" in printed
     assert "highway" not in printed.split("evaluation scenarios:")[1].splitlines()[0]
 
 
@@ -318,3 +318,21 @@ def test_help_on_the_command_line(name, form):
     assert result.returncode == 0 and result.stderr == ""
     doc = (ROOT / "torchrl_srpo" / "recipes" / f"{name}.py").read_text().split('"""')[1]
     assert result.stdout.strip() == doc.strip()
+
+
+def test_each_run_seed_is_judged_on_its_own_scenario_draw_and_the_oracle_on_the_scored_episodes(runs, tmp_path):
+    out = tmp_path / "eval.csv"
+    rows = evaluate.main([str(runs["srpo0"]), str(runs["srpo1"]), str(runs["ppo0"]), "conditions=ood", "episodes=3",
+                          "oracle_iterations=2", "progress=false", f"out={out}"])
+    friction = [r for r in rows if r["condition"] == "env1_low_friction"]
+    assert sorted((r["method"], r["seed"], r["eval_seed"]) for r in friction) == [
+        ("PPO", 0, 10000), ("PPO+SRPO", 0, 10000), ("PPO+SRPO", 1, 10001)]  # one draw per seed, shared by its methods
+    oracle = {r["seed"]: r["oracle_mean"] for r in friction}
+    assert oracle[0] != oracle[1]  # each draw has its own oracle
+    shared = evaluate.main([str(runs["srpo0"]), str(runs["srpo1"]), "conditions=ood", "episodes=3", "oracle_episodes=0",
+                            "acc_scenarios=shared", "progress=false", f"out={tmp_path / 'shared.csv'}"])
+    assert {r["eval_seed"] for r in shared} == {10000}
+    assert all(r["oracle_episodes"] == 3 for r in rows)  # oracle_episodes (64) is capped at the 3 scored ones
+    assert all(r["oracle_policy_mean"] == pytest.approx(r["return_mean"]) for r in rows)  # the same episodes
+    written = read_csv(out)
+    assert {int(r["eval_seed"]) for r in written} == {10000, 10001}

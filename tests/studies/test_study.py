@@ -103,16 +103,17 @@ def test_sensitivity_study_plans_distinct_settings_with_distinct_labels(tmp_path
 
     grid = STUDIES["acc_sensitivity"]
     plans = plan_runs(grid, tmp_path, [0, 1], list(grid.methods))
-    assert len(plans) == 2 * len(grid.methods) == 18 and [p.seed for p in plans[:9]] == [0] * 9
+    assert len(plans) == 2 * len(grid.methods) == 20 and [p.seed for p in plans[:10]] == [0] * 10
     acc_srpo = next(p for p in plan_runs(STUDIES["acc"], tmp_path / "acc", [0], ["srpo"]))
     acc_budget = load_config(RECIPES["ppo_srpo"].schema, RECIPES["ppo_srpo"].defaults, acc_srpo.argv).collector.total_frames
     labels = set()
-    for plan in plans[:9]:
+    for plan in plans[:10]:
         recipe = RECIPES[grid.methods[plan.method].recipe]
         cfg = load_config(recipe.schema, recipe.defaults, plan.argv)
         assert cfg.collector.total_frames == acc_budget == 300_000  # the ACC study's budget
         labels.add(method_label(cfg))
-    assert len(labels) == 9 and "PPO+SRPO (lambda=10 sigma_J)" in labels and "PPO+SRPO (proxy=advantage)" in labels
+    assert len(labels) == 10 and "PPO+SRPO (lambda=10 sigma_J)" in labels and "PPO+SRPO (proxy=advantage)" in labels
+    assert "PPO+SRPO (lambda=10 sigma_J, linear decay)" in labels
     with pytest.raises(ConfigError, match="study 'acc' has"):
         study.parse_arguments(["acc", "methods=srpo-advantage"])
 

@@ -2,7 +2,9 @@
 
 Every policy is scored on the same scenarios (initial states and noise drawn up front by
 :func:`~torchrl_srpo.envs.acc.oracle.sample_scenarios`), so differences between policies, the
-random baseline and the oracle are not sampling noise. :class:`ACCTestSuite` draws each
+random baseline and the oracle are not sampling noise. The oracle is solved on the scored
+episodes themselves (the first ``oracle_episodes`` of them; all of them by default), so the
+normalised score, the return and the collision rate describe the same episodes. :class:`ACCTestSuite` draws each
 condition's scenarios and solves the random baseline and the oracle once, then scores any
 number of policies on exactly those scenarios (``recipes/evaluate.py`` compares checkpoints,
 ``benchmarks/bench_learning.py`` scores a policy every iteration); :func:`evaluate_acc` is a
@@ -10,9 +12,9 @@ one-off suite.
 
 Scores, per condition (ACC rewards are <= 0):
 
-- ``normalized`` = ``(R - R_random) / (R_oracle - R_random)`` on the oracle's scenario set
-  (0 = uniform random policy, 1 = oracle): "the fraction of the oracle's return";
-- ``oracle_ratio`` = ``R_oracle / R`` on the same set (1 = oracle, 0.5 = twice its cost).
+- ``normalized`` = ``(R - R_random) / (R_oracle - R_random)`` on the episodes the oracle was
+  solved on (0 = uniform random policy, 1 = oracle): "the fraction of the oracle's return";
+- ``oracle_ratio`` = ``R_oracle / R`` on the same episodes (1 = oracle, 0.5 = twice its cost).
 
 Either is NaN where it is undefined (the oracle not beating the random policy; a return >= 0).
 """
@@ -47,6 +49,7 @@ __all__ = [
     "ACCTestSuite",
     "actor_as_policy",
     "evaluate_acc",
+    "first_episodes",
 ]
 
 # The paper's robustness study (Fig. 6): variance of the lead-acceleration noise.
@@ -60,6 +63,18 @@ ACC_OOD_CONDITIONS: dict[str, dict[str, float]] = {
     "env3_high_friction": {"friction": 1.0, "perception": 1.0},
 }
 ACC_CONDITIONS = {**ACC_NOISE_CONDITIONS, **ACC_OOD_CONDITIONS}
+
+
+def first_episodes(scenario: ACCScenario, count: int) -> ACCScenario:
+    """The first ``count`` episodes of ``scenario`` (every per-episode tensor cut to them)."""
+    episodes = scenario.initial_states.shape[0]
+
+    def cut(value):
+        per_episode = isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == episodes
+        return value[:count] if per_episode else value
+
+    return ACCScenario(type(scenario.params)(*(cut(value) for value in scenario.params)),
+                       *(cut(value) for value in scenario[1:]))
 
 
 def actor_as_policy(
@@ -98,9 +113,9 @@ def evaluate_acc(
         conditions: name -> ACC config changes; default ``{"nominal": {}}``.
         episodes: evaluation episodes per condition (the same scenarios for every policy).
         seed: seed of the scenarios.
-        oracle_episodes: size of a second scenario set on which the oracle is solved and the
-            policy and the random policy are scored again, giving the normalised score
-            ``(R - R_random) / (R_oracle - R_random)`` (0: no oracle).
+        oracle_episodes: how many of the scored episodes (the first ones) the oracle is solved on,
+            giving the normalised score ``(R - R_random) / (R_oracle - R_random)`` on them
+            (0: no oracle; ``>= episodes``: all of them).
         oracle_iterations: Adam steps of the oracle.
         device: device of the simulation.
 
@@ -132,7 +147,7 @@ class ACCConditionReference:
     Attributes:
         scenario: the evaluation episodes (``episodes`` of them).
         random_mean: mean return of the uniform random policy on ``scenario``.
-        oracle_scenario: the (smaller) set the oracle is solved on, or ``None``.
+        oracle_scenario: the scored episodes the oracle is solved on (the first ones), or ``None``.
         oracle_returns: the oracle's per-episode returns on ``oracle_scenario``.
         oracle_random_mean: mean return of the random policy on ``oracle_scenario``.
     """
@@ -152,9 +167,10 @@ class ACCTestSuite:
         conditions: name -> ACC config changes (e.g.
             :data:`~torchrl_srpo.eval.acc.ACC_CONDITIONS`); default ``{"nominal": {}}``.
         episodes: evaluation episodes per condition.
-        seed: seed of the scenarios (the oracle's set uses ``seed + 1``, as ``evaluate_acc``).
-        oracle_episodes: episodes the oracle is solved on per condition (0: no oracle, no
-            normalised score).
+        seed: seed of the scenarios.
+        oracle_episodes: how many of each condition's scored episodes (the first ones) the oracle
+            is solved on (0: no oracle, no normalised score; ``>= episodes``: all of them, so the
+            normalised score, the return and the collision rate come from the same episodes).
         oracle_iterations: Adam steps of the oracle.
         device: device of the simulation.
         progress: a callable called with each condition name as its oracle is solved
@@ -174,7 +190,7 @@ class ACCTestSuite:
         *,
         episodes: int = 64,
         seed: int = 10_000,
-        oracle_episodes: int = 16,
+        oracle_episodes: int = 64,
         oracle_iterations: int = 200,
         device: str | torch.device = "cpu",
         progress: Callable[[str], None] | None = None,
@@ -185,19 +201,19 @@ class ACCTestSuite:
             raise ValueError(f"ACCTestSuite: oracle_episodes must be >= 0, got {oracle_episodes}")
         self.config = config if config is not None else ACCConfig()
         self.conditions = dict(conditions) if conditions is not None else {"nominal": {}}
-        self.episodes, self.seed, self.oracle_episodes = int(episodes), int(seed), int(oracle_episodes)
+        self.episodes, self.seed = int(episodes), int(seed)
+        self.oracle_episodes = min(int(oracle_episodes), self.episodes)
         self.references: dict[str, ACCConditionReference] = {}
         for name, changes in self.conditions.items():
             condition_config = self.config.replace(**changes)
             scenario = sample_scenarios(condition_config, self.episodes, seed=self.seed, device=device)
-            reference = ACCConditionReference(
-                scenario, float(random_policy_return(scenario, seed=self.seed).returns.mean())
-            )
+            random_returns = random_policy_return(scenario, seed=self.seed).returns
+            reference = ACCConditionReference(scenario, float(random_returns.mean()))
             if self.oracle_episodes > 0:
-                subset = sample_scenarios(condition_config, self.oracle_episodes, seed=self.seed + 1, device=device)
+                subset = first_episodes(scenario, self.oracle_episodes)
                 reference.oracle_scenario = subset
                 reference.oracle_returns = oracle_return(subset, iterations=oracle_iterations).returns
-                reference.oracle_random_mean = float(random_policy_return(subset, seed=self.seed).returns.mean())
+                reference.oracle_random_mean = float(random_returns[: self.oracle_episodes].mean())
             self.references[name] = reference
             if progress is not None:
                 progress(name)
@@ -212,7 +228,8 @@ class ACCTestSuite:
         Returns:
             ``{condition: {"return_mean", "return_std", "collision_rate", "random_mean"[,
             "oracle_mean", "oracle_policy_mean", "oracle_random_mean", "normalized",
-            "oracle_ratio"]}}``; the ``oracle_*`` returns are on the oracle's scenario set.
+            "oracle_ratio", "oracle_episodes"]}}``; the ``oracle_*`` returns are on the episodes the
+            oracle was solved on (all the scored ones unless ``oracle_episodes`` < ``episodes``).
         """
         act = actor_as_policy(policy) if isinstance(policy, nn.Module) else policy
         names = list(self.references) if conditions is None else conditions
@@ -230,7 +247,8 @@ class ACCTestSuite:
                 "random_mean": reference.random_mean,
             }
             if reference.oracle_scenario is not None:
-                ours_subset = policy_return(reference.oracle_scenario, act).returns
+                ours_subset = ours.returns[: self.oracle_episodes]
+                row["oracle_episodes"] = self.oracle_episodes
                 row["oracle_mean"] = float(reference.oracle_returns.mean())
                 row["oracle_policy_mean"] = float(ours_subset.mean())
                 row["oracle_random_mean"] = reference.oracle_random_mean

@@ -10,7 +10,8 @@
     python -m torchrl_srpo.recipes.study acc          # the same, from an installed package
 
 Methods: ``srpo`` (PPO+SRPO), ``traj_shaping`` (its trajectory-level shaping ablation,
-``srpo.credit=uniform``), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
+``srpo.credit=uniform``), ``srpo_annealed`` (PPO+SRPO with lambda = 10 sigma_J decaying linearly
+to 0 at the budget's end), ``ppo``, ``sac``, ``rarl`` — each trained by its own recipe with its
 defaults (``torchrl_srpo/training/configs/``), as its own process (the script the recipe registry names, so
 its env workers end with it). Runs go to ``<root>/<study>/<method>-seed<k>``: a finished run is
 skipped, an interrupted one resumes from its checkpoint, so rerunning the same command continues

@@ -35,11 +35,16 @@ class MethodSpec:
         get_recipe(self.recipe)  # an unknown recipe fails when the table is built
 
 
+ANNEALED_LAMBDA = ("srpo.lam=10", "srpo.lam_units=sigma", "srpo.lam_schedule=linear")
+"""SRPO's strength that won at the smaller budgets (lambda = 10 sigma_J), decayed linearly to 0 at the
+budget's end: the direct test of "speed early, no cost late"."""
+
 # The methods of the paper's comparisons (Sec. VI): SRPO, its trajectory-level shaping ablation,
-# and the PPO, SAC and RARL baselines.
+# and the PPO, SAC and RARL baselines; and SRPO with an annealed lambda.
 METHODS: dict[str, MethodSpec] = {
     "srpo": MethodSpec("ppo_srpo"),
     "traj_shaping": MethodSpec("ppo_srpo", ("srpo.credit=uniform",)),
+    "srpo_annealed": MethodSpec("ppo_srpo", ANNEALED_LAMBDA),
     "ppo": MethodSpec("ppo"),
     "sac": MethodSpec("sac"),
     "rarl": MethodSpec("rarl"),
@@ -60,6 +65,7 @@ def sensitivity_methods() -> dict[str, MethodSpec]:
                 settings[f"srpo-lam{lam:g}{units}"] = MethodSpec("ppo_srpo", (f"srpo.lam={lam}", f"srpo.lam_units={units}"))
     for proxy in ("return_to_go", "advantage"):
         settings[f"srpo-{proxy}"] = MethodSpec("ppo_srpo", (*PAPER_LAMBDA, f"srpo.proxy={proxy}"))
+    settings["srpo-lam10sigma-annealed"] = MethodSpec("ppo_srpo", ANNEALED_LAMBDA)
     return settings
 
 
@@ -71,7 +77,7 @@ class Study:
         description: what it reproduces.
         env: ``acc`` or ``highway``.
         methods: the compared methods by name (run folders are ``<name>-seed<k>``);
-            default: the paper's five, :data:`METHODS`.
+            default: the paper's five and the annealed SRPO, :data:`METHODS`.
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
         evaluation: options of ``recipes/evaluate.py``.
         seeds: the seeds a study runs unless told otherwise (``seeds=`` on the command line).

@@ -18,7 +18,7 @@ import os
 import statistics
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from tqdm import tqdm
@@ -32,11 +32,12 @@ from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclas
 
 OPTIONS: dict[str, Any] = {
     "episodes": 64,
-    "oracle_episodes": 16,
+    "oracle_episodes": 64,  # the oracle on every scored ACC episode: score and collisions from the same ones
     "oracle_iterations": 200,
     "highway_episodes": 10,
     "planner_episodes": 4,
     "seed": 10_000,
+    "acc_scenarios": "per_seed",  # each run seed its own draw (seed + run seed); "shared": one draw for all
     "conditions": "all",
     "highway_conditions": "test",
     "out": "",  # default: beside the runs (default_out)
@@ -47,6 +48,19 @@ OPTIONS: dict[str, Any] = {
     "planner_only": False,
 }
 CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
+ACC_SCENARIO_DRAWS = ("per_seed", "shared")
+
+
+def acc_eval_seed(options: Mapping[str, Any], run_seed: int) -> int:
+    """The seed of the ACC scenarios a run of seed ``run_seed`` is judged on: its own draw
+    (``seed + run_seed``; the methods of one seed share it, so they are compared on the same
+    episodes), or one draw for every run (``acc_scenarios=shared``, ``seed``).
+
+    Examples:
+        >>> acc_eval_seed({"seed": 10000, "acc_scenarios": "per_seed"}, 3), acc_eval_seed({"seed": 10000, "acc_scenarios": "shared"}, 3)
+        (10003, 10000)
+    """
+    return int(options["seed"]) + (int(run_seed) if options["acc_scenarios"] == "per_seed" else 0)
 HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
 
 
@@ -70,6 +84,9 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes"):
         if options[key] < 0:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
+    if options["acc_scenarios"] not in ACC_SCENARIO_DRAWS:
+        raise ConfigError(f"option 'acc_scenarios' = {options['acc_scenarios']!r}: must be one of "
+                          f"{list(ACC_SCENARIO_DRAWS)}")
     if options["conditions"] not in CONDITION_SETS:
         raise ConfigError(f"option 'conditions' = {options['conditions']!r}: must be one of {list(CONDITION_SETS)}")
     if options["highway_conditions"] not in HIGHWAY_CONDITION_SETS:
@@ -81,13 +98,13 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     if options["planner_only"] and options["render_episodes"] > 0:
         raise ConfigError("option 'planner_only' = true rescores the rows in 'out' only: it draws nothing "
                           "(render_episodes=0)")
-    out = Path(options["out"])
-    if not options["out"] or out.is_dir() or options["out"].endswith(os.sep):
+    out = Path(options["out"] or default_out(run_dirs))  # no out=: beside the runs
+    if out.is_dir() or options["out"].endswith(os.sep):
         raise ConfigError(f"option 'out' = {options['out']!r}: is a folder; name the CSV file the rows go to "
                           f"(e.g. out={out / 'eval.csv'})")
     blocking = next((p for p in out.parents if p.exists()), None)
     if blocking is not None and not blocking.is_dir():
-        raise ConfigError(f"option 'out' = {options['out']!r}: '{blocking}' is a file, not a folder")
+        raise ConfigError(f"option 'out' = {str(out)!r}: '{blocking}' is a file, not a folder")
     if options["video_format"] not in VIDEO_FORMATS:
         raise ConfigError(f"option 'video_format' = {options['video_format']!r}: must be one of {list(VIDEO_FORMATS)}")
     return run_dirs, options
@@ -118,16 +135,22 @@ def scenario_header(options: dict, acc: bool, highway: bool) -> str:
     """The line that says what the evaluation scored: only the tasks its runs are on.
 
     Examples:
-        >>> options = {"seed": 10000, "episodes": 64, "oracle_episodes": 16, "highway_episodes": 10, "planner_episodes": 4}
+        >>> options = {"seed": 10000, "episodes": 64, "oracle_episodes": 64, "highway_episodes": 10,
+        ...            "planner_episodes": 4, "acc_scenarios": "per_seed"}
         >>> scenario_header(options, acc=False, highway=True)
         'evaluation scenarios: seed 10000, 10 highway-env episodes per test env, 4 planner episodes'
-        >>> scenario_header({**options, "oracle_episodes": 0}, acc=True, highway=False)
-        'evaluation scenarios: seed 10000, 64 episodes per ACC condition, no oracle'
+        >>> scenario_header(options, acc=True, highway=False)
+        'evaluation scenarios: seed 10000 + the run seed, 64 episodes per ACC condition, the oracle on all of them'
+        >>> scenario_header({**options, "oracle_episodes": 16, "acc_scenarios": "shared"}, acc=True, highway=False)
+        'evaluation scenarios: seed 10000, 64 episodes per ACC condition, the oracle on the first 16 of them'
     """
-    parts = [f"seed {options['seed']}"]
+    per_seed = acc and options.get("acc_scenarios") == "per_seed"
+    parts = [f"seed {options['seed']}" + (" + the run seed" if per_seed else "")]
     if acc:
         parts.append(f"{options['episodes']} episodes per ACC condition")
-        parts.append(f"{options['oracle_episodes']} oracle episodes" if options["oracle_episodes"] else "no oracle")
+        covered = min(options["oracle_episodes"], options["episodes"])
+        parts.append("no oracle" if not covered else "the oracle on all of them" if covered == options["episodes"]
+                     else f"the oracle on the first {covered} of them")
     if highway:
         parts.append(f"{options['highway_episodes']} highway-env episodes per test env")
         parts.append(f"{options['planner_episodes']} planner episodes" if options["planner_episodes"] else "no planner")
@@ -140,17 +163,18 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
     from torchrl_srpo.eval.acc import ACCTestSuite
 
     conditions = CONDITION_SETS[options["conditions"]]
-    suites: dict[tuple, ACCTestSuite] = {}  # one per distinct base task: the oracle is solved once
+    # one suite per distinct (base task, scenario draw): its scenarios drawn and its oracle solved once
+    suites: dict[tuple, ACCTestSuite] = {}
     suite_keys = []
     for run in runs:
         base = to_dataclass(run.cfg.env.acc)
-        key = dataclasses.astuple(base)
+        key = (dataclasses.astuple(base), acc_eval_seed(options, run.seed))
         suite_keys.append(key)
         if key not in suites:
-            with tqdm(total=len(conditions), desc="ACC: scenarios + oracle", unit="condition",
+            with tqdm(total=len(conditions), desc=f"ACC: scenarios + oracle (seed {key[1]})", unit="condition",
                       disable=not progress, dynamic_ncols=True) as bar:
                 suites[key] = ACCTestSuite(
-                    base, conditions, episodes=options["episodes"], seed=options["seed"],
+                    base, conditions, episodes=options["episodes"], seed=key[1],
                     oracle_episodes=options["oracle_episodes"], oracle_iterations=options["oracle_iterations"],
                     progress=lambda name: bar.update(1),
                 )
@@ -158,7 +182,7 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
     for run, key in tqdm(list(zip(runs, suite_keys)), desc="ACC: evaluating runs", unit="run", disable=not progress,
                          dynamic_ncols=True):
         for condition, metrics in suites[key].score(run.actor).items():
-            rows.append({**_run_columns(run), "condition": condition, **metrics})
+            rows.append({**_run_columns(run), "condition": condition, "eval_seed": key[1], **metrics})
     return rows
 
 

@@ -269,7 +269,9 @@ class EvalConfig:
     Attributes:
         episodes: evaluation episodes per condition (ACC: per test condition; highway: highway-env
             episodes per test env, nominal and adversarial; the task's defaults ask for 4).
-        oracle_episodes: initial states the ACC oracle is solved on (0: skip the oracle).
+        oracle_episodes: how many of the ACC evaluation episodes (the first ones) the oracle is
+            solved on, for the normalised score (0: skip the oracle; the default, ``episodes``:
+            all of them, so the score, the return and the collisions describe the same episodes).
         oracle_iterations: gradient steps of the oracle's action-sequence optimisation.
         curve_interval: frames between the evaluations of the learning curve (``eval_curve.csv``:
             the deterministic policy on fixed scenarios, also before training); 0: no curve.
@@ -279,7 +281,7 @@ class EvalConfig:
     """
 
     episodes: int = 64
-    oracle_episodes: int = 32
+    oracle_episodes: int = 64
     oracle_iterations: int = 200
     curve_interval: int = 25_000
     curve_conditions: list[str] = field(default_factory=lambda: ["nominal"])

@@ -76,9 +76,11 @@ class LearningCurve:
     Examples:
         >>> from torchrl_srpo.training.config import PPOTrainConfig, load_config
         >>> cfg = load_config(PPOTrainConfig, overrides=["eval.curve_interval=1000"])
-        >>> curve = LearningCurve(cfg)
-        >>> curve.due(frames=0), curve.due(frames=999), curve.due(frames=1000)
-        (True, False, True)
+        >>> LearningCurve(cfg).due(frames=0)  # the untrained policy first
+        True
+        >>> curve = LearningCurve(cfg, rows=[{"frames": 0}])  # evaluated at 0 frames
+        >>> curve.due(frames=999), curve.due(frames=1000), curve.due(frames=2400)
+        (False, True, True)
     """
 
     def __init__(self, cfg: Any, rows: list[dict] | None = None) -> None:

@@ -223,10 +223,10 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         )
         lines.append(f"    random policy      {final['random_mean']:9.2f}")
         if "oracle_mean" in final:
-            lines.append(
-                f"    oracle             {final['oracle_mean']:9.2f}  (on {summary['config']['eval']['oracle_episodes']} "
-                f"of its own episodes, where the trained policy gets {final['oracle_policy_mean']:.2f})"
-            )
+            covered = int(final.get("oracle_episodes", summary["config"]["eval"]["oracle_episodes"]))
+            where = ("(on the same episodes)" if covered >= n else
+                     f"(on the first {covered} of them, where the trained policy gets {final['oracle_policy_mean']:.2f})")
+            lines.append(f"    oracle             {final['oracle_mean']:9.2f}  {where}")
             lines.append(
                 f"  normalised score (0 = random, 1 = oracle): {final['normalized']:.3f};  "
                 f"cost ratio R_oracle / R: {final.get('oracle_ratio', float('nan')):.3f}"

@@ -27,3 +27,5 @@ rarl:
   eval_episodes: 64
 srpo:
   enabled: false
+eval:
+  curve_interval: 80_000  # about 12 points of the evaluated learning curve over the budget

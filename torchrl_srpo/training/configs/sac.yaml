@@ -30,3 +30,5 @@ srpo:
   credit: rank
   reference_mode: hard
   update_interval: 5
+eval:
+  curve_interval: 4_000  # about 12 points of the evaluated learning curve over the budget

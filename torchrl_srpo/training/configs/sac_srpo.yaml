@@ -38,3 +38,5 @@ srpo:
   # shaped with the latest probe's score; 0 = each trajectory scored when written to the buffer.
   probe_episodes: 0
   probe_interval: null
+eval:
+  curve_interval: 4_000  # about 12 points of the evaluated learning curve over the budget

@@ -11,4 +11,5 @@ collector:
 ppo:
   init_log_std: -1.5  # a narrow initial action spread: the policy starts by driving straight
 eval:
+  curve_interval: 12_500  # about 12 points of the evaluated learning curve (batched env) over the budget
   episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time

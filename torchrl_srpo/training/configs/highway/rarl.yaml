@@ -14,4 +14,5 @@ ppo:
 rarl:
   disturbance_scale: 0.2  # added to the ego's [-1, 1] action: a fifth of its range (1.0 would override it)
 eval:
+  curve_interval: 12_500  # about 12 points of the evaluated learning curve (batched env) over the budget
   episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time

@@ -8,4 +8,5 @@ env:
 collector:
   total_frames: 60_000  # SAC's returns settle by about 50k frames (each frame costs ~5x PPO's)
 eval:
+  curve_interval: 5_000  # about 12 points of the evaluated learning curve (batched env) over the budget
   episodes: 4  # highway-env episodes per test env (nominal, adversarial) after training: highway-env steps one scene at a time
