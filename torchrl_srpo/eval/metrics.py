@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms.segments import flagged_starts, read_step_tensor, segment_batch
+from torchrl_srpo.transforms.segments import complete_trajectories, read_step_tensor, segment_batch
 
 __all__ = ["complete_episode_returns"]
 
@@ -34,10 +34,7 @@ def complete_episode_returns(
     """
     segments = segment_batch(tensordict)
     rewards = read_step_tensor(tensordict, reward_key)
-    complete = segments.ends_with_done
-    started = flagged_starts(tensordict, segments, init_key)
-    if started is not None:
-        complete = complete & started
+    complete = complete_trajectories(tensordict, segments, init_key)
     returns = segments.segment_sum(rewards.double()).to(rewards.dtype)
     discounted = segments.discounted_returns(rewards, gamma)
     return returns[complete], discounted[complete], segments.lengths[complete]

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_srpo.transforms.segments import flagged_starts, read_step_tensor, write_step_tensor
+from torchrl_srpo.transforms.segments import complete_trajectories, read_step_tensor, write_step_tensor
 from torchrl_srpo.transforms.rank_credit import CreditShapingTransform, credit_weights, scaled_shaping
 
 __all__ = ["ProbeScoreShaping"]
@@ -225,10 +225,7 @@ class ProbeScoreShaping(CreditShapingTransform):
         # Write time (rb.extend): the rank weights of both signs of each stored trajectory.
         rewards = read_step_tensor(tensordict, self.reward_key)
         segments = self.segments(tensordict)
-        complete = segments.ends_with_done & ~segments.padding
-        started = flagged_starts(tensordict, segments, self.init_key)
-        if started is not None:
-            complete = complete & started
+        complete = complete_trajectories(tensordict, segments, self.init_key)
         positive, negative = (
             credit_weights(tensordict, rewards, segments, torch.full_like(rewards, sign), credit=self.credit,
                            proxy=self.proxy, power=self.power, gamma=self.gamma)

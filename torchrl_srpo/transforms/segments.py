@@ -23,7 +23,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["TrajectorySegments", "flagged_starts", "segment_batch", "read_step_tensor", "write_step_tensor"]
+__all__ = ["TrajectorySegments", "complete_trajectories", "flagged_starts", "segment_batch", "read_step_tensor",
+           "write_step_tensor"]
 
 
 @dataclass
@@ -262,6 +263,28 @@ def flagged_starts(
     if is_init is None:
         return None
     return is_init.reshape(-1)[segments.starts].bool()
+
+
+def complete_trajectories(
+    tensordict: TensorDictBase, segments: TrajectorySegments, init_key: NestedKey | None = "is_init"
+) -> torch.Tensor:
+    """``[S]`` whether each segment is a whole trajectory: it ends done (padding never does) and,
+    where the batch carries InitTracker's ``init_key`` flag, it begins with a reset.
+
+    Without the flag a segment at the start of a batch row may continue an earlier batch's
+    trajectory; :class:`~torchrl_srpo.SelfReflectionScore` then remembers what was left open.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("next", "done"): torch.tensor([0, 1, 0, 1, 0]).bool(),
+        ...                  "is_init": torch.tensor([0, 0, 1, 0, 1]).bool()}, [5])
+        >>> complete_trajectories(td, segment_batch(td))  # cut at both ends of the batch
+        tensor([False,  True, False])
+    """
+    complete = segments.ends_with_done
+    started = flagged_starts(tensordict, segments, init_key)
+    return complete if started is None else complete & started
 
 
 def read_step_tensor(tensordict: TensorDictBase, key: NestedKey, *, check_finite: bool = True) -> torch.Tensor:

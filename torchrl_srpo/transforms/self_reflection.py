@@ -12,6 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl_srpo.transforms._base import TrajectoryBatchTransform
 from torchrl_srpo.transforms.segments import (
     TrajectorySegments,
+    complete_trajectories,
     flagged_starts,
     read_step_tensor,
     write_step_tensor,
@@ -246,11 +247,8 @@ class SelfReflectionScore(TrajectoryBatchTransform):
         Does not update the memory of open trajectories.
         """
         segments = self.segments(tensordict)
-        complete = segments.ends_with_done
-        started = flagged_starts(tensordict, segments, self.init_key)
-        if started is not None:
-            complete = complete & started
-        elif self.track_open_trajectories:
+        complete = complete_trajectories(tensordict, segments, self.init_key)
+        if flagged_starts(tensordict, segments, self.init_key) is None and self.track_open_trajectories:
             complete = complete & ~self._continues_earlier_batch(segments)
         return segments, complete
 
