@@ -148,7 +148,9 @@ STUDIES: dict[str, Study] = {
         "Sec. VI-B (ACC, our simulator instead of CARLA): training curves (Fig. 5), returns at "
         "lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD environments (Table II)",
         env="acc",
-        evaluation=("conditions=all",),
+        # 1,024 episodes per condition and run seed, the oracle on all of them: the standard error of a
+        # run's mean return is then 0.15-0.43 of the spread over seeds (docs/studies.md)
+        evaluation=("conditions=all", "episodes=1024", "oracle_episodes=1024"),
         # lambda = 10 sigma_J, the ACC default for a while, was picked on the 150k sensitivity grid's seeds
         chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(5))},
     ),
