@@ -17,7 +17,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -28,6 +27,7 @@ import tempfile
 from pathlib import Path
 
 from torchrl_srpo.training.registry import get_recipe
+from torchrl_srpo.training.run import read_metrics_file
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,8 +39,7 @@ def train(recipe: str, env: str, compile: bool, root: Path, name: str, overrides
                f"run.root={root}", f"run.name={name}", "run.progress=false", *overrides]
     subprocess.run(command, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
     summary = json.loads((root / name / "summary.json").read_text())
-    with open(root / name / "metrics.csv") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_metrics_file(root / name / "metrics.csv")
     return {"wall_time_s": float(summary["wall_time_s"]), "frames": int(summary["frames"]),
             "last_train_return": float(rows[-1]["episode_return"]) if rows and rows[-1].get("episode_return") else None}
 

@@ -390,12 +390,20 @@ def _run_metrics(study_dir: Path, rows: list[dict[str, str]], env: str, methods:
 
 
 def _srpo_settings(study_dir: Path, rows: list[dict[str, str]], env: str, methods: list[str]) -> dict[str, str]:
-    """Each SRPO method's ``lambda`` and its units, from its runs' ``config.yaml`` in the study
-    folder (``"mixed"`` if they differ)."""
+    """Each SRPO method's ``lambda`` and its units (``"mixed"`` if they differ), from the config its
+    runs were trained with: the one their ``summary.json`` records, else their ``config.yaml``
+    (both in the study folder)."""
+    from omegaconf import OmegaConf
+
     settings: dict[str, set[str]] = {}
     for method in methods:
         for run in sorted({r[RUN] for r in rows if r[METHOD] == method and r[ENV] == env}):
-            config = study_folder.read_config(study_folder.run_folder(study_dir, run))
+            run_dir = study_folder.run_folder(study_dir, run)
+            try:
+                trained = (study_folder.read_summary(run_dir) or {}).get("config")
+            except ConfigError:  # a damaged summary: a gap named elsewhere
+                trained = None
+            config = OmegaConf.create(trained) if isinstance(trained, dict) else study_folder.read_config(run_dir)
             srpo = config.get("srpo") if config is not None else None
             if srpo is not None and srpo.get("enabled", False):
                 units = "σ_J" if srpo.get("lam_units", "reward") == "sigma" else "reward units"
