@@ -160,3 +160,14 @@ def test_a_bad_environment_variable_is_one_line_before_a_run_directory_exists(tm
     assert result.stderr.strip() == ("error: environment variable TORCHRL_SRPO_HIGHWAY_SIMD='2': must be 0 (scalar "
                                      "kernel only) or 1 (the default), or unset")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_row_cut_after_the_checkpoint_is_redone_silently(trained, capsys):
+    path = trained / RunFiles.METRICS
+    whole = path.read_bytes()
+    last = whole.splitlines(keepends=True)[-1]
+    path.write_bytes(whole + last.replace(b"3,", b"4,", 1)[:-10])  # a kill -9 while iteration 4's row was appended
+    capsys.readouterr()
+    ppo_srpo.main([f"resume={trained}", f"collector.total_frames={4 * FRAMES_PER_ITERATION}"])
+    assert "restored" not in capsys.readouterr().out
+    assert [int(r["iteration"]) for r in read_rows(trained)] == [1, 2, 3, 4]

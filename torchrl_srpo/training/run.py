@@ -142,11 +142,15 @@ class CsvRows(NamedTuple):
     lines: list[int]  # the line number of each complete row
 
 
-def read_csv_rows(path: str | Path) -> CsvRows:
+def read_csv_rows(path: str | Path, first: int | None = None) -> CsvRows:
     r"""A CSV file's header, its complete rows and the line numbers of the damaged ones.
 
     A row is damaged when it has more or fewer fields than the header, or when it is the last
     row and the file does not end with a newline (a write cut mid-line).
+
+    Args:
+        path: the file.
+        first: read only the header and the first ``first`` lines after it (default: all).
 
     Raises:
         ConfigError: the file is missing, unreadable or has no header, naming it.
@@ -165,6 +169,8 @@ def read_csv_rows(path: str | Path) -> CsvRows:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read '{path}' ({err})") from None
+    if first is not None:
+        text = "".join(text.splitlines(keepends=True)[:first + 1])
     reader = csv.DictReader(io.StringIO(text, newline=""))
     rows, damaged, lines = [], [], []
     try:
@@ -185,7 +191,7 @@ def read_csv_rows(path: str | Path) -> CsvRows:
     return CsvRows(fieldnames, rows, damaged, lines)
 
 
-def read_metrics_file(path: str | Path) -> list[dict[str, str]]:
+def read_metrics_file(path: str | Path, first: int | None = None) -> list[dict[str, str]]:
     r"""The rows of a run's ``metrics.csv``, strictly: one complete row per iteration 1, 2, ...
 
     Raises:
@@ -201,7 +207,7 @@ def read_metrics_file(path: str | Path) -> list[dict[str, str]]:
         ...
         torchrl_srpo.training.config.ConfigError: '...metrics.csv' line 3: iteration '3' where 2 was due (rows lost or repeated)
     """
-    fieldnames, rows, damaged, _ = read_csv_rows(path)
+    fieldnames, rows, damaged, _ = read_csv_rows(path, first)
     if damaged:
         raise ConfigError(f"'{path}' line {damaged[0]} is cut short or damaged")
     if "iteration" not in fieldnames:
@@ -453,7 +459,7 @@ class RunDirectory:
         if not self.metrics_path.is_file():
             return "is missing"
         try:
-            rows = read_metrics_file(self.metrics_path)
+            rows = read_metrics_file(self.metrics_path, first=iterations)  # rows after them are redone
         except ConfigError as err:
             return str(err).split(f"'{self.metrics_path}' ", 1)[-1]
         if len(rows) < iterations:
@@ -480,12 +486,14 @@ class RunDirectory:
                     f"resume: '{self.metrics_path}' {fault}, and the checkpoint '{checkpoint}' was written before "
                     "checkpoints carried the training curve, so it cannot restore it: restore the file, or start "
                     "a new run")
-            rows = read_metrics_file(self.metrics_path)
+            rows = read_metrics_file(self.metrics_path, first=iterations)
             fieldnames = list(rows[0]) if rows else []
             saved_text = _rows_to_csv(fieldnames, rows[:iterations]) if fieldnames else ""
         else:
-            current = _read_exact(self.metrics_path) if fault is None else ""
-            if fault is None and "".join(current.splitlines(keepends=True)[:iterations + 1]) != saved_text:
+            current = _read_exact(self.metrics_path) if self.metrics_path.is_file() else None
+            if current is not None and "".join(current.splitlines(keepends=True)[:iterations + 1]) == saved_text:
+                fault = None  # its first rows are the checkpoint's (a row cut after them is redone)
+            elif fault is None:
                 fault = "differs from the rows its checkpoint saved (edited)"
             if fault is not None:
                 print(f"{self.metrics_path} {fault}: restored its {iterations} row(s) from the checkpoint "
