@@ -1,7 +1,6 @@
 """Faults that would lose a run's history silently: its curve, its checkpoint, settings that fail late."""
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys

@@ -50,7 +50,7 @@ from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS
 from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.evaluation import write_csv
-from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, EVAL_KEYS, METHOD, RUN, SEED, STUDY_FILE, lines_text
+from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.statistics import (
     ALPHA,
     CONFIDENCE,
