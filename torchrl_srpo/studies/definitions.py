@@ -15,7 +15,7 @@ from torchrl_srpo.studies.cell_process import run_action
 from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.registry import get_recipe
 
-__all__ = ["METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
+__all__ = ["CURVE_THRESHOLD", "METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
            "finished_runs", "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
 
 
@@ -45,6 +45,9 @@ METHODS: dict[str, MethodSpec] = {
     "rarl": MethodSpec("rarl"),
 }
 
+
+CURVE_THRESHOLD = 0.95
+"""The learning-speed threshold of every study unless its definition says otherwise (:attr:`Study.curve_threshold`)."""
 
 PAPER_LAMBDA = ("srpo.lam=1.0", "srpo.lam_units=reward")  # the paper's: lambda = 1 in reward units
 
@@ -83,6 +86,11 @@ class Study:
             the seeds on which that setting was picked as a default (in another study, on runs
             with the same config and seeds as this one's); a report treats them as that
             method's screening seeds.
+        curve_threshold: the learning-speed threshold of the evaluated learning curves, fixed
+            before the runs: on each curve condition, this fraction of the way from the untrained
+            policy's IQM return to PPO's final IQM return (both over PPO's seeds; the reference's
+            where the study has no PPO); a report gives each run's frames to reach it
+            (:mod:`torchrl_srpo.studies.learning_speed`).
     """
 
     description: str
@@ -94,10 +102,13 @@ class Study:
     reference: str = "srpo"
     screening_seeds: tuple[int, ...] = ()
     chosen_on: Mapping[str, tuple[int, ...]] = field(default_factory=dict)
+    curve_threshold: float = CURVE_THRESHOLD
 
     def __post_init__(self) -> None:
         if self.reference not in self.methods:
             raise ValueError(f"Study.reference = {self.reference!r}: not one of its methods {list(self.methods)}")
+        if not 0 < self.curve_threshold <= 1:
+            raise ValueError(f"Study.curve_threshold = {self.curve_threshold!r}: must be in (0, 1]")
 
     def reference_label(self, rows: Sequence[Mapping[str, Any]]) -> str | None:
         """The label the reference method's runs were reported under in ``rows`` (evaluation rows,

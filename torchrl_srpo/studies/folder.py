@@ -1,11 +1,12 @@
 """A study folder's files, read one way and strictly: ``eval.csv`` and every run's ``metrics.csv``,
-``config.yaml`` and ``summary.json``.
+``eval_curve.csv``, ``config.yaml`` and ``summary.json``.
 
 ``recipes/study.py`` writes a study folder as::
 
     <root>/<study>/eval.csv                  one row per run and test condition (recipes/evaluate.py)
     <root>/<study>/study.json                the study's commands and machines
-    <root>/<study>/<method>-seed<k>/         each run directory: metrics.csv, config.yaml, summary.json, ...
+    <root>/<study>/<method>-seed<k>/         each run directory: metrics.csv, eval_curve.csv, config.yaml,
+                                             summary.json, ...
 
 and a published study (``recipes/study_report.py ... out=``) holds the same files without the
 checkpoints. The report, ``recipes/evaluate.py planner_only=true``, the table scripts and the
@@ -18,7 +19,13 @@ tests all read them here:
   number by :func:`read_eval` with ``strict=False`` (a partial report names it);
 - a run's training curve is checked against its summary (:func:`curve_fault`): a
   ``metrics.csv`` that is missing, damaged or shorter than the iterations the summary counts
-  is a fault, not a shorter curve.
+  is a fault, not a shorter curve;
+- a run's evaluated learning curve (``eval_curve.csv``, :func:`read_eval_curve`) is checked
+  likewise (:func:`eval_curve_fault`): damaged, repeated or out-of-order rows, a first
+  evaluation after frame 0, or a last one before the frames its summary counts are faults. A
+  study whose runs have no ``eval_curve.csv`` at all (trained without one) has no evaluated
+  curves, which is no fault; once one run has its file, every run needs one
+  (:func:`eval_curve_faults`).
 
 Examples:
     >>> read_eval("no/such/study/eval.csv")
@@ -29,20 +36,27 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from torchrl_srpo.training.config import ConfigError
+from torchrl_srpo.training.curves import CURVE_COLUMNS, CURVE_FILE
 from torchrl_srpo.training.run import RunFiles, read_csv_rows, read_metrics_file
 
 __all__ = [
+    "CURVE_FILE",
     "EVAL_FILE",
     "EVAL_KEYS",
     "STUDY_FILE",
     "curve_fault",
+    "eval_curve_fault",
+    "eval_curve_faults",
+    "has_eval_curves",
     "numbers",
     "read_eval",
     "read_config",
+    "read_eval_curve",
     "read_run_metrics",
     "read_study_record",
     "read_summary",
@@ -205,6 +219,126 @@ def curve_fault(run_dir: str | Path) -> str | None:
         return (f"'{Path(run_dir) / RunFiles.METRICS}' holds {len(rows)} row(s) where '{RunFiles.SUMMARY}' counts "
                 f"{summary['iterations']} iterations (cut)")
     return None
+
+
+CURVE_TEXT_COLUMNS = frozenset({"condition"})
+CURVE_WHOLE_COLUMNS = frozenset({"iteration", "frames", "episodes", "eval_seed"})
+
+
+def read_eval_curve(run_dir: str | Path) -> list[dict[str, Any]]:
+    """A run directory's ``eval_curve.csv``, strictly, its values typed (``condition`` text, counts ``int``).
+
+    Raises:
+        ConfigError: the file is missing or unreadable, lacks a column of
+            :data:`~torchrl_srpo.training.curves.CURVE_COLUMNS`, holds no row, has a row cut
+            short or damaged, a value that is not a (finite) number, an evaluation repeated or out
+            of order, or a first evaluation after frame 0 (the untrained policy is the curve's
+            first point): the message names the file (and the line).
+
+    Examples:
+        >>> read_eval_curve("no/such/run")
+        Traceback (most recent call last):
+        ...
+        torchrl_srpo.training.config.ConfigError: 'no/such/run/eval_curve.csv' does not exist
+    """
+    path = Path(run_dir) / CURVE_FILE
+    fieldnames, rows, damaged, lines = read_csv_rows(path)
+    missing = [key for key in CURVE_COLUMNS if key not in fieldnames]
+    if missing:
+        raise ConfigError(f"'{path}' is not a learning curve: no column(s) {missing}")
+    if damaged:
+        raise ConfigError(f"'{path}' line(s) {lines_text(damaged)} are cut short or damaged (a truncated file?)")
+    if not rows:
+        raise ConfigError(f"'{path}' holds no evaluation")
+    typed, seen = [], set()
+    for row, line in zip(rows, lines):
+        entry: dict[str, Any] = {}
+        for key in CURVE_COLUMNS:
+            value = row[key]
+            if key in CURVE_TEXT_COLUMNS:
+                if value == "":
+                    raise ConfigError(f"'{path}' line {line}: no {key}")
+                entry[key] = value
+                continue
+            try:
+                number = float(value)
+            except ValueError:
+                raise ConfigError(f"'{path}' line {line}: {key} {value!r} is not a number") from None
+            if not math.isfinite(number) or (key in CURVE_WHOLE_COLUMNS and number != int(number)):
+                raise ConfigError(f"'{path}' line {line}: {key} {value!r} is not a "
+                                  f"{'whole ' if key in CURVE_WHOLE_COLUMNS else 'finite '}number")
+            entry[key] = int(number) if key in CURVE_WHOLE_COLUMNS else number
+        if typed and entry["frames"] < typed[-1]["frames"]:
+            raise ConfigError(f"'{path}' line {line}: frames {entry['frames']} after {typed[-1]['frames']} "
+                              "(rows out of order)")
+        if (entry["frames"], entry["condition"]) in seen:
+            raise ConfigError(f"'{path}' line {line}: {entry['condition']} at frames {entry['frames']} again "
+                              "(rows repeated)")
+        seen.add((entry["frames"], entry["condition"]))
+        typed.append(entry)
+    if typed[0]["frames"] != 0:
+        raise ConfigError(f"'{path}' starts at frames {typed[0]['frames']}, not with the untrained policy (frames 0)")
+    return typed
+
+
+def eval_curve_fault(run_dir: str | Path) -> str | None:
+    """What is wrong with a finished run's evaluated learning curve, in words (``None``: it is whole).
+
+    The curve is ``eval_curve.csv``; it is whole when it reads strictly (:func:`read_eval_curve`),
+    every evaluation scores the same conditions, and its last evaluation is at the frames its
+    ``summary.json`` counts (the final policy is always evaluated; a run without a summary:
+    when it reads).
+
+    Examples:
+        >>> eval_curve_fault("no/such/run")
+        "'no/such/run/eval_curve.csv' does not exist"
+    """
+    path = Path(run_dir) / CURVE_FILE
+    try:
+        rows = read_eval_curve(run_dir)
+        summary = read_summary(run_dir)
+    except ConfigError as err:
+        return str(err)
+    conditions: dict[int, set[str]] = {}
+    for row in rows:
+        conditions.setdefault(row["frames"], set()).add(row["condition"])
+    every = set().union(*conditions.values())
+    short = [(frames, sorted(every - names)) for frames, names in conditions.items() if names != every]
+    if short:
+        frames, absent = short[0]
+        return f"'{path}': the evaluation at frames {frames} lacks condition(s) {absent}"
+    if summary is not None and "frames" in summary and rows[-1]["frames"] != int(summary["frames"]):
+        return (f"'{path}' ends at frames {rows[-1]['frames']} where '{RunFiles.SUMMARY}' counts "
+                f"{int(summary['frames'])} frames (cut)")
+    return None
+
+
+def has_eval_curves(study_dir: str | Path, runs: Sequence[str | Path]) -> bool:
+    """Whether any of ``runs`` (names or paths of run folders) has an ``eval_curve.csv`` in the study folder."""
+    return any((run_folder(study_dir, Path(str(run)).name) / CURVE_FILE).is_file() for run in runs)
+
+
+def eval_curve_faults(study_dir: str | Path, runs: Sequence[str | Path]) -> dict[str, str]:
+    """Run folder name -> what is wrong with its evaluated learning curve, for each of ``runs``
+    (names or paths of run folders, read in the study folder only: :func:`run_folder`).
+
+    A study none of whose runs has an ``eval_curve.csv`` (its runs were trained without one,
+    e.g. before the evaluated curves existed, or with ``eval.curve_interval=0``) has no
+    evaluated curves, and that is no fault: ``{}``. Once one run has its file, every run needs one.
+
+    Examples:
+        >>> eval_curve_faults("no/such/study", ["ppo-seed0"])
+        {}
+    """
+    names = list(dict.fromkeys(Path(str(run)).name for run in runs))
+    if not has_eval_curves(study_dir, names):
+        return {}
+    faults = {}
+    for name in names:
+        fault = eval_curve_fault(run_folder(study_dir, name))
+        if fault is not None:
+            faults[name] = fault
+    return faults
 
 
 def read_study_record(study_dir: str | Path) -> dict | None:

@@ -18,6 +18,14 @@ plus ``sample_efficiency.png`` (IQM of the training return over seeds against fr
 bands: Figs. 3 and 5) and ``report.md``, which puts the tables, the paper's numbers, one plain
 sentence per comparison and the figures together, each table with its seeds, machine and command.
 
+Where the study's runs keep evaluated learning curves (``eval_curve.csv``), the report adds a
+learning-speed section (:mod:`torchrl_srpo.studies.learning_speed`): per curve condition
+``eval_curve_<condition>.png`` (IQM of the evaluated return over seeds against frames, 95 %
+bands) and ``stats_curve_<condition>.csv`` (frames to the study's threshold, the normalised area
+under the curve and the final return, per method with intervals over seeds, and the reference
+against every other method, in the report's Holm family). A study without any curve has no
+such section.
+
 Incomplete inputs are refused, not reported around: a truncated ``eval.csv`` (a row cut short,
 no final newline) or a table lacking a score of some method, seed or condition stops the report
 with one line naming what is missing (:class:`ConfigError`), unless a partial report is asked
@@ -56,8 +64,18 @@ import numpy as np
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIONS
 from torchrl_srpo.studies import folder as study_folder
+from torchrl_srpo.studies.definitions import CURVE_THRESHOLD
 from torchrl_srpo.studies.evaluation import write_csv
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, EVAL_KEYS, METHOD, RUN, SEED, STUDY_FILE, lines_text
+from torchrl_srpo.studies.learning_speed import (
+    ANCHOR_METHOD,
+    THRESHOLD_METRIC,
+    SpeedStats,
+    condition_speeds,
+    read_run_curves,
+    speed_comparisons,
+    speed_statistics,
+)
 from torchrl_srpo.studies.statistics import (
     ALPHA,
     CONFIDENCE,
@@ -501,9 +519,9 @@ def _comparisons_in(table: _Table, reference_method: str) -> int:
     return len(table.spec.cells) * (len(table.scores) - 1)
 
 
-def _adjust_family(all_stats: Sequence[_TableStats]) -> int:
-    """Holm-adjusts the comparisons of all the tables together (one report, one family), in place;
-    returns the family's size."""
+def _adjust_family(all_stats: Sequence[_TableStats | SpeedStats]) -> int:
+    """Holm-adjusts the comparisons of all the tables and learning-speed conditions together (one
+    report, one family), in place; returns the family's size."""
     flat = [(stats, method, index) for stats in all_stats for method, comparisons in stats.comparisons.items()
             for index in range(len(comparisons))]
     adjusted = adjust_comparisons([stats.comparisons[method][index] for stats, method, index in flat])
@@ -708,7 +726,9 @@ def _plot_profiles(stats: _TableStats, colors: dict[str, Any], reps: int, seed: 
     return _save(fig, path)
 
 
-def _plot_curves(curves: Mapping[str, Any], colors: dict[str, Any], title: str, path: Path) -> Path:
+def _plot_curves(curves: Mapping[str, Any], colors: dict[str, Any], title: str, path: Path,
+                 ylabel: str = f"training episode return ({CURVE_ESTIMATOR.upper()})",
+                 threshold: float | None = None) -> Path:
     from matplotlib.figure import Figure
     from rliable import plot_utils
 
@@ -717,7 +737,9 @@ def _plot_curves(curves: Mapping[str, Any], colors: dict[str, Any], title: str, 
     for method, curve in curves.items():
         ax.plot(curve.frames, curve.point, color=colors[method], linewidth=2, label=method)
         ax.fill_between(curve.frames, curve.low, curve.high, color=colors[method], alpha=0.2)
-    plot_utils._annotate_and_decorate_axis(ax, xlabel="frames", ylabel=f"training episode return ({CURVE_ESTIMATOR.upper()})",
+    if threshold is not None:
+        ax.axhline(threshold, color="k", linestyle="--", linewidth=1, alpha=0.6, label="threshold")
+    plot_utils._annotate_and_decorate_axis(ax, xlabel="frames", ylabel=ylabel,
                                            labelsize="large", ticklabelsize="medium", legend=True,
                                            legendsize="small")
     ax.set_title(title)
@@ -870,21 +892,47 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
     return header, line
 
 
-def _correction_lines(family: int, resamples: int, reps: int) -> list[str]:
-    """The report's statement of its multiple-comparison correction."""
+def _correction_lines(family: int, resamples: int, reps: int, speed: int = 0) -> list[str]:
+    """The report's statement of its multiple-comparison correction (``speed``: how many of the
+    ``family`` are learning-speed comparisons)."""
     if family == 0:
         return ["- Multiple comparisons: none tested (no reference runs), no correction."]
     draws = (f"the permutation test draws {resamples:,} relabellings where it is not exact (more than the "
              f"{reps:,} bootstrap replications, so that Holm's smallest attainable adjusted p stays at α / 10)"
              if resamples > reps else f"the permutation test draws {resamples:,} relabellings where it is not exact")
-    return [f"- Multiple comparisons: Holm–Bonferroni over all {family} comparisons of this report (every "
-            "condition or metric of every table, against every method), for Welch's and for the permutation "
-            "test's p-values separately; the verdicts use the adjusted p-values, and the raw ones stand beside "
-            f"them (`welch_p`, `permutation_p` and `*_holm` in the CSVs); {draws}."]
+    what = "every condition or metric of every table, against every method"
+    if speed:
+        what += (f"; {speed} of them the learning-speed numbers of the evaluated curves: frames to threshold, "
+                 "AUC and final return on every curve condition, against every method")
+    return [f"- Multiple comparisons: Holm–Bonferroni over all {family} comparisons of this report ({what}), "
+            "for Welch's and for the permutation test's p-values separately; the verdicts use the adjusted "
+            "p-values, and the raw ones stand beside them (`welch_p`, `permutation_p` and `*_holm` in the "
+            f"CSVs); {draws}."]
 
 
 def _seed_range(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, seeds)) if seeds else "none"
+
+
+def _screens(definition: Any, methods: Sequence[str]) -> list[tuple[str, list[int]]]:
+    """``(what, screening seeds)``: the study's own screen (every method) and each method's setting
+    that another study chose, as the study's definition names them."""
+    screens = [("every method", sorted(set(definition.screening_seeds)))] if definition.screening_seeds else []
+    return screens + [(f"{label}'s setting", sorted(set(chosen))) for label, chosen in definition.chosen_on.items()
+                      if label in methods]
+
+
+def _fresh_line(study: tuple[str, Any] | None, seeds: Sequence[int], methods: Sequence[str]) -> str:
+    """One sentence: which of ``seeds`` are fresh (as the report's seed split says)."""
+    if study is None:
+        return (f"Seeds {_seed_range(seeds)}; the study's definition is not known, so which of them are fresh "
+                "cannot be said (see the seed split above).")
+    screens = _screens(study[1], methods)
+    if not screens:
+        return f"Seeds {_seed_range(seeds)}, all fresh (the study's definition names no screening seeds here)."
+    parts = [f"for {what}, fresh seeds {_seed_range([s for s in seeds if s not in screening])} (screening: "
+             f"{_seed_range([s for s in seeds if s in screening])}, exploratory)" for what, screening in screens]
+    return f"Seeds {_seed_range(seeds)}; as in the seed split above, {'; '.join(parts)}."
 
 
 def _seed_split_lines(study: tuple[str, Any] | None, seeds: Sequence[int], methods: Sequence[str]) -> list[str]:
@@ -894,9 +942,7 @@ def _seed_split_lines(study: tuple[str, Any] | None, seeds: Sequence[int], metho
         return [f"- Seed split: {rule}; this study's definition is not known (no `{STUDY_FILE}` naming one), so "
                 "the report cannot say which of its seeds were screening seeds."]
     name, definition = study
-    screens = [("every method", sorted(set(definition.screening_seeds)))] if definition.screening_seeds else []
-    screens += [(f"{label}'s setting", sorted(set(chosen))) for label, chosen in definition.chosen_on.items()
-                if label in methods]
+    screens = _screens(definition, methods)
     if not screens:
         return [f"- Seed split: {rule}; the definition of study `{name}` names no screening seeds for the methods "
                 f"here, so all of this report's seeds ({_seed_range(seeds)}) are fresh."]
@@ -912,6 +958,160 @@ def _seed_split_lines(study: tuple[str, Any] | None, seeds: Sequence[int], metho
                          f"are exploratory. Fresh seeds: {_seed_range(fresh)}"
                          + (f" (`seeds={','.join(map(str, fresh))}` reports them alone)." if fresh else "."))
     return lines
+
+
+# ---------------------------------------------------------------------------------------- learning speed
+SPEED_CURVES_FILE = "eval_curve_{}.png"  # per condition: the evaluated learning curves
+SPEED_STATS_FILE = "stats_curve_{}.csv"  # per condition: the learning-speed numbers
+SPEED_CURVE_POINTS = 10_000  # every evaluated point is estimated (curves have a few dozen)
+CURVE_STATS_COLUMNS = (
+    "env", "condition", "metric", "better", "method", "runs", "seeds", "values", "censored", "horizon",
+    "eval_seed", "episodes", "threshold_fraction", "anchor", "untrained_iqm", "anchor_final_iqm", "threshold",
+    "mean", "mean_low", "mean_high", "iqm", "iqm_low", "iqm_high", "reference", "comparison_horizon",
+    "reference_values", "compared_values", "reference_censored", "compared_censored", "difference",
+    "p_reference_better", "p_reference_better_low", "p_reference_better_high", "welch_p", "permutation_p",
+    "welch_p_holm", "permutation_p_holm", "family", "mde_80", "runs_for_80", "verdict",
+)
+"""The columns of ``stats_curve_<condition>.csv``: one row per metric and method; ``values`` are the
+runs' numbers over the method's own horizon (in the order of ``seeds``), ``reference_values`` and
+``compared_values`` those the comparison with the reference is computed from (over ``comparison_horizon``)."""
+
+
+def _values_text(values: np.ndarray) -> str:
+    return " ".join(_csv_number(v) for v in values)
+
+
+def _speed_rows(env: str, stats: SpeedStats) -> list[dict[str, Any]]:
+    speed = stats.speed
+    rows = []
+    for index, metric in enumerate(speed.metrics):
+        for method, (values, censored) in stats.values.items():
+            mean, iqm = stats.estimates[method]["mean"][index], stats.estimates[method]["iqm"][index]
+            row = {"env": env, "condition": speed.condition, "metric": metric.name,
+                   "better": "higher" if metric.higher_is_better else "lower", "method": method,
+                   "runs": len(values), "seeds": " ".join(str(c.seed) for c in speed.curves[method]),
+                   "values": _values_text(values[:, index]),
+                   "censored": censored if metric is THRESHOLD_METRIC else "",
+                   "horizon": _csv_number(speed.horizon(method)), "eval_seed": speed.eval_seed,
+                   "episodes": speed.episodes, "threshold_fraction": _csv_number(speed.fraction),
+                   "anchor": speed.anchor or "", "untrained_iqm": _csv_number(speed.untrained),
+                   "anchor_final_iqm": _csv_number(speed.anchor_final), "threshold": _csv_number(speed.threshold),
+                   "mean": _csv_number(mean.point), "mean_low": _csv_number(mean.low),
+                   "mean_high": _csv_number(mean.high), "iqm": _csv_number(iqm.point),
+                   "iqm_low": _csv_number(iqm.low), "iqm_high": _csv_number(iqm.high)}
+            if method in stats.comparisons:
+                c = stats.comparisons[method][index]
+                horizon, ours, theirs, their_cut, our_cut = stats.compared[method]
+                row.update({"reference": stats.reference, "comparison_horizon": _csv_number(horizon),
+                            "reference_values": _values_text(ours[:, index]),
+                            "compared_values": _values_text(theirs[:, index]),
+                            "reference_censored": our_cut if metric is THRESHOLD_METRIC else "",
+                            "compared_censored": their_cut if metric is THRESHOLD_METRIC else "",
+                            "difference": _csv_number(c.difference),
+                            "p_reference_better": _csv_number(c.improvement.point),
+                            "p_reference_better_low": _csv_number(c.improvement.low),
+                            "p_reference_better_high": _csv_number(c.improvement.high),
+                            "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
+                            "welch_p_holm": _csv_number(c.welch_p_judged),
+                            "permutation_p_holm": _csv_number(c.permutation_p_judged), "family": c.family,
+                            "mde_80": _csv_number(c.mde), "runs_for_80": "" if c.runs_needed is None else c.runs_needed,
+                            "verdict": c.verdict()})
+            rows.append(row)
+    return rows
+
+
+def _frames(value: float) -> str:
+    """A frame count in words: ``150,000``."""
+    return f"{value:,.0f}"
+
+
+def _speed_rule_lines(fraction: float, rule_source: str, reference: str) -> list[str]:
+    """How the learning-speed section is computed (its statement of the threshold rule)."""
+    return [
+        "Every run's deterministic policy is evaluated before training, every `eval.curve_interval` frames and "
+        "at the end, on one fixed scenario draw per condition shared by every run of the task "
+        f"(`{study_folder.CURVE_FILE}`). The figures show the {CURVE_ESTIMATOR.upper()} over seeds of the "
+        f"evaluated return at each evaluated frame count with its {CONFIDENCE:.0%} stratified-bootstrap band "
+        "(rliable's sample-efficiency curves), one per condition. From each run's curve, three numbers; per method "
+        f"their IQM over seeds [{CONFIDENCE:.0%} stratified-bootstrap CI], and against {reference} the probability "
+        f"of improvement and Welch's and the permutation test, in the report's Holm family:",
+        "",
+        f"- **frames to threshold** (↓): the first evaluated frame count whose return is at or above the "
+        f"condition's threshold, fixed before the runs ({rule_source}): {fraction:.0%} of the way from the "
+        f"untrained policy's IQM return (frame 0, over {ANCHOR_METHOD}'s seeds) to {ANCHOR_METHOD}'s final IQM "
+        f"return on that condition ({reference}'s where the study has no {ANCHOR_METHOD}). A run that never "
+        "reaches it within the horizon counts as the horizon: it is *censored* (its true frames are more), and "
+        "the tables say how many are; where the anchor did not improve on its untrained policy there is no "
+        "threshold.",
+        "- **AUC** (↑): the trapezoid of the evaluated return over frames from 0 to the horizon, divided by the "
+        "horizon: the mean evaluated return over training, in return units.",
+        "- **final** (↑): the curve's last point, the return of the run's final policy at its own budget.",
+        "",
+        "Horizon: a method's budget (the last evaluated frame count of its runs); a comparison of two methods with "
+        "different budgets takes the shorter one for both (the longer curve interpolated linearly at it), so that "
+        "neither is censored earlier than the other.",
+        "",
+    ]
+
+
+def _speed_section(stats: SpeedStats, figure: Path, reference: str) -> list[str]:
+    speed = stats.speed
+    lines = [f"### {speed.condition}", ""]
+    draw = f"Scenario draw: eval_seed {speed.eval_seed}, {speed.episodes} episodes per evaluation. "
+    if speed.threshold is not None:
+        lines += [draw + f"Threshold: {_fmt(speed.threshold)} = {_fmt(speed.untrained)} + {speed.fraction:g} × "
+                  f"({_fmt(speed.anchor_final)} − {_fmt(speed.untrained)}) ({speed.anchor}'s untrained and final "
+                  "IQM return).", ""]
+    elif speed.anchor is not None:
+        lines += [draw + f"No threshold: {speed.anchor}'s final IQM return ({_fmt(speed.anchor_final)}) is not above "
+                  f"its untrained one ({_fmt(speed.untrained)}), so no frames to threshold here.", ""]
+    else:
+        lines += [draw + f"No threshold: neither {ANCHOR_METHOD} nor {reference} has curves here.", ""]
+    header = ["method (runs)", "budget (frames)"]
+    for metric in speed.metrics:
+        header.append(f"{metric.label} ({'↑' if metric.higher_is_better else '↓'}), IQM [95 % CI]")
+        if metric is THRESHOLD_METRIC:
+            header.append("reached")
+    body = []
+    for method, (values, censored) in stats.values.items():
+        row = [f"{method} ({len(values)})", _frames(speed.horizon(method))]
+        for index, metric in enumerate(speed.metrics):
+            estimate = stats.estimates[method]["iqm"][index]
+            row.append(_fmt_interval(estimate, 0) if metric is THRESHOLD_METRIC else _fmt_interval(estimate))
+            if metric is THRESHOLD_METRIC:
+                row.append(f"{len(values) - censored} of {len(values)}"
+                           + (f" ({censored} censored)" if censored else ""))
+        body.append(row)
+    lines += _markdown_table(header, body) + [""]
+    if not stats.comparisons:
+        return lines + [f"No {reference} curves here: no comparisons.", "", f"![{figure.stem}]({figure.name})", ""]
+    lines += [f"{reference} against each method (difference = {reference} − method, of the means; over the "
+              "comparison's horizon):", ""]
+    header = ["metric", "method", "horizon", "censored (ref. / method)", "difference",
+              f"P({reference} better) [95 % CI]", "Welch p", "Welch p, Holm", "permutation p", "permutation p, Holm",
+              "verdict (Holm)"]
+    body, sentences = [], []
+    for index, metric in enumerate(speed.metrics):
+        for method, comparisons in stats.comparisons.items():
+            c = comparisons[index]
+            horizon, ours, theirs, their_cut, our_cut = stats.compared[method]
+            cut = (f"{our_cut} of {len(ours)} / {their_cut} of {len(theirs)}" if metric is THRESHOLD_METRIC else "")
+            body.append([metric.label, method, _frames(horizon), cut, _fmt(c.difference),
+                         _fmt_interval(c.improvement, PROBABILITY_DECIMALS), _fmt_p(c.welch_p),
+                         _fmt_p(c.welch_p_judged), _fmt_p(c.permutation_p), _fmt_p(c.permutation_p_judged),
+                         c.verdict()])
+            cell = Cell(f"{speed.condition}: {metric.label}", speed.condition, metric.name, metric.higher_is_better)
+            sentences.append(_sentence(cell, reference, method, c))
+    return lines + _markdown_table(header, body) + [""] + sentences + ["", f"![{figure.stem}]({figure.name})", ""]
+
+
+def _plot_speed(stats: SpeedStats, colors: dict[str, Any], reps: int, seed: int, path: Path) -> Path:
+    speed = stats.speed
+    runs = {method: [(c.frames, c.returns) for c in curves] for method, curves in speed.curves.items()}
+    curves = sample_efficiency(runs, estimator=CURVE_ESTIMATOR, points=SPEED_CURVE_POINTS, reps=reps, seed=seed)
+    return _plot_curves(curves, colors, f"{speed.condition}: evaluated return, {CURVE_ESTIMATOR.upper()} over seeds, "
+                        "95 % bootstrap band", path, ylabel=f"evaluated return ({CURVE_ESTIMATOR.upper()})",
+                        threshold=speed.threshold)
 
 
 def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None, *, reps: int = DEFAULT_REPS,
@@ -970,6 +1170,10 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         run_dirs = [path for path in run_dirs if path.name in {Path(r[RUN]).name for r in rows}]
     # a run's curve is part of its results: one missing, damaged or shorter than its summary says is a gap
     curve_faults = _curve_faults(study_dir, rows, run_dirs)
+    # the evaluated learning curves likewise: none in the whole study is no gap, one missing once others exist is
+    run_names = [Path(row[RUN]).name for row in rows] + [path.name for path in run_dirs]
+    has_speed = study_folder.has_eval_curves(study_dir, run_names)
+    speed_faults = study_folder.eval_curve_faults(study_dir, run_names)
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
     envs = [env for env in TABLES if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
@@ -993,6 +1197,11 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         more = f" | and {len(curve_faults) - MAX_GAPS_NAMED} more" if len(curve_faults) > MAX_GAPS_NAMED else ""
         raise ConfigError(f"study folder '{study_dir}': the training curve of {len(curve_faults)} run(s) is missing "
                           f"or damaged: {shown}{more} ({PARTIAL_HINT})")
+    if speed_faults and not partial and not (gaps or malformed):
+        shown = " | ".join(list(speed_faults.values())[:MAX_GAPS_NAMED])
+        more = f" | and {len(speed_faults) - MAX_GAPS_NAMED} more" if len(speed_faults) > MAX_GAPS_NAMED else ""
+        raise ConfigError(f"study folder '{study_dir}': the evaluated learning curve ({study_folder.CURVE_FILE}) of "
+                          f"{len(speed_faults)} run(s) is missing or damaged: {shown}{more} ({PARTIAL_HINT})")
     if (gaps or malformed) and not partial:
         parts = [f"line(s) {_lines(malformed)} cut short or damaged (a truncated file?)"] if malformed else []
         specs = {spec.name: spec for env in TABLES for spec in TABLES[env]}
@@ -1002,7 +1211,17 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             parts.append(f"table {name} ({specs[name].source}) lacks {shown}{more}")
         if curve_faults:
             parts.append(f"and the training curve of {len(curve_faults)} run(s) is missing or damaged")
+        if speed_faults:
+            parts.append(f"and the evaluated learning curve of {len(speed_faults)} run(s) is missing or damaged")
         raise ConfigError(f"{study_dir / EVAL_FILE} is incomplete: {' | '.join(parts)} ({PARTIAL_HINT})")
+    speed_runs: dict[str, list[tuple[str, int, str]]] = {}  # env -> (method, seed, run folder) with a whole curve
+    for row in rows:
+        name = Path(row[RUN]).name
+        if has_speed and name not in speed_faults:
+            speed_runs.setdefault(row[ENV], [])
+            if (row[METHOD], int(row[SEED]), name) not in speed_runs[row[ENV]]:
+                speed_runs[row[ENV]].append((row[METHOD], int(row[SEED]), name))
+    run_speed_curves = {env: read_run_curves(study_dir, runs) for env, runs in speed_runs.items()}  # before writing
     out = Path(out_dir) if out_dir is not None else study_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     methods = list(dict.fromkeys(r[METHOD] for r in rows))
@@ -1025,12 +1244,22 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                 tables_of[env].append(table)
             elif spec.name in gaps:
                 omitted.append(spec)
+    definition = _study_definition(study_dir)
+    fraction = definition[1].curve_threshold if definition is not None else CURVE_THRESHOLD
+    rule_source = (f"`curve_threshold = {fraction:g}` in the definition of study `{definition[0]}`"
+                   if definition is not None else
+                   f"the default `curve_threshold = {fraction:g}`: this study's definition is not known")
+    speeds_of = {env: condition_speeds(curves, methods, fraction, reference, draws)
+                 for env, (curves, draws) in run_speed_curves.items() if env in envs}
     # one family: every comparison of the report, Holm-adjusted together before any verdict is written
-    family = sum(_comparisons_in(table, reference) for tables in tables_of.values() for table in tables)
+    speed_family = sum(speed_comparisons(speed, reference) for speeds in speeds_of.values() for speed in speeds)
+    family = sum(_comparisons_in(table, reference) for tables in tables_of.values() for table in tables) + speed_family
     resamples = permutation_resamples(max(family, 1), reps)
     stats_of = {table.spec.name: _table_stats(table, reference, reps, seed, permutation_reps=resamples)
                 for tables in tables_of.values() for table in tables}
-    _adjust_family(list(stats_of.values()))
+    speed_stats_of = {env: [speed_statistics(speed, reference, reps, seed, permutation_reps=resamples)
+                            for speed in speeds] for env, speeds in speeds_of.items()}
+    _adjust_family([*stats_of.values(), *(stats for all_stats in speed_stats_of.values() for stats in all_stats)])
     for env in envs:
         tables = tables_of[env]
         first_table = first_table or (tables[0] if tables else None)
@@ -1054,6 +1283,20 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                          f"band. Runs: {counts}.", "", f"![training curves]({path.name})", ""]
         else:
             sections += [f"No training curves: no run directory with {RunFiles.METRICS} next to {EVAL_FILE}.", ""]
+        if speed_stats_of.get(env):
+            prefix = "" if len(envs) == 1 else f"{env}_"
+            sections += [f"## Learning speed — {env}: evaluated learning curves", "", provenance, "",
+                         *_speed_rule_lines(fraction, rule_source, reference),
+                         _fresh_line(definition, sorted({c.seed for speed in speeds_of[env]
+                                                         for curves in speed.curves.values() for c in curves}),
+                                     methods), ""]
+            for stats in speed_stats_of[env]:
+                condition = re.sub(r"[^A-Za-z0-9_.-]", "_", stats.speed.condition)
+                written.append(_write_csv(out / SPEED_STATS_FILE.format(prefix + condition), _speed_rows(env, stats),
+                                          columns=CURVE_STATS_COLUMNS))
+                figure = _plot_speed(stats, colors, reps, seed, out / (prefix + SPEED_CURVES_FILE.format(condition)))
+                written.append(figure)
+                sections += _speed_section(stats, figure, reference)
         for table in tables:
             stats = stats_of[table.spec.name]
             name = table.spec.name
@@ -1079,8 +1322,14 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         header += [f"  - {name}: {fault}." for name, fault in curve_faults.items()]
         print(f"warning: partial report: the training curve of {len(curve_faults)} run(s) is missing or damaged; "
               f"named in {out / REPORT_FILE}", file=sys.stderr)
-    header += _correction_lines(family, resamples, reps)
-    header += _seed_split_lines(_study_definition(study_dir), sorted({int(r[SEED]) for r in rows}), methods)
+    if speed_faults:
+        header += [f"- **Partial report**: the evaluated learning curve ({study_folder.CURVE_FILE}) of "
+                   f"{len(speed_faults)} run(s) is missing or damaged: left out of the learning-speed section."]
+        header += [f"  - {name}: {fault}." for name, fault in speed_faults.items()]
+        print(f"warning: partial report: the evaluated learning curve of {len(speed_faults)} run(s) is missing or "
+              f"damaged; named in {out / REPORT_FILE}", file=sys.stderr)
+    header += _correction_lines(family, resamples, reps, speed_family)
+    header += _seed_split_lines(definition, sorted({int(r[SEED]) for r in rows}), methods)
     if gaps or malformed:
         header += [f"- **Partial report**: `{EVAL_FILE}` is incomplete; the statistics use the scores that are there."]
         if malformed:
@@ -1098,8 +1347,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
 
 PUBLISHED_STUDY_FILES = (EVAL_FILE, "eval_summary.csv", "study.json")
 """What of a study folder a published report carries: the per-run rows, the summary, the commands."""
-PUBLISHED_RUN_FILES = (RunFiles.METRICS, RunFiles.CONFIG, RunFiles.SUMMARY)
-"""What of each run directory it carries: the training curve, the config, the run's summary."""
+PUBLISHED_RUN_FILES = (RunFiles.METRICS, RunFiles.EVAL_CURVE, RunFiles.CONFIG, RunFiles.SUMMARY)
+"""What of each run directory it carries: the training curve, the evaluated learning curve (where the
+study's runs have one), the config, the run's summary."""
 
 
 def check_publication_folder(study_dir: str | Path, out_dir: str | Path) -> None:
@@ -1142,16 +1392,17 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
     """Copies into ``out_dir`` the rows a study's report is computed from; returns the files written.
 
     ``eval.csv`` (one row per run and condition), ``eval_summary.csv``, ``study.json`` and, for
-    every run ``eval.csv`` names, its ``metrics.csv``, ``config.yaml`` and ``summary.json`` (as
-    ``<out_dir>/<run>/``): small text files, so that a committed report is rebuilt from what is
+    every run ``eval.csv`` names, its ``metrics.csv``, ``eval_curve.csv`` (where the study's runs
+    have evaluated learning curves), ``config.yaml`` and ``summary.json`` (as ``<out_dir>/<run>/``): small text files, so that a committed report is rebuilt from what is
     committed beside it (``python recipes/study_report.py <out_dir> out=<out_dir>``). Checkpoints
     stay behind. With ``seeds`` (a report of some seeds, e.g. a replication), only those seeds'
     rows and runs: ``eval.csv`` holds just their rows, and ``eval_summary.csv``, a table over
     every seed, stays behind.
 
     Raises:
-        ConfigError: the study folder has no ``eval.csv``, a run it names has no ``metrics.csv``,
-            or it has no run of one of ``seeds``.
+        ConfigError: the study folder has no ``eval.csv``, a run it names has no ``metrics.csv``
+            (or a damaged one), a damaged or missing ``eval_curve.csv`` where the study's runs have
+            them, or it has no run of one of ``seeds``; nothing is copied then.
 
     Examples:
         >>> publish_study_rows("studies/none", "docs/results/none")
@@ -1180,6 +1431,10 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
         if fault is not None:
             raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE}: {fault}")
         sources += [(run_dir / name, out_dir / run / name) for name in PUBLISHED_RUN_FILES if (run_dir / name).is_file()]
+    speed_faults = study_folder.eval_curve_faults(study_dir, runs)
+    if speed_faults:
+        run, fault = next(iter(speed_faults.items()))
+        raise ConfigError(f"run '{run}' of {study_dir / EVAL_FILE}: {fault}")
     copied_whole = [name for name in PUBLISHED_STUDY_FILES if seeds is None or name == STUDY_FILE]
     sources = [(study_dir / name, out_dir / name) for name in copied_whole if (study_dir / name).is_file()] + sources
     written = []
