@@ -231,3 +231,22 @@ def test_publishing_refuses_a_damaged_curve_before_copying(tmp_path):
     with pytest.raises(ConfigError, match=r"run 'ppo-seed2' of .*eval.csv: '.*ppo-seed2/eval_curve.csv' does not exist"):
         study_report.main([str(folder), f"out={published}", "reps=20"])
     assert not published.exists() or not any(published.iterdir())
+
+
+def test_against_ppo_as_the_reference_with_the_seed_split(tmp_path):
+    folder = curve_study(tmp_path / "acc")
+    (folder / "study.json").write_text(json.dumps({"invocations": [  # a screen: its seeds 0-4 chose the settings
+        {"command": "python recipes/study.py acc_sensitivity root=x", "machine": "m", "started": "2026"}]}))
+    write_study_report(folder, reps=20)
+    report = (folder / "report" / "report.md").read_text()
+    assert "for every method, fresh seeds none (screening: 0, 1, 2, 3, exploratory)" in report
+    reach = by_method(read_stats(folder / "report" / "stats_curve_nominal.csv"), "frames_to_threshold")
+    assert reach["PPO+SRPO"]["reference"] == "PPO" and float(reach["PPO+SRPO"]["difference"]) == 400 - 150
+    assert reach["PPO"]["reference"] == "" and "`curve_threshold = 0.95` in the definition of study `acc_sensitivity`" in report
+
+
+def test_runs_evaluated_on_other_conditions_are_refused(tmp_path):
+    folder = curve_study(tmp_path / "acc")
+    write_curve(folder / "ppo-seed1", RETURNS["ppo"](1), conditions=("nominal",))
+    with pytest.raises(ConfigError, match=r"run\(s\) \['ppo-seed1'\] have no condition env1_low_friction"):
+        write_study_report(folder, reps=20)

@@ -11,11 +11,13 @@ The study folder is ``<root>/<study>`` as ``recipes/study.py`` writes it: ``eval
 (``report.md``, ``stats_<table>.csv``, PNGs; see :mod:`torchrl_srpo.studies.report`) has, per
 table of the paper, the mean and IQM of every method with 95 % stratified-bootstrap intervals,
 SRPO's probability of improvement over each baseline, Welch's and the permutation test, and the
-smallest difference these seeds can detect at 80 % power.
+smallest difference these seeds can detect at 80 % power; where the runs keep evaluated learning
+curves (``eval_curve.csv``), per curve condition the curves with IQM bands and the frames to the
+study's threshold, the normalised area under the curve and the final return, against the reference.
 
 A report written elsewhere (``out=``) carries the rows it is computed from: ``eval.csv``,
-``eval_summary.csv``, ``study.json`` and each run's ``metrics.csv``, ``config.yaml`` and
-``summary.json`` are copied into ``out`` first (with ``seeds``, only those seeds' rows and runs),
+``eval_summary.csv``, ``study.json`` and each run's ``metrics.csv``, ``eval_curve.csv`` (where the
+runs have evaluated learning curves), ``config.yaml`` and ``summary.json`` are copied into ``out`` first (with ``seeds``, only those seeds' rows and runs),
 and the report is computed from the copies, so that ``out`` rebuilds it alone. ``out`` must be a
 new or empty folder, or one holding this study's earlier publication (its ``study.json`` starts
 with the same invocation); any other folder is refused before anything is written.

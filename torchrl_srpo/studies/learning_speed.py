@@ -70,6 +70,10 @@ class SpeedMetric:
         name: its column name (``stats_curve_<condition>.csv``'s ``metric``).
         label: how the report names it.
         higher_is_better: its direction.
+
+    Examples:
+        >>> [(m.name, m.higher_is_better) for m in METRICS]
+        [('frames_to_threshold', False), ('auc', True), ('final', True)]
     """
 
     name: str
@@ -95,6 +99,10 @@ class RunCurve:
         run: its run folder's name.
         frames: the evaluated frame counts, from 0.
         returns: the evaluated return at each.
+
+    Examples:
+        >>> RunCurve("PPO", 0, "ppo-seed0", np.array([0.0, 100.0]), np.array([-5.0, 1.0])).budget
+        100
     """
 
     method: str
@@ -183,6 +191,11 @@ def read_run_curves(study_dir: str | Path, runs: Sequence[tuple[str, int, str]]
             curves.setdefault(condition, []).append(RunCurve(
                 method, int(seed), name, np.array([row["frames"] for row in points], dtype=float),
                 np.array([row[RETURN] for row in points], dtype=float)))
+    for condition, found in curves.items():
+        lacking = sorted({name for _, _, name in runs} - {curve.run for curve in found})
+        if lacking:
+            raise ConfigError(f"the evaluated curves of run(s) {lacking} have no condition {condition}, which "
+                              f"{found[0].run}'s has (runs evaluated on other conditions: not comparable)")
     return curves, {condition: draw for condition, (draw, _) in draws.items()}
 
 
@@ -198,7 +211,16 @@ class ConditionSpeed:
         untrained: the anchor's IQM return before training (``nan`` without an anchor).
         anchor_final: the anchor's IQM final return (``nan`` without an anchor).
         threshold: the threshold (``None``: no anchor, or it did not improve).
-        episodes: the episodes of each evaluation; eval_seed: the seed of its scenario draw.
+        episodes: the episodes of each evaluation.
+        eval_seed: the seed of its scenario draw.
+
+    Examples:
+        >>> frames = np.array([0.0, 100.0, 200.0])
+        >>> curves = {"nominal": [RunCurve("PPO", 0, "ppo-seed0", frames, np.array([-10.0, -5.0, 0.0])),
+        ...                       RunCurve("A", 0, "a-seed0", frames, np.array([-10.0, 0.0, 0.0]))]}
+        >>> speed, = condition_speeds(curves, ["A", "PPO"], 0.5, reference="A")
+        >>> speed.threshold, speed.values("A")[0].tolist()  # frames to -5, AUC, final
+        (-5.0, [[100.0, -2.5, 0.0]])
     """
 
     condition: str
@@ -286,6 +308,14 @@ class SpeedStats:
             with the report's family afterwards).
         compared: baseline -> ``(horizon, reference's values, baseline's values, baseline's censored,
             reference's censored)`` the comparison is computed from.
+
+    Examples:
+        >>> frames = np.array([0.0, 100.0])
+        >>> curves = {"nominal": [RunCurve(m, s, f"{m}-seed{s}", frames, np.array([0.0, r + s]))
+        ...                       for m, r in (("A", 2.0), ("PPO", 1.0)) for s in (0, 1)]}
+        >>> stats = speed_statistics(condition_speeds(curves, ["A", "PPO"], 0.9, "A")[0], "A", reps=20)
+        >>> [round(c.difference, 2) for c in stats.comparisons["PPO"]]  # frames, AUC, final: A - PPO
+        [0.0, 0.5, 1.0]
     """
 
     speed: ConditionSpeed
