@@ -1021,8 +1021,8 @@ def _speed_rows(env: str, stats: SpeedStats) -> list[dict[str, Any]]:
 
 
 def _frames(value: float) -> str:
-    """A frame count in words: ``150,000``."""
-    return f"{value:,.0f}"
+    """A frame count: ``150000``."""
+    return f"{value:.0f}"
 
 
 def _speed_rule_lines(fraction: float, rule_source: str, reference: str) -> list[str]:
