@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDict, TensorDictBase, unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 if TYPE_CHECKING:  # the env module pulls in highway-env; only evaluate_highway needs it
@@ -257,11 +257,19 @@ def highway_episodes(
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     reward_terms_key: NestedKey = "reward_terms",
     backend: str = "highway_env",
+    scenes: Any = None,
+    noise_source: Callable | None = None,
 ) -> dict[str, torch.Tensor]:
     """Run ``policy`` for ``episodes`` episodes and return the per-episode values of
     :func:`highway_episode_violations` (Table I metrics, crash, length, return).
 
-    Args: as :func:`evaluate_highway`.
+    Args: as :func:`evaluate_highway`, and, on the batched backend only:
+        scenes: the initial scenes to play (a :class:`~torchrl_srpo.envs.highway.batched.HighwayScenes`
+            of ``episodes`` scenes, e.g. copies of highway-env's resets,
+            :func:`~torchrl_srpo.envs.highway.alignment.scenes_from_highway_envs`) instead of scenes
+            drawn from ``seed``.
+        noise_source: the adversary's noise draws instead of the env's own (see
+            :class:`~torchrl_srpo.envs.highway.batched.BatchedHighwayEnv`).
     """
     from torchrl_srpo.envs.highway import HighwayConfig, make_highway_env
 
@@ -269,6 +277,8 @@ def highway_episodes(
         raise ValueError(f"evaluate_highway: episodes must be >= 1, got {episodes}")
     if backend not in ("highway_env", "batched"):
         raise ValueError(f"evaluate_highway: backend must be 'highway_env' or 'batched', got {backend!r}")
+    if backend != "batched" and (scenes is not None or noise_source is not None):
+        raise ValueError("evaluate_highway: scenes and noise_source are the batched backend's (backend='batched')")
     config = HighwayConfig() if config is None else config
     if max_steps is None:
         max_steps = config.duration * config.policy_frequency
@@ -277,9 +287,18 @@ def highway_episodes(
         from torchrl_srpo.envs.highway.batched import BatchedHighwayEnv
 
         env = BatchedHighwayEnv(config, batch_size=episodes, adversarial=adversarial, seed=seed,
-                                reward_terms_key=reward_terms_key)
+                                reward_terms_key=reward_terms_key, noise_source=noise_source)
+        start = None
+        if scenes is not None:
+            if scenes.batch_size != episodes:
+                raise ValueError(f"evaluate_highway: {scenes.batch_size} scenes for {episodes} episodes")
+            env.set_scenes(scenes)
+            # the scenes' own observation: the env's _reset with nothing to reset keeps them (TorchRL's
+            # reset() with an all-False "_reset" would hand back zeros for the observation)
+            start = env._reset(TensorDict({"_reset": torch.zeros(episodes, 1, dtype=torch.bool)}, [episodes]))
         with torch.no_grad(), set_exploration_type(exploration_type):
-            rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+            rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=start is None,
+                                  tensordict=start)
         rollout["next", "done"][:, -1] = True  # close episodes cut by max_steps
         return highway_episode_violations(rollout, terms_key, ("next", "done"), first_episode_only=True)
     env = make_highway_env(
