@@ -131,7 +131,8 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "impulsivity (adversarial)" in printed
     # the header names what a highway evaluation scores, not the ACC settings it does not use
-    assert "evaluation scenarios: seed 10000, 1 highway-env episodes per test env, 4 planner episodes\n" in printed
+    assert ("evaluation scenarios: seed 10000 (highway: plus each run's seed), 1 highway-env episodes per test env, "
+            "4 planner episodes\n") in printed
     assert "ACC" not in printed and "oracle" not in printed
     # the planner reference: the same 4 scenarios per env for the planner, the random policy and the run
     assert "fraction of the planner's" in printed and "normalised score (adversarial)" in printed

@@ -137,6 +137,8 @@ def highway_recipe_methods() -> dict[str, MethodSpec]:
         else MethodSpec("ppo", (*base, *ppo_base, *changes, f"run.label={label}"))
         for name, (label, changes) in factors.items()
     }
+HIGHWAY_JUDGING = ("highway_judge=batched", "batched_episodes=64", "highway_env_seeds=2")
+"""How the highway studies judge: every policy on the batched env, 2 seeds per method on highway-env too."""
 STUDIES: dict[str, Study] = {
     "acc": Study(
         "Sec. VI-B (ACC, our simulator instead of CARLA): training curves (Fig. 5), returns at "
@@ -152,11 +154,12 @@ STUDIES: dict[str, Study] = {
         "test envs (denser traffic, 20 vehicles, three lanes, a stronger adversary)",
         env="highway",
         # trained on the batched highway-v0 with each recipe's highway defaults
-        # (torchrl_srpo/training/configs/highway/), evaluated on highway-env
-        # 20 highway-env episodes per policy and test env, 200 per method over the 10 seeds: highway-env
-        # steps one scene at a time (about 1.3 s a nominal, 3.6 s an adversarial episode on one core)
-        # the paper's nominal and adversarial test envs and the out-of-distribution ones (docs/highway.md)
-        evaluation=("highway_episodes=20", "highway_conditions=all"),
+        # (torchrl_srpo/training/configs/highway/), judged on the batched env too (step-exact with highway-env,
+        # 64 episodes per policy and test env in about a second: docs/studies.md says why 64), and on
+        # highway-env itself for the first 2 seeds of every method (20 episodes per env; highway-env steps one
+        # scene at a time, about 1.3 s a nominal and 3.6 s an adversarial episode on one core), the report
+        # setting the two judgements side by side; the paper's two test envs and the OOD ones (docs/highway.md)
+        evaluation=HIGHWAY_JUDGING + ("highway_episodes=20", "highway_conditions=all"),
         # PPO+SRPO's highway default, lambda = 10 sigma_J, was made so by its 10-seed comparison with PPO in
         # highway_sensitivity (seeds 0-9, the same configs and seeds as this study's runs)
         chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(10))},
@@ -176,20 +179,20 @@ STUDIES: dict[str, Study] = {
     "highway_recipe": Study(
         "What makes PPO and SAC drive on highway-v0: the initial action spread, the frame budget, "
         "envs per batch and minibatch size, entropy, the observation encoder and the reward's "
-        "normalisation, one at a time (trained on the batched env, evaluated on highway-env)",
+        "normalisation, one at a time (trained and judged on the batched env, highway-env beside it on 2 seeds)",
         env="highway",
         methods=highway_recipe_methods(),
-        evaluation=("highway_episodes=30",),
+        evaluation=HIGHWAY_JUDGING + ("highway_episodes=30",),
         seeds=tuple(range(3)),
         reference="ppo-base",
         screening_seeds=tuple(range(3)),  # a screen: the highway recipes' defaults were picked on it
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "
-        "evaluated on highway-env",
+        "judged on it, highway-env beside it on 2 seeds",
         env="highway",
         methods=sensitivity_methods(),
-        evaluation=("highway_episodes=10",),  # a screen: 50 episodes per setting and env over the 5 seeds
+        evaluation=HIGHWAY_JUDGING + ("highway_episodes=10",),  # a screen; highway-env: 10 episodes x 2 seeds
         seeds=tuple(range(5)),
         reference="ppo",  # every setting against PPO
         screening_seeds=tuple(range(5)),  # a screen: settings were picked on its first five seeds

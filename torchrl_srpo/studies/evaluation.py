@@ -26,7 +26,8 @@ from tqdm import tqdm
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_CONDITION_SETS, HIGHWAY_CONDITIONS, HIGHWAY_TEST_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
-from torchrl_srpo.studies.folder import numbers, read_eval
+from torchrl_srpo.studies.folder import JUDGE, numbers, read_eval
+from torchrl_srpo.studies.judges import BATCHED, HIGHWAY_ENV, HIGHWAY_JUDGES, comparison_table, judge_comparison, table_rows
 from torchrl_srpo.training.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
 
@@ -35,6 +36,9 @@ OPTIONS: dict[str, Any] = {
     "oracle_episodes": 16,
     "oracle_iterations": 200,
     "highway_episodes": 10,
+    "highway_judge": "highway_env",
+    "batched_episodes": 64,
+    "highway_env_seeds": 2,
     "planner_episodes": 4,
     "seed": 10_000,
     "conditions": "all",
@@ -64,10 +68,10 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     run_dirs = [Path(word) for word in words]
     if not run_dirs:
         raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
-    for key in ("episodes", "highway_episodes", "workers"):
+    for key in ("episodes", "highway_episodes", "batched_episodes", "workers"):
         if options[key] < 1:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
-    for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes"):
+    for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes", "highway_env_seeds"):
         if options[key] < 0:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 0")
     if options["conditions"] not in CONDITION_SETS:
@@ -75,6 +79,8 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     if options["highway_conditions"] not in HIGHWAY_CONDITION_SETS:
         raise ConfigError(f"option 'highway_conditions' = {options['highway_conditions']!r}: must be one of "
                           f"{list(HIGHWAY_CONDITION_SETS)}")
+    if options["highway_judge"] not in HIGHWAY_JUDGES:
+        raise ConfigError(f"option 'highway_judge' = {options['highway_judge']!r}: must be one of {list(HIGHWAY_JUDGES)}")
     if options["render_episodes"] > options["episodes"]:
         raise ConfigError(f"option 'render_episodes' = {options['render_episodes']}: draws evaluation episodes, "
                           f"so at most 'episodes' = {options['episodes']}")
@@ -82,7 +88,7 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
         raise ConfigError("option 'planner_only' = true rescores the rows in 'out' only: it draws nothing "
                           "(render_episodes=0)")
     out = Path(options["out"])
-    if not options["out"] or out.is_dir() or options["out"].endswith(os.sep):
+    if options["out"] and (out.is_dir() or options["out"].endswith(os.sep)):  # blank: beside the runs
         raise ConfigError(f"option 'out' = {options['out']!r}: is a folder; name the CSV file the rows go to "
                           f"(e.g. out={out / 'eval.csv'})")
     blocking = next((p for p in out.parents if p.exists()), None)
@@ -120,16 +126,24 @@ def scenario_header(options: dict, acc: bool, highway: bool) -> str:
     Examples:
         >>> options = {"seed": 10000, "episodes": 64, "oracle_episodes": 16, "highway_episodes": 10, "planner_episodes": 4}
         >>> scenario_header(options, acc=False, highway=True)
-        'evaluation scenarios: seed 10000, 10 highway-env episodes per test env, 4 planner episodes'
+        "evaluation scenarios: seed 10000 (highway: plus each run's seed), 10 highway-env episodes per test env, 4 planner episodes"
+        >>> print(scenario_header({**options, "highway_judge": "batched", "batched_episodes": 64,
+        ...                        "highway_env_seeds": 2}, acc=False, highway=True))
+        evaluation scenarios: seed 10000 (highway: plus each run's seed), 64 batched-env episodes per test env (highway-env: 10 episodes on the first 2 seeds of each method), 4 planner episodes
         >>> scenario_header({**options, "oracle_episodes": 0}, acc=True, highway=False)
         'evaluation scenarios: seed 10000, 64 episodes per ACC condition, no oracle'
     """
-    parts = [f"seed {options['seed']}"]
+    parts = [f"seed {options['seed']}" + (" (highway: plus each run's seed)" if highway else "")]
     if acc:
         parts.append(f"{options['episodes']} episodes per ACC condition")
         parts.append(f"{options['oracle_episodes']} oracle episodes" if options["oracle_episodes"] else "no oracle")
-    if highway:
+    if highway and options.get("highway_judge", HIGHWAY_ENV) == BATCHED:
+        subset = (f"highway-env: {options['highway_episodes']} episodes on the first {options['highway_env_seeds']} "
+                  "seeds of each method" if options["highway_env_seeds"] else "no highway-env subset")
+        parts.append(f"{options['batched_episodes']} batched-env episodes per test env ({subset})")
+    elif highway:
         parts.append(f"{options['highway_episodes']} highway-env episodes per test env")
+    if highway:
         parts.append(f"{options['planner_episodes']} planner episodes" if options["planner_episodes"] else "no planner")
     return "evaluation scenarios: " + ", ".join(parts)
 
@@ -162,65 +176,125 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
     return rows
 
 
+def highway_scenario_seed(options: dict, run: LoadedRun) -> int:
+    """The evaluation seed of a highway run's scenarios: ``seed`` + the run's seed, so each seed of a
+    study is judged on its own draw (and every method of one seed on the same one); in its rows'
+    ``eval_seed``.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> highway_scenario_seed({"seed": 10000}, SimpleNamespace(seed=3))
+        10003
+    """
+    return int(options["seed"]) + int(run.seed)
+
+
+def highway_env_subset(runs: Sequence[LoadedRun], seeds: int) -> list[LoadedRun]:
+    """The runs highway-env judges beside the batched env: the ``seeds`` lowest seeds of every method.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> runs = [SimpleNamespace(method=m, seed=k) for m in ("PPO", "SAC") for k in (2, 0, 1)]
+        >>> [(run.method, run.seed) for run in highway_env_subset(runs, 2)]
+        [('PPO', 0), ('PPO', 1), ('SAC', 0), ('SAC', 1)]
+    """
+    chosen = []
+    for method in dict.fromkeys(run.method for run in runs):
+        chosen += sorted((run for run in runs if run.method == method), key=lambda run: run.seed)[:seeds]
+    return chosen
+
+
 def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
                           done: Path | None = None) -> list[dict]:
     """Rows of every highway run on each test env of ``options["highway_conditions"]`` (Table I metrics):
     the nominal and the adversarial one (``test``), the out-of-distribution ones
     (:data:`~torchrl_srpo.eval.highway.HIGHWAY_OOD_CONDITIONS`, ``ood``), or all.
 
-    highway-env steps one scene at a time, so this is the long part of a highway study: with
-    ``options["workers"] > 1`` the (run, env) jobs run in that many processes at once. Each
-    finished job is appended to ``done`` (a JSON-lines file, when given), keyed by the policy's
-    weights and the evaluation's settings; a rerun takes what it finds there instead of
-    evaluating again, so an interrupted evaluation continues where it stopped.
+    The judge (``options["highway_judge"]``, each row's ``judge``): ``highway_env`` scores every run
+    on highway-env (``highway_episodes`` per env); ``batched`` scores every run on the step-exact
+    batched env (``batched_episodes`` per env, all at once) and the first ``highway_env_seeds``
+    seeds of every method on highway-env as well (:func:`highway_env_subset`), the two judgements
+    of that subset set side by side by :func:`~torchrl_srpo.studies.judges.judge_comparison`.
+    Each run is judged on the scenarios of its own evaluation seed (:func:`highway_scenario_seed`,
+    each row's ``eval_seed``; each simulator draws its own scenarios from it).
+
+    highway-env steps one scene at a time, so it is the long part of a highway evaluation: with
+    ``options["workers"] > 1`` the jobs run in that many processes at once. Each finished job is
+    appended to ``done`` (a JSON-lines file, when given), keyed by the policy's weights, the judge
+    and the evaluation's settings; a rerun takes what it finds there instead of evaluating again,
+    so an interrupted evaluation continues where it stopped.
     """
-    settings = {"highway_episodes": options["highway_episodes"], "seed": options["seed"]}
-    finished = _read_done(done)
+    judge = options.get("highway_judge", HIGHWAY_ENV)
     conditions = HIGHWAY_CONDITION_SETS[options.get("highway_conditions", "test")]
-    jobs = [(run, condition, _job_key(run, condition, settings)) for run in runs for condition in conditions]
-    results = {key: finished[key] for _, _, key in jobs if key in finished}
-    todo = [(run, condition, key) for run, condition, key in jobs if key not in results]
-    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="highway: evaluating runs", unit="env",
-              disable=not progress, dynamic_ncols=True) as bar:
-        for key, metrics in _highway_jobs(todo, settings, options["workers"]):
+    judged = [(run, HIGHWAY_ENV) for run in runs] if judge == HIGHWAY_ENV else [(run, BATCHED) for run in runs] + [
+        (run, HIGHWAY_ENV) for run in highway_env_subset(runs, options.get("highway_env_seeds", 0))]
+    finished = _read_done(done)
+    entries = []  # (run, judge, condition, settings, key)
+    for run, by in judged:
+        settings = _judge_settings(by, options, highway_scenario_seed(options, run))
+        entries += [(run, by, condition, settings, _job_key(run, condition, settings)) for condition in conditions]
+    results = {key: finished[key] for *_, key in entries if key in finished}
+    todo = [entry for entry in entries if entry[-1] not in results]
+    # a job: one (run, env) on highway-env (minutes), one run's envs at once on the batched env (seconds)
+    jobs: dict[tuple, list] = {}
+    for run, by, condition, settings, key in todo:
+        jobs.setdefault((str(run.path), by, condition if by == HIGHWAY_ENV else ""), []).append(
+            (run, condition, settings, key))
+    with tqdm(total=len(entries), initial=len(entries) - len(todo), desc=f"highway: judging runs ({judge})",
+              unit="env", disable=not progress, dynamic_ncols=True) as bar:
+        for key, metrics in _highway_jobs(list(jobs.values()), options["workers"]):
             results[key] = metrics
             _append_done(done, key, metrics)
             bar.update(1)
-    rows = [{**_run_columns(run), "condition": condition, **results[key]} for run, condition, key in jobs]
+    rows = [{**_run_columns(run), "condition": condition, JUDGE: by, "eval_seed": settings["seed"], **results[key]}
+            for run, by, condition, settings, key in entries]
     if options["planner_episodes"] > 0:
-        add_planner_scores(rows, runs, options, progress)
+        add_planner_scores(table_rows(rows), runs, options, progress)
     return rows
 
 
-def _highway_jobs(todo: list[tuple], settings: dict, workers: int):
-    """Yields ``(key, metrics)`` of every job as it finishes (in this process when ``workers`` is 1)."""
-    if workers <= 1 or len(todo) <= 1:
-        for run, condition, key in todo:
-            yield key, _evaluate_highway_job(run.actor, run.cfg, condition, settings)
+def _judge_settings(judge: str, options: dict, seed: int) -> dict:
+    """What a judgement depends on besides the policy and the env (highway-env's keyed as before the batched judge)."""
+    if judge == HIGHWAY_ENV:
+        return {"highway_episodes": options["highway_episodes"], "seed": seed}
+    return {"judge": BATCHED, "episodes": options["batched_episodes"], "seed": seed}
+
+
+def _highway_jobs(jobs: list[list[tuple]], workers: int):
+    """Yields ``(key, metrics)`` of every (run, env) of the jobs as it finishes (in this process when
+    ``workers`` is 1); a job is a list of ``(run, condition, settings, key)`` of one run."""
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            for run, condition, settings, key in job:
+                yield key, _evaluate_highway_job(run.actor, run.cfg, condition, settings)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     # spawn: a forked torch with threads running is not safe; each worker runs one torch thread
-    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
                              initializer=torch.set_num_threads, initargs=(1,)) as pool:
-        futures = {pool.submit(_evaluate_highway_run_dir, str(run.path), condition, settings): key
-                   for run, condition, key in todo}
+        futures = {pool.submit(_evaluate_highway_run_dir, str(job[0][0].path),
+                               [(condition, settings) for _, condition, settings, _ in job]): job for job in jobs}
         for future in as_completed(futures):
-            yield futures[future], future.result()
+            for (*_, key), metrics in zip(futures[future], future.result()):
+                yield key, metrics
 
 
 def _evaluate_highway_job(actor: Any, cfg: Any, condition: str, settings: dict) -> dict:
     from torchrl_srpo.eval.highway import evaluate_highway
 
     config, adversarial = HIGHWAY_CONDITIONS[condition].task(to_dataclass(cfg.env.highway))
+    if settings.get("judge") == BATCHED:
+        return evaluate_highway(actor, config, episodes=settings["episodes"], adversarial=adversarial,
+                                seed=settings["seed"], backend="batched")
     return evaluate_highway(actor, config, episodes=settings["highway_episodes"], adversarial=adversarial,
                             seed=settings["seed"])
 
 
-def _evaluate_highway_run_dir(run_dir: str, condition: str, settings: dict) -> dict:
+def _evaluate_highway_run_dir(run_dir: str, jobs: list[tuple[str, dict]]) -> list[dict]:
     run = load_run(Path(run_dir))
-    return _evaluate_highway_job(run.actor, run.cfg, condition, settings)
+    return [_evaluate_highway_job(run.actor, run.cfg, condition, settings) for condition, settings in jobs]
 
 
 def _job_key(run: LoadedRun, condition: str, settings: dict) -> str:
@@ -316,6 +390,7 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
     if not out.is_file():
         raise ConfigError(f"option 'planner_only' = true rescores the rows of 'out' = '{out}': no such file")
     rows = read_rows(out)
+    scored = table_rows(rows)  # the planner columns go beside the rows the tables use
     names = [run.path.name for run in runs]
     if len(set(names)) < len(names):
         raise ConfigError(f"option 'planner_only' = true matches runs to the rows of '{out}' by folder name: "
@@ -323,7 +398,7 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
     rescored = []
     for run in runs:
         for condition in ("nominal", "adversarial"):
-            found = [row for row in rows if Path(str(row.get("run", ""))).name == run.path.name
+            found = [row for row in scored if Path(str(row.get("run", ""))).name == run.path.name
                      and row.get("condition") == condition]
             if len(found) != 1:
                 raise ConfigError(f"'{out}' holds {len(found)} {condition} rows of run '{run.path.name}' (needs "
@@ -469,7 +544,11 @@ def _is_nan(value: Any) -> bool:
 
 
 def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
-    """``[(title, header, body rows)]``: one ACC return table, one normalised-score table, one highway table."""
+    """``[(title, header, body rows)]``: one ACC return table, one normalised-score table, the highway tables
+    (from the rows of the judge the tables use, :func:`~torchrl_srpo.studies.judges.table_rows`) and, where
+    runs were judged by both, the two judgements side by side."""
+    comparisons = judge_comparison(rows)
+    rows = table_rows(rows)
     methods = list(dict.fromkeys(row["method"] for row in rows))
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
@@ -527,6 +606,8 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
             tables.append(("highway: episode return on the planner's scenarios and the fraction of the planner's, "
                            "(R - R_random) / (R_planner - R_random) (0 = random, 1 = planner; -: the planner does "
                            "not beat random; mean ± std over runs)", ["return (env)"] + header_of("highway")[1:], body))
+    if comparisons:
+        tables.append(comparison_table(comparisons))
     return tables
 
 

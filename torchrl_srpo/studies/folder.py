@@ -38,8 +38,10 @@ from torchrl_srpo.training.run import RunFiles, read_csv_rows, read_metrics_file
 __all__ = [
     "EVAL_FILE",
     "EVAL_KEYS",
+    "JUDGE",
     "STUDY_FILE",
     "curve_fault",
+    "judge_of",
     "numbers",
     "read_eval",
     "read_config",
@@ -52,7 +54,8 @@ __all__ = [
 EVAL_FILE = "eval.csv"  # recipes/evaluate.py's per-run rows, in the study folder
 STUDY_FILE = "study.json"  # recipes/study.py's record of how the study was run
 EVAL_KEYS = RUN, METHOD, SEED, ENV, CONDITION = ("run", "method", "seed", "env", "condition")  # every eval.csv row's
-TEXT_COLUMNS = frozenset(EVAL_KEYS) - {SEED}
+JUDGE = "judge"  # which simulator scored a highway row: batched or highway_env (no column or blank: highway_env)
+TEXT_COLUMNS = frozenset(EVAL_KEYS) - {SEED} | {JUDGE}
 MAX_LINES_NAMED = 8
 
 
@@ -107,6 +110,19 @@ def read_eval(path: str | Path, *, strict: bool = True) -> tuple[list[dict[str, 
     if strict and damaged:
         raise ConfigError(f"'{path}' line(s) {lines_text(damaged)} are cut short or damaged (a truncated file?)")
     return kept, damaged
+
+
+def judge_of(row: Mapping[str, Any]) -> str | None:
+    """The judge of an ``eval.csv`` row: its ``judge`` column; a highway row without one is a
+    highway-env row (every study before the batched judge); ``None`` for other tasks' rows.
+
+    Examples:
+        >>> judge_of({"env": "highway", "judge": "batched"}), judge_of({"env": "highway"}), judge_of({"env": "acc"})
+        ('batched', 'highway_env', None)
+    """
+    if row.get(ENV) != "highway":
+        return None
+    return str(row.get(JUDGE) or "highway_env")
 
 
 def numbers(rows: Sequence[Mapping[str, str]]) -> list[dict[str, Any]]:

@@ -57,6 +57,7 @@ from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIONS
 from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.evaluation import write_csv
+from torchrl_srpo.studies.judges import comparison_section, judge_comparison, table_rows
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, EVAL_KEYS, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.statistics import (
     ALPHA,
@@ -968,6 +969,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         rows = [r for r in rows if int(r[SEED]) in wanted]
         recorded = [run for run in recorded if run[2] in wanted]
         run_dirs = [path for path in run_dirs if path.name in {Path(r[RUN]).name for r in rows}]
+    judges = judge_comparison(rows)  # highway: the batched judge's rows make the tables, highway-env's subset beside
+    rows = table_rows(rows)
     # a run's curve is part of its results: one missing, damaged or shorter than its summary says is a gap
     curve_faults = _curve_faults(study_dir, rows, run_dirs)
     if reps < 1:
@@ -1068,6 +1071,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             if table.spec.name in gaps:  # partial: what this table lacks, under its provenance line
                 section[4:4] = [f"**Incomplete** (partial report): lacks {'; '.join(gaps[table.spec.name])}.", ""]
             sections += section
+        if env == "highway":
+            sections += comparison_section(judges)
         if scale:
             name = "shaping_scale.csv" if len(envs) == 1 else f"{env}_shaping_scale.csv"
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
