@@ -319,3 +319,35 @@ def test_help_on_the_command_line(name, form):
     assert result.returncode == 0 and result.stderr == ""
     doc = (ROOT / "torchrl_srpo" / "recipes" / f"{name}.py").read_text().split('"""')[1]
     assert result.stdout.strip() == doc.strip()
+
+
+def test_the_batched_judge_scores_every_run_and_highway_env_the_subset(tmp_path, capsys):
+    runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]
+    out = tmp_path / "eval.csv"
+    rows = evaluate.main([*runs, "highway_judge=batched", "batched_episodes=8", "highway_env_seeds=1",
+                          "highway_episodes=1", "planner_episodes=2", "progress=false", f"out={out}"])
+    judged = {(Path(r["run"]).name, r["condition"], r["judge"]): r for r in rows}
+    assert set(judged) == {(f"run{s}", c, j) for s in (3, 4) for c in ("nominal", "adversarial") for j in ("batched",)} | {
+        ("run3", c, "highway_env") for c in ("nominal", "adversarial")}  # the lowest seed of the one method
+    for (name, _, judge), row in judged.items():
+        assert row["eval_seed"] == 10_000 + int(name[-1])
+        assert row["episodes"] == (8 if judge == "batched" else 1)
+        assert ("planner_mean" in row) == (judge == "batched")  # beside the rows the tables use
+    written = evaluate.read_rows(out)
+    assert {r["judge"] for r in written} == {"batched", "highway_env"}
+    printed = capsys.readouterr().out
+    assert "8 batched-env episodes per test env (highway-env: 1 episodes on the first 1 seeds" in printed
+    assert "the two judges on the same runs" in printed
+    # a rerun takes every judgement from the progress file: nothing is stepped again
+    import torchrl_srpo.eval.highway as highway_eval
+
+    calls = []
+    real = highway_eval.evaluate_highway
+    try:
+        highway_eval.evaluate_highway = lambda *a, **k: calls.append(k) or real(*a, **k)
+        again = evaluate.main([*runs, "highway_judge=batched", "batched_episodes=8", "highway_env_seeds=1",
+                               "highway_episodes=1", "planner_episodes=0", "progress=false", f"out={out}"])
+    finally:
+        highway_eval.evaluate_highway = real
+    assert not calls
+    assert [r["return_mean"] for r in again] == [r["return_mean"] for r in rows]
