@@ -342,8 +342,8 @@ def evaluate_highway(
         max_steps: per-episode step cap; defaults to the episode duration in agent steps.
         exploration_type: exploration mode of the policy during evaluation.
         reward_terms_key: where the env writes its reward terms.
-        backend: ``"highway_env"`` (default: highway-env itself, the judge of every published
-            number) or ``"batched"`` (all episodes at once in a
+        backend: ``"highway_env"`` (default: highway-env itself) or ``"batched"`` (all episodes
+            at once, the highway studies' judge, in a
             :class:`~torchrl_srpo.envs.highway.batched.BatchedHighwayEnv`, each row's first
             episode).
 

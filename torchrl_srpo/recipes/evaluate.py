@@ -4,6 +4,7 @@
     python recipes/evaluate.py runs/ppo_srpo-* runs/ppo-*            # several methods / seeds at once
     python recipes/evaluate.py runs/<run dir> episodes=64 oracle_episodes=16 out=eval.csv
     python recipes/evaluate.py runs/<run dir> render_episodes=2      # + what the policy does, drawn
+    python recipes/evaluate.py runs/ppo-* highway_judge=batched     # highway: the batched judge, highway-env beside it
     python -m torchrl_srpo.recipes.evaluate runs/<run dir>          # the same, from an installed package
 
 ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
@@ -26,9 +27,13 @@ run, ± the std over episodes. ``out`` gets one row per run and condition, and
 ``<out>_summary.csv`` the table.
 
 Options (``key=value``): ``episodes`` (64), ``oracle_episodes`` (16, 0 = no oracle),
-``oracle_iterations`` (200), ``highway_episodes`` (10), ``planner_episodes`` (4, 0 = no
+``oracle_iterations`` (200), ``highway_episodes`` (10: highway-env episodes per highway test
+env), ``highway_judge`` (``highway_env``: every highway run on highway-env itself; ``batched``:
+every run on the step-exact batched env, ``batched_episodes`` (64) per env in about a second,
+and the first ``highway_env_seeds`` (2) seeds of every method on highway-env as well, the two
+judgements set side by side in the summary), ``planner_episodes`` (4, 0 = no
 planner), ``seed`` (10000, of the evaluation
-scenarios), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``highway_conditions`` (``test``:
+scenarios; a highway run is judged on ``seed`` + its own seed, each row's ``eval_seed``), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``highway_conditions`` (``test``:
 nominal and adversarial, ``ood``: the out-of-distribution test envs of docs/highway.md, or ``all``;
 highway), ``out`` (default: beside the
 runs, ``<run dir>/eval.csv`` for one run, ``eval.csv`` in the runs' common folder for several),
@@ -37,10 +42,14 @@ runs, ``<run dir>/eval.csv`` for one run, ``eval.csv`` in the runs' common folde
 ``planner_only`` (false; true: rewrite only the planner columns of the runs' rows already in
 ``out``, e.g. after a change to the planner, without stepping highway-env again).
 
-highway-env steps one scene at a time, so highway evaluation is the slow part (about a minute
-per run for 50 + 50 episodes): each finished (run, env) is kept in ``<out>_progress.jsonl``,
-keyed by the policy's weights and the settings, and the same command run again after an
-interruption evaluates only what is missing.
+highway-env steps one scene at a time, so highway evaluation on it is the slow part (about a
+minute per run for 10 + 10 episodes of the paper's two test envs, 2.7 times that with the
+out-of-distribution ones; ``highway_judge=batched`` takes about a second a run for 64 episodes of
+each): each row says which judge scored it (``judge``: ``batched`` or ``highway_env``). A plain
+call judges on highway-env, the simulator ``highway-v0`` names and the judge of the studies
+published before the batched one; the highway studies pass ``highway_judge=batched``. Each
+finished (run, env, judge) is kept in ``<out>_progress.jsonl``, keyed by the policy's weights and
+the settings, and the same command run again after an interruption evaluates only what is missing.
 
 ``render_episodes=N`` draws the first N evaluation episodes of every run into
 ``<run dir>/episodes/``: on ACC one PNG per condition and episode, the policy beside the

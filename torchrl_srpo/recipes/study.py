@@ -18,8 +18,10 @@ the study (each resume gets the command's overrides again: a larger ``collector.
 extends finished runs, and a change to what a run was trained with is refused before training).
 Then ``recipes/evaluate.py`` scores these runs, and every run of the study an earlier invocation finished
 in the same root (so ``eval.csv`` covers the folder), on the same scenarios (tables printed, ``eval.csv``
-and ``eval_summary.csv`` written; with ``backend=pool``, highway-env scores ``workers`` runs at
-once, and an interrupted evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
+and ``eval_summary.csv`` written; on highway every policy is judged on the step-exact batched env
+and the first 2 seeds of every method on highway-env beside it, the report setting the two side by
+side; with ``backend=pool`` the evaluation scores ``workers`` runs at once, and an interrupted
+evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
 method (the adversarial test env). Last, the statistics report goes to ``report/``

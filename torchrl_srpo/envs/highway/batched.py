@@ -8,7 +8,8 @@ holding ``B`` scenes as ``[B, V]`` tensors. It has the task contract of
 specs, dtypes and units, the same adversarial test. Started from the same state and
 driven by the same actions (and, adversarially, the same noise draws), it follows
 highway-env step by step (tests/envs/highway/test_highway_batched.py, docs/highway_batched.md).
-highway-env stays the judge of every published highway number: train here, evaluate there.
+The highway studies judge on it too, with highway-env judging a fixed subset of their runs beside it
+(``recipes/evaluate.py highway_judge=batched``).
 
 Examples:
     >>> env = BatchedHighwayEnv(HighwayConfig(vehicles_count=4), batch_size=3, seed=0)
