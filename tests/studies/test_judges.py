@@ -80,3 +80,22 @@ def test_evaluate_refuses_an_unknown_judge_before_any_work(tmp_path):
         evaluate.parse_arguments([str(tmp_path), "highway_env_seeds=-1"])
     with pytest.raises(ConfigError, match="option 'batched_episodes' = 0"):
         evaluate.parse_arguments([str(tmp_path), "batched_episodes=0"])
+
+
+def test_a_study_passes_its_judging_options_to_the_evaluation(tmp_path, monkeypatch):
+    from torchrl_srpo.recipes import study
+
+    seen = []
+
+    def stop(argv):
+        seen.append(argv)
+        raise SystemExit  # evaluation reached: nothing else to see
+
+    monkeypatch.setattr(study.evaluate, "main", stop)
+    monkeypatch.setattr(study, "run_grid", lambda *a, **k: None)  # nothing trained
+    with pytest.raises(SystemExit):
+        study.main(["highway", "seeds=0", "methods=ppo", "highway_env_seeds=1", "highway_episodes=4",
+                    f"root={tmp_path}"])
+    options = evaluate.parse_arguments(seen[0])[1]
+    assert (options["highway_judge"], options["batched_episodes"]) == ("batched", 64)  # the study's
+    assert (options["highway_env_seeds"], options["highway_episodes"]) == (1, 4)  # the command's

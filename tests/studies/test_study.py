@@ -89,6 +89,8 @@ def test_tiny_acc_study_trains_skips_and_resumes(tmp_path, capsys):
     (["acc", "report_reps=0"], "option 'report_reps' = 0"),
     (["acc", "report_reps=x"], "option 'report_reps' = 'x': must be an integer"),
     (["acc", "episodes=1.5"], "option 'episodes' = '1.5': must be an integer"),
+    (["highway", "highway_env_seeds=-1"], "option 'highway_env_seeds' = -1"),
+    (["highway", "batched_episodes=x"], "option 'batched_episodes' = 'x': must be an integer"),
 ])
 def test_study_errors_before_training(tmp_path, argv, match):
     with pytest.raises(ConfigError, match=match):

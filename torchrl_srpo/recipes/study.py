@@ -37,6 +37,9 @@ The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare P
 
 Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
+highway's judging (default the study's: ``batched_episodes`` 64 per env on the batched env,
+``highway_env_seeds`` 2 seeds per method on highway-env with ``highway_episodes`` 20 per env; e.g.
+``highway_env_seeds=0`` for no highway-env subset),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
 dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
@@ -77,8 +80,9 @@ from torchrl_srpo.studies.backends import (
     run_grid,
 )
 
+JUDGING_OPTIONS = ("batched_episodes", "highway_episodes", "highway_env_seeds")  # blank: the study's
 OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": 64, "oracle_episodes": 16,
-           "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
+           **{key: "" for key in JUDGING_OPTIONS}, "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
@@ -128,7 +132,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     cells = grid_cells(study, plans, options["grid"])  # every config is checked before any training starts
     evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}",
-                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation]
+                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation,
+                  *(f"{key}={options[key]}" for key in JUDGING_OPTIONS if options[key] != "")]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
     if drawing_options["render_episodes"] > 0 and study.env == "highway":
