@@ -131,7 +131,8 @@ def test_highway_run_gets_table_one_metrics(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "impulsivity (adversarial)" in printed
     # the header names what a highway evaluation scores, not the ACC settings it does not use
-    assert "evaluation scenarios: seed 10000, 1 highway-env episodes per test env, 4 planner episodes\n" in printed
+    assert ("evaluation scenarios: seed 10000 + the run seed, 1 highway-env episodes per test env, "
+            "4 planner episodes\n") in printed
     assert "ACC" not in printed and "oracle" not in printed
     # the planner reference: the same 4 scenarios per env for the planner, the random policy and the run
     assert "fraction of the planner's" in printed and "normalised score (adversarial)" in printed
@@ -336,3 +337,35 @@ def test_each_run_seed_is_judged_on_its_own_scenario_draw_and_the_oracle_on_the_
     assert all(r["oracle_policy_mean"] == pytest.approx(r["return_mean"]) for r in rows)  # the same episodes
     written = read_csv(out)
     assert {int(r["eval_seed"]) for r in written} == {10000, 10001}
+
+
+def test_the_batched_judge_scores_every_run_and_highway_env_the_subset(tmp_path, capsys):
+    runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]
+    out = tmp_path / "eval.csv"
+    rows = evaluate.main([*runs, "highway_judge=batched", "batched_episodes=8", "highway_env_seeds=1",
+                          "highway_episodes=1", "planner_episodes=2", "progress=false", f"out={out}"])
+    judged = {(Path(r["run"]).name, r["condition"], r["judge"]): r for r in rows}
+    assert set(judged) == {(f"run{s}", c, j) for s in (3, 4) for c in ("nominal", "adversarial") for j in ("batched",)} | {
+        ("run3", c, "highway_env") for c in ("nominal", "adversarial")}  # the lowest seed of the one method
+    for (name, _, judge), row in judged.items():
+        assert row["eval_seed"] == 10_000 + int(name[-1])
+        assert row["episodes"] == (8 if judge == "batched" else 1)
+        assert ("planner_mean" in row) == (judge == "batched")  # beside the rows the tables use
+    written = evaluate.read_rows(out)
+    assert {r["judge"] for r in written} == {"batched", "highway_env"}
+    printed = capsys.readouterr().out
+    assert "8 batched-env episodes per test env (highway-env: 1 episodes on the first 1 seeds" in printed
+    assert "the two judges on the same runs" in printed
+    # a rerun takes every judgement from the progress file: nothing is stepped again
+    import torchrl_srpo.eval.highway as highway_eval
+
+    calls = []
+    real = highway_eval.evaluate_highway
+    try:
+        highway_eval.evaluate_highway = lambda *a, **k: calls.append(k) or real(*a, **k)
+        again = evaluate.main([*runs, "highway_judge=batched", "batched_episodes=8", "highway_env_seeds=1",
+                               "highway_episodes=1", "planner_episodes=0", "progress=false", f"out={out}"])
+    finally:
+        highway_eval.evaluate_highway = real
+    assert not calls
+    assert [r["return_mean"] for r in again] == [r["return_mean"] for r in rows]

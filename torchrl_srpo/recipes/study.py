@@ -19,8 +19,10 @@ the study (each resume gets the command's overrides again: a larger ``collector.
 extends finished runs, and a change to what a run was trained with is refused before training).
 Then ``recipes/evaluate.py`` scores these runs, and every run of the study an earlier invocation finished
 in the same root (so ``eval.csv`` covers the folder), on the same scenarios (tables printed, ``eval.csv``
-and ``eval_summary.csv`` written; with ``backend=pool``, highway-env scores ``workers`` runs at
-once, and an interrupted evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
+and ``eval_summary.csv`` written; on highway every policy is judged on the step-exact batched env
+and the first 2 seeds of every method on highway-env beside it, the report setting the two side by
+side; with ``backend=pool`` the evaluation scores ``workers`` runs at once, and an interrupted
+evaluation continues from ``eval_progress.jsonl``). Then the first seed of every method is
 drawn on the same evaluation episode into ``episodes/``, to compare the methods by eye: on ACC
 one figure per method (nominal task, the policy beside the oracle), on highway one clip per
 method (the adversarial test env). Last, the statistics report goes to ``report/``
@@ -36,6 +38,9 @@ The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare P
 
 Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``methods`` (comma list, default all of the study's),
 ``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
+highway's judging (default the study's: ``batched_episodes`` 64 per env on the batched env,
+``highway_env_seeds`` 2 seeds per method on highway-env with ``highway_episodes`` 20 per env; e.g.
+``highway_env_seeds=0`` for no highway-env subset),
 ``render_episodes`` (episodes drawn per method, default 1; 0 = none), ``video_format``
 (``mp4`` or ``gif``), ``report_reps`` (bootstrap replications of the report, default 2000); any
 dotted ``key=value`` other than ``ray.*`` is passed to every recipe (it must exist in every
@@ -76,8 +81,9 @@ from torchrl_srpo.studies.backends import (
     run_grid,
 )
 
+JUDGING_OPTIONS = ("batched_episodes", "highway_episodes", "highway_env_seeds")  # blank: the study's
 OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": 64, "oracle_episodes": 16,
-           "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
+           **{key: "" for key in JUDGING_OPTIONS}, "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
 
@@ -127,7 +133,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     cells = grid_cells(study, plans, options["grid"])  # every config is checked before any training starts
     evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}",
-                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation]
+                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation,
+                  *(f"{key}={options[key]}" for key in JUDGING_OPTIONS if options[key] != "")]
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
     if drawing_options["render_episodes"] > 0 and study.env == "highway":

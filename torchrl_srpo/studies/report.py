@@ -66,6 +66,7 @@ from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIO
 from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.definitions import CURVE_THRESHOLD
 from torchrl_srpo.studies.evaluation import write_csv
+from torchrl_srpo.studies.judges import comparison_section, judge_comparison, table_rows
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.learning_speed import (
     ANCHOR_METHOD,
@@ -1176,6 +1177,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         rows = [r for r in rows if int(r[SEED]) in wanted]
         recorded = [run for run in recorded if run[2] in wanted]
         run_dirs = [path for path in run_dirs if path.name in {Path(r[RUN]).name for r in rows}]
+    judges = judge_comparison(rows)  # highway: the batched judge's rows make the tables, highway-env's subset beside
+    rows = table_rows(rows)
     # a run's curve is part of its results: one missing, damaged or shorter than its summary says is a gap
     curve_faults = _curve_faults(study_dir, rows, run_dirs)
     # the evaluated learning curves likewise: none in the whole study is no gap, one missing once others exist is
@@ -1319,6 +1322,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             if table.spec.name in gaps:  # partial: what this table lacks, under its provenance line
                 section[4:4] = [f"**Incomplete** (partial report): lacks {'; '.join(gaps[table.spec.name])}.", ""]
             sections += section
+        if env == "highway":
+            sections += comparison_section(judges)
         if scale:
             name = "shaping_scale.csv" if len(envs) == 1 else f"{env}_shaping_scale.csv"
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
