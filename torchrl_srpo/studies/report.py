@@ -1393,8 +1393,8 @@ def publish_study_rows(study_dir: str | Path, out_dir: str | Path, seeds: Sequen
 
     ``eval.csv`` (one row per run and condition), ``eval_summary.csv``, ``study.json`` and, for
     every run ``eval.csv`` names, its ``metrics.csv``, ``eval_curve.csv`` (where the study's runs
-    have evaluated learning curves), ``config.yaml`` and ``summary.json`` (as ``<out_dir>/<run>/``): small text files, so that a committed report is rebuilt from what is
-    committed beside it (``python recipes/study_report.py <out_dir> out=<out_dir>``). Checkpoints
+    have evaluated learning curves), ``config.yaml`` and ``summary.json`` (as ``<out_dir>/<run>/``):
+    small text files, so that a committed report is rebuilt from what is committed beside it (``python recipes/study_report.py <out_dir> out=<out_dir>``). Checkpoints
     stay behind. With ``seeds`` (a report of some seeds, e.g. a replication), only those seeds'
     rows and runs: ``eval.csv`` holds just their rows, and ``eval_summary.csv``, a table over
     every seed, stays behind.
