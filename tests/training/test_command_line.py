@@ -64,7 +64,9 @@ def test_a_study_gives_srpo_keys_to_its_srpo_methods_only(tmp_path):
     assert methods_without_srpo(study, list(study.methods)) == ["ppo", "sac", "rarl"]
     plans = plan_runs(study, tmp_path, [0], list(study.methods), ["srpo.lam=2", "seed=1"])
     given = {plan.method: [a for a in plan.overrides if a.startswith("srpo.lam")] for plan in plans}
-    assert given == {"srpo": ["srpo.lam=2"], "traj_shaping": ["srpo.lam=2"], "ppo": [], "sac": [], "rarl": []}
+    assert given == {"srpo": ["srpo.lam=2"], "traj_shaping": ["srpo.lam=2"], "ppo": [], "sac": [], "rarl": [],
+                     # its own setting first, the command line's after it (and so over it)
+                     "srpo_annealed": ["srpo.lam=10", "srpo.lam_units=sigma", "srpo.lam_schedule=linear", "srpo.lam=2"]}
     assert all("seed=1" in plan.overrides for plan in plans)  # the other keys go to every method
 
 
