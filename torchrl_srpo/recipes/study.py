@@ -37,7 +37,8 @@ The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare P
 (``srpo-lam0.1sigma``, ``srpo-advantage``, ...; see ``torchrl_srpo/studies/definitions.py``).
 
 Options: ``seeds`` (comma list, default the study's: 0-9, sensitivity 0-4), ``methods`` (comma list, default all of the study's),
-``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation, default 64 / 16),
+``root`` (``studies``), ``episodes`` / ``oracle_episodes`` (evaluation; default the study's:
+ACC 1024 / 1024, else 64 / 64; given here, they override the study's),
 highway's judging (default the study's: ``batched_episodes`` 64 per env on the batched env,
 ``highway_env_seeds`` 2 seeds per method on highway-env with ``highway_episodes`` 20 per env; e.g.
 ``highway_env_seeds=0`` for no highway-env subset),
@@ -81,8 +82,9 @@ from torchrl_srpo.studies.backends import (
     run_grid,
 )
 
-JUDGING_OPTIONS = ("batched_episodes", "highway_episodes", "highway_env_seeds")  # blank: the study's
-OPTIONS = {"seeds": "", "methods": "", "root": "studies", "episodes": 64, "oracle_episodes": 16,
+# evaluation options: blank = the study's definition (else the evaluation's default); given, they win
+JUDGING_OPTIONS = ("episodes", "oracle_episodes", "batched_episodes", "highway_episodes", "highway_env_seeds")
+OPTIONS = {"seeds": "", "methods": "", "root": "studies",
            **{key: "" for key in JUDGING_OPTIONS}, "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
 RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
 
@@ -125,6 +127,19 @@ def evaluation_workers(grid) -> int:
     return grid.workers or os.cpu_count() or 1
 
 
+def evaluation_options(study: Any, options: dict[str, Any]) -> list[str]:
+    """The evaluation's ``key=value`` options: the study definition's, then those given to the study command.
+
+    Examples:
+        >>> from torchrl_srpo.studies.definitions import STUDIES
+        >>> _, options, _ = parse_arguments(["acc", "episodes=8"])
+        >>> evaluation_options(STUDIES["acc"], options)[-2:]  # the command's episodes over the study's 1024
+        ['oracle_episodes=1024', 'episodes=8']
+    """
+    return [f"workers={evaluation_workers(options['grid'])}", *study.evaluation,
+            *(f"{key}={options[key]}" for key in JUDGING_OPTIONS if options[key] != "")]
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     argv = sys.argv[1:] if argv is None else argv
     name, options, extra = parse_arguments(argv)
@@ -132,9 +147,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     root = Path(options["root"]) / name
     plans = plan_runs(study, root, options["seeds"], options["methods"], extra)
     cells = grid_cells(study, plans, options["grid"])  # every config is checked before any training starts
-    evaluation = [f"episodes={options['episodes']}", f"oracle_episodes={options['oracle_episodes']}",
-                  f"workers={evaluation_workers(options['grid'])}", *study.evaluation,
-                  *(f"{key}={options[key]}" for key in JUDGING_OPTIONS if options[key] != "")]
+    evaluation = evaluation_options(study, options)
     drawing = [f"render_episodes={options['render_episodes']}", f"video_format={options['video_format']}"]
     _, drawing_options = evaluate.parse_arguments([str(root), *evaluation, *drawing])  # and the evaluation's options
     if drawing_options["render_episodes"] > 0 and study.env == "highway":
