@@ -1,17 +1,80 @@
-"""Fixed observation encoders that the policy and value networks apply to the env's observation.
+"""Observation encoders that the policy and value networks apply to the env's observation.
 
 The encoder lives inside the networks (not in the env), so a policy trained on one highway
-backend reads the observation of the other, and of highway-env itself, unchanged.
+backend reads the observation of the other, and of highway-env itself, unchanged; and the
+running observation statistics of a gymnasium task travel with the policy's checkpoint, so
+every evaluation env is the plain task.
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-__all__ = ["ENCODERS", "EgoRelativeKinematics", "make_observation_encoder"]
+__all__ = ["ENCODERS", "EgoRelativeKinematics", "RunningObservationNorm", "make_observation_encoder"]
 
-ENCODERS = ("auto", "none", "ego_relative")
-"""Values of ``env.observation_encoder``: ``auto`` is ``ego_relative`` on highway, ``none`` on ACC."""
+ENCODERS = ("auto", "none", "ego_relative", "running_norm")
+"""Values of ``env.observation_encoder``: ``auto`` is ``ego_relative`` on highway, ``running_norm`` on
+gymnasium tasks, ``none`` on ACC."""
+
+
+class RunningObservationNorm(nn.Module):
+    """``clip((obs - mean) / sqrt(var + eps), -clip, clip)`` with running statistics of the observations seen.
+
+    The MuJoCo PPO observation normalisation (gymnasium's ``NormalizeObservation`` then a clip at
+    10, as CleanRL's ``ppo_continuous_action.py``; torchrl's ``VecNorm`` then ``ClipTransform`` in its
+    sota PPO), kept in the networks: its statistics are buffers, so they are saved and restored
+    with the actor and the critic, and the policy normalises the same way wherever it runs. They
+    change only when :meth:`update` is called: the recipes update them from each collected batch
+    after its PPO epochs, so the observations a batch was collected with are normalised by the
+    same statistics in its update (the importance ratios start at 1).
+
+    Before the first update the statistics are ``mean = 0``, ``var = 1`` (the identity, clipped).
+
+    Args:
+        in_features: size of the observation.
+        clip: bound of the normalised observation.
+        eps: added to the variance.
+
+    Examples:
+        >>> norm = RunningObservationNorm(2)
+        >>> norm.update(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
+        >>> norm.mean, norm.var
+        (tensor([ 1., 20.]), tensor([  1., 100.]))
+        >>> norm(torch.tensor([3.0, 20.0]))
+        tensor([2.0000, 0.0000])
+    """
+
+    def __init__(self, in_features: int, *, clip: float = 10.0, eps: float = 1e-8) -> None:
+        super().__init__()
+        if in_features < 1:
+            raise ValueError(f"in_features must be >= 1, got {in_features}")
+        self.in_features = self.out_features = int(in_features)
+        self.clip, self.eps = float(clip), float(eps)
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros(in_features))
+        self.register_buffer("var", torch.ones(in_features))
+
+    @torch.no_grad()
+    def update(self, observations: torch.Tensor) -> None:
+        """Merges the statistics of ``observations`` (``[..., in_features]``) into the running ones (Chan et al.)."""
+        x = observations.reshape(-1, self.in_features).to(self.mean.dtype)
+        n = x.shape[0]
+        if n == 0:
+            return
+        batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        seen = self.count.to(self.mean.dtype)
+        m2 = self.var * seen + batch_var * n + delta.square() * seen * n / total.to(self.mean.dtype)
+        self.mean.add_(delta * n / total.to(self.mean.dtype))
+        self.var.copy_(m2 / total.to(self.mean.dtype))
+        self.count.copy_(total)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return ((observation - self.mean) * torch.rsqrt(self.var + self.eps)).clamp(-self.clip, self.clip)
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, clip={self.clip:g}, count={int(self.count)}"
 
 
 class EgoRelativeKinematics(nn.Module):
@@ -100,19 +163,23 @@ class EgoRelativeKinematics(nn.Module):
         return f"observed_vehicles={self.observed_vehicles}, out_features={self.out_features}"
 
 
-def make_observation_encoder(env_cfg) -> EgoRelativeKinematics | None:
+def make_observation_encoder(env_cfg, observation_size: int | None = None) -> nn.Module | None:
     """The encoder ``env.observation_encoder`` names for the configured task (``None``: raw observation).
 
     Args:
         env_cfg: the ``env`` config node (``name``, ``observation_encoder``, ``highway``).
+        observation_size: the observation's size; ``running_norm`` needs it (``None`` there: 1, for a
+            check of the key only).
     """
     choice = env_cfg.observation_encoder
     if choice not in ENCODERS:
         raise ValueError(f"'env.observation_encoder' = {choice!r}: must be one of {list(ENCODERS)}")
     if choice == "auto":
-        choice = "ego_relative" if env_cfg.name == "highway" else "none"
+        choice = {"highway": "ego_relative", "gym": "running_norm"}.get(env_cfg.name, "none")
     if choice == "none":
         return None
+    if choice == "running_norm":
+        return RunningObservationNorm(int(observation_size or 1))
     if env_cfg.name != "highway":
         raise ValueError(f"'env.observation_encoder' = {choice!r}: reads highway's Kinematics observation: "
                          f"it needs env.name=highway")

@@ -3,6 +3,7 @@
     python recipes/ppo_srpo.py                                  # the main job: ~70 s on 2 idle cores (54 s training)
     python recipes/ppo_srpo.py compile=true                     # torch.compile the loss (slower in the main job)
     python recipes/ppo_srpo.py env.name=highway srpo.lam=0.5 seed=3
+    python recipes/ppo_srpo.py env.name=gym env.gym.id=Hopper-v5  # any gymnasium task (docs/gym.md)
     python recipes/ppo_srpo.py srpo.credit=uniform              # trajectory-level shaping ablation
     python recipes/ppo_srpo.py recipe=ppo                       # the PPO baseline (= recipes/ppo.py)
     python recipes/ppo_srpo.py print_config=true                # show the resolved config
@@ -23,7 +24,6 @@ import time
 
 import torch
 
-from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
@@ -39,8 +39,8 @@ def main(argv: list[str] | None = None) -> dict | None:
         cfg = experiment.cfg
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
-        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device,
-                                                      encoder=make_observation_encoder(cfg.env))
+        encoder = builders.make_encoder(cfg.env, env)  # gym: running observation statistics, saved with the networks
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device, encoder=encoder)
         loss = builders.make_ppo_loss(actor, critic, cfg.ppo)  # ClipPPOLoss with its GAE
         srpo = None  # recipe=ppo: the baseline
         if cfg.srpo.enabled:
@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             losses = updates.ppo_epochs(train_loss, optimizer, data, cfg.ppo)  # clipped PPO, minibatch epochs
             if srpo is not None:
                 srpo.step(data)  # pi_ref: hard copy every K iterations (or EMA); running |A|
+            builders.update_observation_statistics(encoder, data)  # after the update: the next batch normalises by them
             experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, srpo), **losses,
                                           "update_s": time.perf_counter() - t0})
         return finish_run(experiment, actor)

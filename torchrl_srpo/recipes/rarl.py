@@ -25,7 +25,6 @@ import time
 import torch
 from tensordict.nn import TensorDictSequential
 
-from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
@@ -42,7 +41,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_adversary_env(
             builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device), cfg.env, cfg.rarl))
-        encoder = make_observation_encoder(cfg.env)
+        encoder = builders.make_encoder(cfg.env, env)
         actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, cfg.device, encoder=encoder)
         adversary, adversary_critic = builders.make_adversary_actor_critic(env, cfg.ppo, cfg.rarl, cfg.device,
                                                                            encoder=encoder)

@@ -2,6 +2,7 @@
 
     python recipes/sac_srpo.py                                  # ~3 min on 2 cores
     python recipes/sac_srpo.py env.name=highway srpo.lam=0.5 seed=3
+    python recipes/sac_srpo.py env.name=gym env.gym.id=Hopper-v5  # any gymnasium task (docs/gym.md)
     python recipes/sac_srpo.py sac.utd_ratio=0.25               # more gradient steps per frame
     python recipes/sac_srpo.py recipe=sac                       # the SAC baseline (= recipes/sac.py)
     python recipes/sac_srpo.py srpo.probe_episodes=8            # score the policy by on-policy probes
@@ -39,7 +40,6 @@ import time
 import torch
 from torchrl.objectives import SoftUpdate
 
-from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders, updates
 from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.training.experiment import Experiment
@@ -57,12 +57,12 @@ def main(argv: list[str] | None = None) -> dict | None:
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
         actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device,
-                                                      encoder=make_observation_encoder(cfg.env))
+                                                      encoder=builders.make_encoder(cfg.env, env))
         loss = builders.make_sac_loss(actor, qvalue, cfg.sac)  # twin-Q SACLoss with its TD(0) target
         probes, srpo, reference = None, None, None
         if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:  # scores from on-policy probes, shaping at sample time
             score, shaping, reference = builders.make_probe_srpo(cfg.srpo, actor, cfg.sac.gamma)
-            batched = cfg.env.name == "acc" or cfg.env.highway.backend == "batched"  # else: highway-env processes
+            batched = cfg.env.name in ("acc", "gym") or cfg.env.highway.backend == "batched"  # else: highway-env processes
             probe_env = experiment.closing(builders.make_env(
                 cfg.env, seed=cfg.seed, device=cfg.device, num_envs=cfg.srpo.probe_episodes if batched else 1))
             probes = OnPolicyProbes(probe_env, score, shaping, episodes=cfg.srpo.probe_episodes,

@@ -26,6 +26,7 @@ from omegaconf.errors import OmegaConfBaseException
 import torch
 
 from torchrl_srpo.envs.acc.dynamics import ACCConfig
+from torchrl_srpo.envs.gym import GymTaskConfig, check_gym_task, gym_episode_steps
 from torchrl_srpo.envs.highway import frame_kernel
 from torchrl_srpo.envs.highway.config import HighwayConfig
 from torchrl_srpo.modules.encoders import make_observation_encoder
@@ -53,7 +54,7 @@ __all__ = [
     "validate_config",
 ]
 
-ENV_NAMES = ("acc", "highway")
+ENV_NAMES = ("acc", "highway", "gym")
 LOGGERS = ("csv", "tensorboard", "none")
 MAX_SEED = 2**31 - 1 - 20_000  # seeds are offset by up to 20,000 (evaluation) and must fit numpy's
 
@@ -67,15 +68,20 @@ class EnvConfig:
     """Which task to train on and how many copies to step at once.
 
     Attributes:
-        name: ``"acc"`` (our batched ACC simulator) or ``"highway"`` (highway-v0).
+        name: ``"acc"`` (our batched ACC simulator), ``"highway"`` (highway-v0) or ``"gym"``
+            (any registered gymnasium task with Box observation and action spaces, ``gym.id``).
         num_envs: ACC and batched highway: scenes of one batched env; highway with
-            ``highway.backend=highway_env``: ``ParallelEnv`` workers (1 = no subprocess).
-        observation_encoder: the fixed encoder the networks apply to the observation
+            ``highway.backend=highway_env``: ``ParallelEnv`` workers (1 = no subprocess);
+            gym: copies of the task in a ``SerialEnv`` (``gym.parallel=true``: a ``ParallelEnv``).
+        observation_encoder: the encoder the networks apply to the observation
             (:mod:`torchrl_srpo.modules.encoders`): ``auto`` (``ego_relative`` on highway,
-            ``none`` on ACC), ``none`` or ``ego_relative`` (highway's absolute Kinematics rows
-            as ego-relative, unit-scale features).
+            ``running_norm`` on gym, ``none`` on ACC), ``none``, ``ego_relative`` (highway's
+            absolute Kinematics rows as ego-relative, unit-scale features) or ``running_norm``
+            (running mean / variance normalisation clipped at 10, its statistics saved with the
+            networks; the PPO recipes update them from each batch).
         acc: the ACC task parameters.
         highway: the highway task parameters.
+        gym: the gymnasium task (``env.name=gym``).
     """
 
     name: str = "acc"
@@ -83,6 +89,7 @@ class EnvConfig:
     observation_encoder: str = "auto"
     acc: ACCConfig = field(default_factory=ACCConfig)
     highway: HighwayConfig = field(default_factory=HighwayConfig)
+    gym: GymTaskConfig = field(default_factory=GymTaskConfig)
 
 
 @dataclass
@@ -407,6 +414,8 @@ def curve_conditions(env_name: str) -> list[str]:
         from torchrl_srpo.eval.acc import ACC_CONDITIONS
 
         return ["nominal", *ACC_CONDITIONS]
+    if env_name == "gym":
+        return ["nominal"]
     return list(HIGHWAY_CURVE_CONDITIONS)
 
 
@@ -492,6 +501,24 @@ def _nested_path(node: Any, class_name: str) -> str:
     return ""
 
 
+def _check_gym(c: Any) -> None:
+    """``env.gym``: a registered gymnasium task the recipes can train (made once, cached), and its horizon."""
+    gym = c.env.gym
+    _check(bool(str(gym.id).strip()), "env.gym.id", gym.id, "must name a registered gymnasium task, e.g. Hopper-v5")
+    try:
+        check_gym_task(str(gym.id))
+    except ValueError as err:
+        raise ConfigError(f"config key 'env.gym.id' = {gym.id!r}: {err}") from None
+    if gym.max_episode_steps is not None:
+        _check(gym.max_episode_steps >= 1, "env.gym.max_episode_steps", gym.max_episode_steps, "must be >= 1 or null")
+    try:
+        gym_episode_steps(to_dataclass(gym))
+    except ValueError as err:
+        raise ConfigError(f"config key 'env.gym.max_episode_steps': {err}") from None
+    _check("rarl" not in c, "env.name", c.env.name,
+           "RARL's adversary perturbs ACC's lead vehicle or highway's ego action: train rarl on env.name=acc or highway")
+
+
 def _check_run_path(root: str, name: str | None) -> None:
     """``run.root`` is a folder (or not there yet) and ``run.name`` a folder inside it."""
     root_path = Path(root)
@@ -524,10 +551,16 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     _check(0 <= c.seed <= MAX_SEED, "seed", c.seed, f"must be in [0, {MAX_SEED}]")
     _check(c.env.name in ENV_NAMES, "env.name", c.env.name, f"must be one of {ENV_NAMES}")
     _check(c.env.num_envs >= 1, "env.num_envs", c.env.num_envs, "must be >= 1")
-    try:  # the networks' encoder is built (cheaply: it has no parameters) by the function that checks its key
-        make_observation_encoder(c.env)
+    if c.env.name == "gym":
+        _check_gym(c)
+    try:  # the networks' encoder is built (cheaply) by the function that checks its key
+        encoder = make_observation_encoder(c.env)
     except ValueError as err:
         raise ConfigError(f"config key {err}") from None
+    if "sac" in c:
+        _check(not hasattr(encoder, "update"), "env.observation_encoder", c.env.observation_encoder,
+               "running_norm is for the PPO recipes (SAC's target critics would keep stale statistics): "
+               "pass env.observation_encoder=none")
     _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")
     if c.collector.rollout_steps is not None:
         _check(c.collector.rollout_steps >= 1, "collector.rollout_steps", c.collector.rollout_steps, "must be >= 1")

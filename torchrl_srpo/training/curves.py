@@ -7,7 +7,8 @@ on one fixed draw of scenarios per test condition (``eval.curve_conditions``, ``
 each, seed :data:`CURVE_SEED`): the same draw for every run of a task, so curves of different
 methods and seeds are compared on the same episodes. The batched simulators make it cheap (ACC:
 about half a second per condition for 64 episodes on one core; highway: the step-exact batched
-simulator, not highway-env).
+simulator, not highway-env; a gymnasium task: ``eval.curve_episodes`` seeded episodes of it, the
+deterministic episode return).
 """
 from __future__ import annotations
 
@@ -49,6 +50,18 @@ def make_curve_scorer(cfg: Any) -> Callable[[nn.Module], dict[str, dict[str, flo
                     for name, row in suite.score(actor).items()}
 
         return score_acc
+    if cfg.env.name == "gym":
+        from torchrl_srpo.eval.gym import evaluate_gym
+
+        gym_cfg = to_dataclass(cfg.env.gym)
+
+        def score_gym(actor: nn.Module) -> dict[str, dict[str, float]]:
+            metrics = evaluate_gym(actor, gym_cfg, episodes=episodes, seed=CURVE_SEED, device=cfg.device)
+            # a gymnasium task has no collisions: the column stays, empty
+            return {"nominal": {"return_mean": metrics["return_mean"], "return_std": metrics["return_std"],
+                                "collision_rate": float("nan")}}
+
+        return score_gym
     from torchrl_srpo.eval.highway import evaluate_highway  # imports highway-env (pygame): lazily
 
     highway_cfg = to_dataclass(cfg.env.highway)

@@ -33,7 +33,6 @@ from typing import Any, Callable
 from omegaconf import OmegaConf
 from torch import nn
 
-from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training import builders
 from torchrl_srpo.training.config import (
     ConfigError,
@@ -54,11 +53,11 @@ CONFIGS_DIR = Path(__file__).resolve().with_name("configs")
 
 
 def _ppo_actor(env: Any, cfg: Any) -> nn.Module:
-    return builders.make_ppo_actor_critic(env, cfg.ppo, "cpu", encoder=make_observation_encoder(cfg.env))[0]
+    return builders.make_ppo_actor_critic(env, cfg.ppo, "cpu", encoder=builders.make_encoder(cfg.env, env))[0]
 
 
 def _sac_actor(env: Any, cfg: Any) -> nn.Module:
-    return builders.make_sac_actor_critic(env, cfg.sac, "cpu", encoder=make_observation_encoder(cfg.env))[0]
+    return builders.make_sac_actor_critic(env, cfg.sac, "cpu", encoder=builders.make_encoder(cfg.env, env))[0]
 
 
 @dataclass(frozen=True)

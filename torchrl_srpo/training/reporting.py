@@ -50,7 +50,14 @@ def batch_metrics(data: TensorDictBase, gamma: float, srpo: Any | None = None) -
 
 def evaluate_policy(actor: nn.Module, cfg: Any, *, quick: bool = False) -> dict:
     """Deterministic evaluation (ACC: nominal task, with the oracle unless ``quick``; highway: the
-    Table I metrics on the nominal and, unless ``quick``, the adversarial test env)."""
+    Table I metrics on the nominal and, unless ``quick``, the adversarial test env; gym: the
+    episode return on ``eval.episodes`` episodes seeded from ``10_000 + seed``, apart from training's
+    ``seed + iteration`` and from the learning curve's, the same episodes before and after training)."""
+    if cfg.env.name == "gym":
+        from torchrl_srpo.eval.gym import evaluate_gym
+
+        return evaluate_gym(actor, to_dataclass(cfg.env.gym), episodes=int(cfg.eval.episodes),
+                            seed=10_000 + int(cfg.seed), device=cfg.device)
     if cfg.env.name == "acc":
         return evaluate_acc(
             actor,
@@ -115,6 +122,8 @@ def evaluate_against_adversary(actor: nn.Module, adversary: nn.Module, cfg: Any)
 
 def _simulator(cfg: Any) -> str:
     """What the run trained on, in words (highway: the backend; evaluation is on highway-env)."""
+    if cfg.env.name == "gym":
+        return f"gymnasium {cfg.env.gym.id}"
     if cfg.env.name != "highway":
         return cfg.env.name
     backend = cfg.env.highway.backend
@@ -211,7 +220,14 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         f"{summary['method']} on {summary.get('simulator', summary['env'])}: {summary['frames']:,} frames, "
         f"{summary['iterations']} iterations, {summary['wall_time_s']:.0f} s",
     ]
-    if "return_mean" in final:
+    if summary["env"] == "gym":
+        n = summary["config"]["eval"]["episodes"]
+        lines.append(f"  episode return, {n} evaluation episodes (seeds from {final['eval_seed']}), "
+                     "deterministic policy:")
+        lines.append(f"    untrained policy   {initial.get('return_mean', float('nan')):9.2f}")
+        lines.append(f"    trained policy     {final['return_mean']:9.2f}  (std {final['return_std']:.2f}, "
+                     f"mean length {final['episode_length_mean']:.0f} steps)")
+    elif "return_mean" in final:
         n = summary["config"]["eval"]["episodes"]
         lines.append(
             f"  episode return, nominal task, {n} fixed evaluation episodes, deterministic policy:"

@@ -12,7 +12,13 @@ from __future__ import annotations
 from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector, make_replay_buffer
 from torchrl_srpo.training.builders.envs import episode_steps, make_adversary_env, make_env
 from torchrl_srpo.training.builders.losses import make_ppo_loss, make_sac_loss
-from torchrl_srpo.training.builders.models import make_adversary_actor_critic, make_ppo_actor_critic, make_sac_actor_critic
+from torchrl_srpo.training.builders.models import (
+    make_adversary_actor_critic,
+    make_encoder,
+    make_ppo_actor_critic,
+    make_sac_actor_critic,
+    update_observation_statistics,
+)
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys, rarl_player
 from torchrl_srpo.training.builders.runtime import maybe_compile, setup_torch
 from torchrl_srpo.training.builders.srpo import RECIPE_SRPO_CHECKS, SHAPED_REWARD_KEY, make_probe_srpo
@@ -28,6 +34,7 @@ __all__ = [
     "make_adversary_actor_critic",
     "make_adversary_env",
     "make_collector",
+    "make_encoder",
     "make_env",
     "make_ppo_actor_critic",
     "make_ppo_loss",
@@ -41,4 +48,5 @@ __all__ = [
     "rarl_player",
     "sac_update",
     "setup_torch",
+    "update_observation_statistics",
 ]

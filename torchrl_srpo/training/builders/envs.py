@@ -7,6 +7,7 @@ import torch
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from torchrl_srpo.envs.acc.env import ACCEnv
+from torchrl_srpo.envs.gym import gym_episode_steps, make_gym_env
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys
 from torchrl_srpo.training.config import to_dataclass
 from torchrl_srpo.transforms.adversarial import AdversarialPerturbation
@@ -18,6 +19,8 @@ def episode_steps(env_cfg: Any) -> int:
     """Steps of one full episode of the configured task (the truncation horizon)."""
     if env_cfg.name == "acc":
         return int(env_cfg.acc.horizon)
+    if env_cfg.name == "gym":
+        return gym_episode_steps(to_dataclass(env_cfg.gym))
     return int(env_cfg.highway.duration * env_cfg.highway.policy_frequency)
 
 
@@ -32,7 +35,8 @@ def make_env(
 ) -> EnvBase:
     """The configured task as a TorchRL env, with ``InitTracker`` (episode starts for SRPO).
 
-    Highway trains on ``env.highway.backend``: ``"batched"`` (one :class:`BatchedHighwayEnv` of
+    A gymnasium task (``env.name=gym``) is ``num_envs`` copies of TorchRL's ``GymEnv`` (see
+    :func:`~torchrl_srpo.envs.gym.make_gym_env`). Highway trains on ``env.highway.backend``: ``"batched"`` (one :class:`BatchedHighwayEnv` of
     ``num_envs`` scenes) or ``"highway_env"`` (``num_envs`` highway-env worker processes).
 
     The ACC env leaves out its reward terms (``reward_terms_keys=None``): training reads the
@@ -48,7 +52,9 @@ def make_env(
         overrides: ACC only: per-sub-env parameter values (see :class:`ACCEnv`).
     """
     num_envs = int(num_envs if num_envs is not None else env_cfg.num_envs)
-    if env_cfg.name == "acc":
+    if env_cfg.name == "gym":
+        base = make_gym_env(to_dataclass(env_cfg.gym), num_envs=num_envs, seed=seed, device=device)
+    elif env_cfg.name == "acc":
         base = ACCEnv(to_dataclass(env_cfg.acc), batch_size=num_envs, overrides=overrides, device=device, seed=seed,
                       reward_terms_keys=None)
     elif env_cfg.highway.backend == "batched":

@@ -11,9 +11,25 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
+from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys
 
-__all__ = ["make_adversary_actor_critic", "make_ppo_actor_critic", "make_sac_actor_critic"]
+__all__ = ["make_adversary_actor_critic", "make_encoder", "make_ppo_actor_critic", "make_sac_actor_critic",
+           "update_observation_statistics"]
+
+
+def make_encoder(env_cfg: Any, env: EnvBase, observation_key: NestedKey = "observation") -> nn.Module | None:
+    """The observation encoder ``env.observation_encoder`` names, sized by ``env``'s observation
+    (:func:`~torchrl_srpo.modules.encoders.make_observation_encoder`)."""
+    return make_observation_encoder(env_cfg, observation_size=env.observation_spec[observation_key].shape[-1])
+
+
+@torch.no_grad()
+def update_observation_statistics(encoder: nn.Module | None, data: Any, observation_key: NestedKey = "observation") -> None:
+    """Merges a collected batch's observations into the encoder's running statistics, where it keeps any
+    (:class:`~torchrl_srpo.modules.encoders.RunningObservationNorm`); the recipes call it after a batch's update."""
+    if encoder is not None and callable(getattr(encoder, "update", None)):
+        encoder.update(data[observation_key])
 
 
 def _mlp(in_features: int, out_features: int, hidden_sizes, device) -> MLP:

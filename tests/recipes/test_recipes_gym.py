@@ -1,0 +1,136 @@
+"""The recipes on gymnasium tasks (env.name=gym): a bad id, learning, exact resume, the MuJoCo path."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from recipe_helpers import ROOT, read_rows
+
+from torchrl_srpo.modules.encoders import RunningObservationNorm
+from torchrl_srpo.recipes import ppo_srpo, rarl, sac_srpo
+from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, SACTrainConfig, load_config
+from torchrl_srpo.training.registry import get_recipe
+from torchrl_srpo.training.run import read_checkpoint
+
+QUIET = ["run.progress=false", "run.checkpoint_interval=1"]
+# InvertedPendulum-v5 (MuJoCo) capped at 200 steps: an untrained policy drops the pole in ~25 steps
+PENDULUM = ["env.name=gym", "env.gym.id=InvertedPendulum-v5", "env.gym.max_episode_steps=200", "env.num_envs=2",
+            "collector.rollout_steps=512", "eval.episodes=10", "eval.curve_episodes=10", *QUIET]
+
+
+def test_bad_gym_id_fails_in_one_line_before_a_run_directory(tmp_path):
+    command = [sys.executable, str(ROOT / "recipes" / "ppo_srpo.py"), "env.name=gym", "env.gym.id=NoSuchEnv-v0",
+               f"run.root={tmp_path / 'runs'}"]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 1
+    assert result.stdout == ""
+    assert result.stderr.strip().splitlines() == [
+        "error: config key 'env.gym.id' = 'NoSuchEnv-v0': is not a registered gymnasium environment "
+        "(Environment `NoSuchEnv` doesn't exist.)"]
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (["env.gym.id=CartPole-v1"], "env.gym.id.*Discrete.*continuous control"),
+    (["env.gym.max_episode_steps=0"], "env.gym.max_episode_steps"),
+])
+def test_gym_config_errors(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(PPOTrainConfig, overrides=["env.name=gym", *overrides])
+
+
+def test_rarl_and_sac_running_norm_refuse_gym_in_one_line(tmp_path):
+    with pytest.raises(ConfigError, match="env.name.*RARL's adversary"):
+        rarl.main(["env.name=gym", f"run.root={tmp_path}"])
+    with pytest.raises(ConfigError, match="env.observation_encoder.*running_norm is for the PPO recipes"):
+        sac_srpo.main(["env.name=gym", "env.observation_encoder=running_norm", f"run.root={tmp_path}"])
+    assert not any(tmp_path.iterdir())
+
+
+def test_gym_defaults_are_cleanrl_mujoco_ppo():
+    spec = get_recipe("ppo_srpo")
+    cfg = load_config(spec.schema, spec.defaults_files("gym"), ["env.name=gym"])
+    assert (cfg.env.num_envs, cfg.collector.rollout_steps, cfg.ppo.minibatch_size, cfg.ppo.epochs) == (1, 2048, 64, 10)
+    assert (cfg.ppo.lr, cfg.ppo.entropy_coef, cfg.ppo.init_log_std, cfg.env.gym.id) == (3e-4, 0.0, 0.0, "Hopper-v5")
+    assert (cfg.srpo.enabled, cfg.srpo.lam, cfg.srpo.lam_units) == (True, 1.0, "sigma")
+    sac = get_recipe("sac")
+    cfg = load_config(SACTrainConfig, sac.defaults_files("gym"), ["env.name=gym"])
+    assert (cfg.env.observation_encoder, cfg.sac.batch_size, cfg.sac.utd_ratio, cfg.srpo.enabled) == ("none", 256, 1.0, False)
+
+
+def test_ppo_learns_inverted_pendulum(tmp_path):
+    """A few thousand frames of PPO+SRPO lift the deterministic return on the same ten evaluation episodes.
+
+    Measured (seeds 0, 1, 2 at this budget): the untrained policy holds the pole ~25 steps, the
+    trained one 3-7x longer; the assertion asks for twice as long, and a learning curve that rises.
+    """
+    summary = ppo_srpo.main(PENDULUM + ["collector.total_frames=3072", "eval.curve_interval=1024",
+                                        f"run.root={tmp_path}", "run.name=ip"])
+    initial, final = summary["initial_eval"], summary["final_eval"]
+    assert initial["episodes"] == final["episodes"] == 10 and final["eval_seed"] == 10_000
+    assert final["return_mean"] >= 2 * initial["return_mean"], (initial, final)
+    assert json.loads((tmp_path / "ip" / "summary.json").read_text())["final_eval"] == final
+    rows = (tmp_path / "ip" / "eval_curve.csv").read_text().splitlines()[1:]
+    returns = [float(row.split(",")[5]) for row in rows]
+    assert len(returns) == 4 and returns[-1] > 2 * returns[0]
+    # the observation statistics were learned from every batch and saved with the networks
+    state = read_checkpoint(tmp_path / "ip" / "checkpoint.pt")["state"]["actor"]
+    counts = [value for key, value in state.items() if key.endswith("count")]
+    assert counts and all(float(count) == 3072 for count in counts)
+
+
+def test_gym_resume_is_exact_with_the_observation_statistics(tmp_path):
+    tiny = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=2", "collector.rollout_steps=200",
+            "ppo.epochs=2", "ppo.minibatch_size=100", "eval.episodes=2", "eval.curve_interval=400",
+            "eval.curve_episodes=2", *QUIET]
+    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=1600"])
+    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=800"])
+    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=1600"])
+    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
+    assert len(a) == len(b) == 4
+    for row_a, row_b in zip(a, b):
+        row_a.pop("update_s"), row_b.pop("update_s")
+        assert row_a == row_b
+    states = [read_checkpoint(tmp_path / name / "checkpoint.pt")["state"] for name in ("straight", "split")]
+    for name in ("actor", "critic"):
+        assert states[0][name].keys() == states[1][name].keys()
+        for key in states[0][name]:
+            assert torch.equal(states[0][name][key], states[1][name][key]), (name, key)
+    assert any(key.endswith(".mean") for key in states[0]["actor"])  # the statistics are among them
+    assert (tmp_path / "straight" / "eval_curve.csv").read_text() == (tmp_path / "split" / "eval_curve.csv").read_text()
+
+
+def test_running_observation_norm_matches_the_batch_statistics():
+    torch.manual_seed(0)
+    data = torch.randn(1000, 3) * torch.tensor([1.0, 10.0, 0.1]) + torch.tensor([5.0, -3.0, 0.0])
+    norm = RunningObservationNorm(3)
+    for chunk in data.split(137):  # uneven chunks: the merged statistics are the whole batch's
+        norm.update(chunk)
+    torch.testing.assert_close(norm.mean, data.mean(0))
+    torch.testing.assert_close(norm.var, data.var(0, unbiased=False), rtol=1e-4, atol=1e-6)
+    assert int(norm.count) == 1000
+    assert norm(torch.tensor([1e6, 0.0, 0.0]))[0] == norm.clip  # clipped
+
+
+@pytest.mark.slow
+def test_hopper_trains_evaluates_and_resumes(tmp_path):
+    common = ["env.name=gym", "env.gym.id=Hopper-v5", "collector.rollout_steps=1024", "eval.curve_interval=2048",
+              "eval.episodes=4", "eval.curve_episodes=4", *QUIET]
+    first = ppo_srpo.main(common + [f"run.root={tmp_path}", "run.name=hopper", "collector.total_frames=2048"])
+    assert first["frames"] == 2048 and first["simulator"] == "gymnasium Hopper-v5"
+    assert first["final_eval"]["episodes"] == 4 and first["final_eval"]["return_mean"] > 0
+    resumed = ppo_srpo.main([f"resume={tmp_path / 'hopper'}", "collector.total_frames=4096"])
+    assert resumed["frames"] == 4096 and resumed["iterations"] == 4
+    assert len(resumed["segments"]) == 2
+    rows = read_rows(tmp_path / "hopper")
+    assert [int(row["iteration"]) for row in rows] == [1, 2, 3, 4]
+    state = read_checkpoint(tmp_path / "hopper" / "checkpoint.pt")["state"]["actor"]
+    assert [float(v) for k, v in state.items() if k.endswith("count")] == [4096.0]
+    sac = sac_srpo.main(["env.name=gym", "env.gym.id=Hopper-v5", "collector.total_frames=1000",
+                         "sac.warmup_frames=500", "sac.utd_ratio=0.05", "eval.episodes=2", "eval.curve_interval=0",
+                         *QUIET, f"run.root={tmp_path}", "run.name=sac"])
+    assert sac["frames"] == 1000 and sac["final_eval"]["episodes"] == 2

@@ -1,0 +1,47 @@
+# Gymnasium defaults of the PPO recipes (ppo_srpo, ppo), merged over their YAML when the command line
+# names env.name=gym (the command line still overrides them), e.g.
+#   python recipes/ppo_srpo.py env.name=gym env.gym.id=Hopper-v5
+# They are the MuJoCo hyper-parameters of CleanRL's ppo_continuous_action.py (its defaults, the ones
+# behind its published 1M-step MuJoCo returns), which torchrl's sota-implementations/ppo/config_mujoco.yaml
+# shares except where noted:
+#   1 env, 2048 steps per batch, 10 epochs, minibatches of 64 (CleanRL: 32 minibatches of 2048; torchrl: 64),
+#   lr 3e-4, gamma 0.99, GAE lambda 0.95, clip 0.2, no entropy bonus, value coefficient 0.5
+#   (torchrl: 0.25), gradient norm 0.5, 64x64 tanh MLPs, advantages normalised per minibatch,
+#   1M frames.
+# Observations: running mean/variance normalisation clipped at +-10 (CleanRL's NormalizeObservation
+# + clip, torchrl's VecNorm + ClipTransform), kept in the networks (env.observation_encoder=auto ->
+# running_norm), saved in the checkpoint with them; its statistics are updated from each batch
+# after the batch's update.
+# Rewards: left as the environment's, as torchrl's sota PPO-MuJoCo does (CleanRL also divides them by a
+# running std of the discounted return and clips at +-10): the reward SRPO ranks and the returns we
+# log and evaluate are then the task's own.
+# Where we differ from CleanRL (stated, not hidden): the learning rate is constant (CleanRL anneals it
+# to 0), the value loss is not clipped, the actor is a TanhNormal with a learned state-independent
+# std starting at 1 (CleanRL: a Normal whose sample the env clips), and every batch starts from
+# freshly reset envs (CleanRL carries episodes across batches); a trajectory cut by the batch end
+# bootstraps from the critic, a time limit too (GAE reads "terminated", not "truncated").
+env:
+  name: gym
+  num_envs: 1
+  gym:
+    id: Hopper-v5
+collector:
+  total_frames: 1_000_000
+  rollout_steps: 2048
+ppo:
+  lr: 3.0e-4
+  epochs: 10
+  minibatch_size: 64
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_epsilon: 0.2
+  entropy_coef: 0.0
+  critic_coef: 0.5
+  max_grad_norm: 0.5
+  hidden_sizes: [64, 64]
+  init_log_std: 0.0
+eval:
+  episodes: 10  # deterministic episodes, seeds 10_000 + seed, 10_001 + seed, ... (fresh: training uses seed + iteration)
+  oracle_episodes: 0  # no oracle outside ACC
+  curve_interval: 50_000  # 20 points of the evaluated learning curve over 1M frames
+  curve_episodes: 10
