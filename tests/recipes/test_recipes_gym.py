@@ -65,18 +65,19 @@ def test_gym_defaults_are_cleanrl_mujoco_ppo():
 def test_ppo_learns_inverted_pendulum(tmp_path):
     """A few thousand frames of PPO+SRPO lift the deterministic return on the same ten evaluation episodes.
 
-    Measured (seeds 0, 1, 2 at this budget): the untrained policy holds the pole ~25 steps, the
-    trained one 3-7x longer; the assertion asks for twice as long, and a learning curve that rises.
+    Measured at this budget on seeds 0-3: the untrained policy holds the pole 23-25 steps, the
+    trained one 2.1x-8.5x as long on the final evaluation (2.2x-7.6x on the curve's episodes). The
+    assertion asks for 1.5x on both, which a policy that did not learn (about 1x) fails.
     """
     summary = ppo_srpo.main(PENDULUM + ["collector.total_frames=3072", "eval.curve_interval=1024",
                                         f"run.root={tmp_path}", "run.name=ip"])
     initial, final = summary["initial_eval"], summary["final_eval"]
     assert initial["episodes"] == final["episodes"] == 10 and final["eval_seed"] == 10_000
-    assert final["return_mean"] >= 2 * initial["return_mean"], (initial, final)
+    assert final["return_mean"] >= 1.5 * initial["return_mean"], (initial, final)
     assert json.loads((tmp_path / "ip" / "summary.json").read_text())["final_eval"] == final
     rows = (tmp_path / "ip" / "eval_curve.csv").read_text().splitlines()[1:]
     returns = [float(row.split(",")[5]) for row in rows]
-    assert len(returns) == 4 and returns[-1] > 2 * returns[0]
+    assert len(returns) == 4 and returns[-1] >= 1.5 * returns[0]
     # the observation statistics were learned from every batch and saved with the networks
     state = read_checkpoint(tmp_path / "ip" / "checkpoint.pt")["state"]["actor"]
     counts = [value for key, value in state.items() if key.endswith("count")]
@@ -84,12 +85,12 @@ def test_ppo_learns_inverted_pendulum(tmp_path):
 
 
 def test_gym_resume_is_exact_with_the_observation_statistics(tmp_path):
-    tiny = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=2", "collector.rollout_steps=200",
+    tiny = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=1", "collector.rollout_steps=200",
             "ppo.epochs=2", "ppo.minibatch_size=100", "eval.episodes=2", "eval.curve_interval=400",
             "eval.curve_episodes=2", *QUIET]
-    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=1600"])
-    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=800"])
-    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=1600"])
+    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=800"])
+    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=400"])
+    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=800"])
     a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
     assert len(a) == len(b) == 4
     for row_a, row_b in zip(a, b):

@@ -41,7 +41,7 @@ class RunningObservationNorm(nn.Module):
         >>> norm.mean, norm.var
         (tensor([ 1., 20.]), tensor([  1., 100.]))
         >>> norm(torch.tensor([3.0, 20.0]))
-        tensor([2.0000, 0.0000])
+        tensor([2., 0.])
     """
 
     def __init__(self, in_features: int, *, clip: float = 10.0, eps: float = 1e-8) -> None:

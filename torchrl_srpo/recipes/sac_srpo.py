@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         builders.setup_torch(cfg)
         env = experiment.closing(builders.make_env(cfg.env, seed=cfg.seed, device=cfg.device))
         actor, qvalue = builders.make_sac_actor_critic(env, cfg.sac, cfg.device,
-                                                      encoder=builders.make_encoder(cfg.env, env))
+                                                      encoder=builders.make_encoder(cfg.env, env, running_statistics=False))
         loss = builders.make_sac_loss(actor, qvalue, cfg.sac)  # twin-Q SACLoss with its TD(0) target
         probes, srpo, reference = None, None, None
         if cfg.srpo.enabled and cfg.srpo.probe_episodes > 0:  # scores from on-policy probes, shaping at sample time

@@ -75,7 +75,7 @@ class Study:
 
     Attributes:
         description: what it reproduces.
-        env: ``acc`` or ``highway``.
+        env: ``acc``, ``highway`` or ``gym`` (the task then named by each method's ``env.gym.id``).
         methods: the compared methods by name (run folders are ``<name>-seed<k>``);
             default: the paper's five and the annealed SRPO, :data:`METHODS`.
         overrides: ``key=value`` applied to every method (e.g. highway's smaller batches).
@@ -143,6 +143,23 @@ def highway_recipe_methods() -> dict[str, MethodSpec]:
         else MethodSpec("ppo", (*base, *ppo_base, *changes, f"run.label={label}"))
         for name, (label, changes) in factors.items()
     }
+MUJOCO_TASKS = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5")
+"""The MuJoCo tasks of the PPO benchmark against CleanRL's published 1M-step returns (its v4 tasks)."""
+
+
+def mujoco_methods() -> dict[str, MethodSpec]:
+    """PPO and PPO+SRPO (the gym default, lambda = 1 sigma_J) on each of :data:`MUJOCO_TASKS` at 1M frames,
+    with the gym defaults (CleanRL's MuJoCo PPO hyper-parameters, torchrl_srpo/training/configs/gym/);
+    each method carries its task in its ``run.label``, so the report keeps the tasks apart."""
+    methods = {}
+    for task in MUJOCO_TASKS:
+        short = task.split("-")[0].lower()
+        for name, recipe, label in (("ppo", "ppo", "PPO"), ("srpo", "ppo_srpo", "PPO+SRPO")):
+            methods[f"{name}-{short}"] = MethodSpec(recipe, (f"env.gym.id={task}", "collector.total_frames=1000000",
+                                                             f"run.label={label} {task}"))
+    return methods
+
+
 STUDIES: dict[str, Study] = {
     "acc": Study(
         "Sec. VI-B (ACC, our simulator instead of CARLA): training curves (Fig. 5), returns at "
@@ -191,6 +208,14 @@ STUDIES: dict[str, Study] = {
         seeds=tuple(range(3)),
         reference="ppo-base",
         screening_seeds=tuple(range(3)),  # a screen: the highway recipes' defaults were picked on it
+    ),
+    "mujoco": Study(
+        "Our PPO against CleanRL's published MuJoCo returns (ppo_continuous_action.py, 1M steps), and "
+        "PPO+SRPO against it, on Hopper, HalfCheetah and Walker2d (gymnasium v5 tasks)",
+        env="gym",
+        methods=mujoco_methods(),
+        seeds=tuple(range(3)),  # CleanRL's seed count
+        reference="ppo-hopper",
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "

@@ -75,8 +75,8 @@ class EnvConfig:
             gym: copies of the task in a ``SerialEnv`` (``gym.parallel=true``: a ``ParallelEnv``).
         observation_encoder: the encoder the networks apply to the observation
             (:mod:`torchrl_srpo.modules.encoders`): ``auto`` (``ego_relative`` on highway,
-            ``running_norm`` on gym, ``none`` on ACC), ``none``, ``ego_relative`` (highway's
-            absolute Kinematics rows as ego-relative, unit-scale features) or ``running_norm``
+            ``running_norm`` on gym with the PPO recipes, ``none`` on ACC and with SAC), ``none``,
+            ``ego_relative`` (highway's absolute Kinematics rows as ego-relative, unit-scale features) or ``running_norm``
             (running mean / variance normalisation clipped at 10, its statistics saved with the
             networks; the PPO recipes update them from each batch).
         acc: the ACC task parameters.
@@ -554,11 +554,11 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
     if c.env.name == "gym":
         _check_gym(c)
     try:  # the networks' encoder is built (cheaply) by the function that checks its key
-        encoder = make_observation_encoder(c.env)
+        make_observation_encoder(c.env)
     except ValueError as err:
         raise ConfigError(f"config key {err}") from None
-    if "sac" in c:
-        _check(not hasattr(encoder, "update"), "env.observation_encoder", c.env.observation_encoder,
+    if "sac" in c:  # ("auto" is "none" there: builders.make_encoder)
+        _check(c.env.observation_encoder != "running_norm", "env.observation_encoder", c.env.observation_encoder,
                "running_norm is for the PPO recipes (SAC's target critics would keep stale statistics): "
                "pass env.observation_encoder=none")
     _check(c.collector.total_frames > 0, "collector.total_frames", c.collector.total_frames, "must be > 0")

@@ -57,7 +57,8 @@ def _ppo_actor(env: Any, cfg: Any) -> nn.Module:
 
 
 def _sac_actor(env: Any, cfg: Any) -> nn.Module:
-    return builders.make_sac_actor_critic(env, cfg.sac, "cpu", encoder=builders.make_encoder(cfg.env, env))[0]
+    return builders.make_sac_actor_critic(env, cfg.sac, "cpu",
+                                          encoder=builders.make_encoder(cfg.env, env, running_statistics=False))[0]
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,16 @@ __all__ = ["make_adversary_actor_critic", "make_encoder", "make_ppo_actor_critic
            "update_observation_statistics"]
 
 
-def make_encoder(env_cfg: Any, env: EnvBase, observation_key: NestedKey = "observation") -> nn.Module | None:
+def make_encoder(env_cfg: Any, env: EnvBase, observation_key: NestedKey = "observation", *,
+                 running_statistics: bool = True) -> nn.Module | None:
     """The observation encoder ``env.observation_encoder`` names, sized by ``env``'s observation
-    (:func:`~torchrl_srpo.modules.encoders.make_observation_encoder`)."""
+    (:func:`~torchrl_srpo.modules.encoders.make_observation_encoder`).
+
+    ``running_statistics=False`` (the SAC recipes, which never update them): ``auto`` gives no
+    running normalisation.
+    """
+    if not running_statistics and env_cfg.observation_encoder == "auto" and env_cfg.name == "gym":
+        return None
     return make_observation_encoder(env_cfg, observation_size=env.observation_spec[observation_key].shape[-1])
 
 
