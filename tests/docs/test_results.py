@@ -49,9 +49,23 @@ def test_a_published_study_holds_every_runs_whole_curve(folder):
 def test_a_published_report_is_recomputed_from_its_rows(folder, tmp_path):
     from torchrl_srpo.studies.report import write_study_report
 
-    committed = {path.name: read(path) for path in folder.glob("stats_*.csv")}
+    committed = {path.name: read(path) for path in folder.glob("stats_*.csv") if not path.name.startswith("stats_curve_")}
+    curves = {path.name: read(path) for path in folder.glob("stats_curve_*.csv")}
     assert committed, folder
     write_study_report(folder, tmp_path, reps=20)  # the means do not depend on the bootstrap
+    for name, rows in curves.items():  # the learning-speed rows: each run's values and what they give
+        rebuilt = {(r["metric"], r["method"]): r for r in read(tmp_path / name)}
+        for row in rows:
+            again = rebuilt[row["metric"], row["method"]]
+            for column in ("runs", "seeds", "values", "censored", "horizon", "threshold", "mean", "iqm", "difference"):
+                if row[column] in ("", "nan"):
+                    assert again[column] == row[column], (name, row["metric"], row["method"], column)
+                elif column in ("seeds", "values"):
+                    assert [float(v) for v in again[column].split()] == pytest.approx(
+                        [float(v) for v in row[column].split()], rel=1e-9), (name, row["metric"], column)
+                else:
+                    assert math.isclose(float(again[column]), float(row[column]), rel_tol=1e-9, abs_tol=1e-9), \
+                        (name, row["metric"], row["method"], column)
     for name, rows in committed.items():
         rebuilt = {(r["cell"], r["method"]): r for r in read(tmp_path / name)}
         for row in rows:
