@@ -594,6 +594,17 @@ def _fmt_paper(mean: float, std: float) -> str:
 PROBABILITY_DECIMALS = 2
 
 
+def _comparison_columns(c: Comparison) -> dict[str, Any]:
+    """A comparison's columns of a stats CSV: the difference, P(improvement), both tests raw and Holm, power, verdict."""
+    return {"difference": _csv_number(c.difference), "p_reference_better": _csv_number(c.improvement.point),
+            "p_reference_better_low": _csv_number(c.improvement.low),
+            "p_reference_better_high": _csv_number(c.improvement.high),
+            "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
+            "welch_p_holm": _csv_number(c.welch_p_judged), "permutation_p_holm": _csv_number(c.permutation_p_judged),
+            "family": c.family, "mde_80": _csv_number(c.mde),
+            "runs_for_80": "" if c.runs_needed is None else c.runs_needed, "verdict": c.verdict()}
+
+
 def _csv_number(value: float | None) -> str:
     return "" if value is None or (isinstance(value, float) and math.isnan(value)) else repr(float(value))
 
@@ -621,15 +632,7 @@ def _stats_rows(stats: _TableStats) -> list[dict[str, Any]]:
                    "paper_std": _csv_number(paper[1]) if paper else ""}
             if method in stats.comparisons:
                 c = stats.comparisons[method][index]
-                row.update({"reference": stats.reference, "difference": _csv_number(c.difference),
-                            "p_reference_better": _csv_number(c.improvement.point),
-                            "p_reference_better_low": _csv_number(c.improvement.low),
-                            "p_reference_better_high": _csv_number(c.improvement.high),
-                            "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
-                            "welch_p_holm": _csv_number(c.welch_p_judged),
-                            "permutation_p_holm": _csv_number(c.permutation_p_judged), "family": c.family,
-                            "mde_80": _csv_number(c.mde), "runs_for_80": "" if c.runs_needed is None else c.runs_needed,
-                            "verdict": c.verdict()})
+                row.update({"reference": stats.reference, **_comparison_columns(c)})
             rows.append(row)
     for method, scores in table.scores.items():  # the pooled row: P averaged over cells, mean/IQM if one scale
         row = {"table": spec.name, "cell": ALL_CELLS, "method": method, "runs": len(scores),
@@ -1016,15 +1019,7 @@ def _speed_rows(env: str, stats: SpeedStats) -> list[dict[str, Any]]:
                             "compared_values": _values_text(theirs[:, index]),
                             "reference_censored": our_cut if metric is THRESHOLD_METRIC else "",
                             "compared_censored": their_cut if metric is THRESHOLD_METRIC else "",
-                            "difference": _csv_number(c.difference),
-                            "p_reference_better": _csv_number(c.improvement.point),
-                            "p_reference_better_low": _csv_number(c.improvement.low),
-                            "p_reference_better_high": _csv_number(c.improvement.high),
-                            "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
-                            "welch_p_holm": _csv_number(c.welch_p_judged),
-                            "permutation_p_holm": _csv_number(c.permutation_p_judged), "family": c.family,
-                            "mde_80": _csv_number(c.mde), "runs_for_80": "" if c.runs_needed is None else c.runs_needed,
-                            "verdict": c.verdict()})
+                            **_comparison_columns(c)})
             rows.append(row)
     return rows
 
