@@ -86,7 +86,7 @@ from torchrl_srpo.studies.backends import (
 JUDGING_OPTIONS = ("episodes", "oracle_episodes", "batched_episodes", "highway_episodes", "highway_env_seeds")
 OPTIONS = {"seeds": "", "methods": "", "root": "studies",
            **{key: "" for key in JUDGING_OPTIONS}, "render_episodes": 1, "video_format": "mp4", "report_reps": DEFAULT_REPS, **BACKEND_OPTIONS}
-RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show
+RENDERED_CONDITION = {"acc": "noise_var_0", "highway": "adversarial"}  # what the per-method drawings show (gym: none)
 
 
 def parse_arguments(argv: Sequence[str]) -> tuple[str, dict[str, Any], list[str]]:
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = evaluate.main([str(d) for d in [*planned, *earlier]] + [f"out={root / 'eval.csv'}", *evaluation])
     first_seeds = [load_run(plan.run_dir) for plan in plans if plan.seed == options["seeds"][0]]
     drawn = evaluate.render_runs(first_seeds, drawing_options, out_dir=root / "episodes",
-                                 conditions=[RENDERED_CONDITION[study.env]])
+                                 conditions=[RENDERED_CONDITION.get(study.env, "")])
     if drawn:
         print(f"episodes drawn, the same one for every method: {len(drawn)} files in {drawn[0].parent}")
     # the study's reference method, when it was evaluated (methods= may leave it out): the report's default else

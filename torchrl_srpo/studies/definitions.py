@@ -16,7 +16,7 @@ from torchrl_srpo.training.config import ConfigError
 from torchrl_srpo.training.registry import get_recipe
 
 __all__ = ["CURVE_THRESHOLD", "METHODS", "STUDIES", "MethodSpec", "RunPlan", "Study", "plan_runs",
-           "finished_runs", "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
+           "finished_runs", "gym_methods", "highway_recipe_methods", "resume_argv", "sensitivity_methods"]
 
 
 @dataclass(frozen=True)
@@ -162,17 +162,32 @@ MUJOCO_TASKS = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5")
 """The MuJoCo tasks of the PPO benchmark against CleanRL's published 1M-step returns (its v4 tasks)."""
 
 
-def mujoco_methods() -> dict[str, MethodSpec]:
-    """PPO and PPO+SRPO (the gym default, lambda = 1 sigma_J) on each of :data:`MUJOCO_TASKS` at 1M frames,
-    with the gym defaults (CleanRL's MuJoCo PPO hyper-parameters, torchrl_srpo/training/configs/gym/);
-    each method carries its task in its ``run.label``, so the report keeps the tasks apart."""
+def gym_methods(tasks: Sequence[str], overrides: Sequence[str] = ()) -> dict[str, MethodSpec]:
+    """PPO (``ppo-<task>``) and PPO+SRPO (``srpo-<task>``, the gym default lambda = 1 sigma_J) on each
+    gymnasium task of ``tasks``, with the gym defaults (torchrl_srpo/training/configs/gym/) and
+    ``overrides``; ``<task>`` is the id's name before its version, lower case.
+
+    Each method keeps its recipe's label (``PPO``, ``PPO+SRPO (lambda=1 sigma_J)``) whatever its task:
+    the evaluation names the task in each row (its ``condition``), so the report compares the two
+    methods task by task.
+
+    Examples:
+        >>> methods = gym_methods(["Hopper-v5"], ["collector.total_frames=1000000"])
+        >>> list(methods), methods["srpo-hopper"].overrides
+        (['ppo-hopper', 'srpo-hopper'], ('env.gym.id=Hopper-v5', 'collector.total_frames=1000000'))
+    """
     methods = {}
-    for task in MUJOCO_TASKS:
+    for task in tasks:
         short = task.split("-")[0].lower()
-        for name, recipe, label in (("ppo", "ppo", "PPO"), ("srpo", "ppo_srpo", "PPO+SRPO")):
-            methods[f"{name}-{short}"] = MethodSpec(recipe, (f"env.gym.id={task}", "collector.total_frames=1000000",
-                                                             f"run.label={label} {task}"))
+        for name, recipe in (("ppo", "ppo"), ("srpo", "ppo_srpo")):
+            methods[f"{name}-{short}"] = MethodSpec(recipe, (f"env.gym.id={task}", *overrides))
     return methods
+
+
+def mujoco_methods() -> dict[str, MethodSpec]:
+    """PPO and PPO+SRPO on each of :data:`MUJOCO_TASKS` at 1M frames (:func:`gym_methods`): CleanRL's
+    MuJoCo PPO hyper-parameters, the gym defaults."""
+    return gym_methods(MUJOCO_TASKS, ("collector.total_frames=1000000",))
 
 
 STUDIES: dict[str, Study] = {
@@ -230,8 +245,11 @@ STUDIES: dict[str, Study] = {
         "PPO+SRPO against it, on Hopper, HalfCheetah and Walker2d (gymnasium v5 tasks)",
         env="gym",
         methods=mujoco_methods(),
+        # 64 fresh deterministic episodes per run (seed 10000 + the run seed), beside the training return
+        # of the last iterations (CleanRL's metric); PPO+SRPO against PPO on each task
+        evaluation=("episodes=64",),
         seeds=tuple(range(3)),  # CleanRL's seed count
-        reference="ppo-hopper",
+        reference="srpo-hopper",  # its label, PPO+SRPO (lambda=1 sigma_J), is that of every task's srpo-<task>
     ),
     "highway_sensitivity": Study(
         "SRPO's sensitivity on highway-v0: the ACC sensitivity grid, trained on the batched env and "

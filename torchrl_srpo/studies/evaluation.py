@@ -3,9 +3,10 @@
 The library behind ``recipes/evaluate.py`` (its docstring lists the options) and the studies'
 evaluation step: :func:`main` loads every run directory first (a bad one is refused before any
 work), evaluates ACC runs on the noise and OOD conditions against the oracle
-(:func:`evaluate_acc_runs`) and highway runs on the nominal and adversarial test envs with the
-Table I metrics (:func:`evaluate_highway_runs`), writes the per-run rows and the summary table,
-and draws the first episodes of each run when asked (:func:`render_runs`).
+(:func:`evaluate_acc_runs`), highway runs on the nominal and adversarial test envs with the
+Table I metrics (:func:`evaluate_highway_runs`) and gymnasium runs on fresh episodes of their own
+task, beside their return at the end of training (:func:`evaluate_gym_runs`), writes the per-run
+rows and the summary table, and draws the first episodes of each run when asked (:func:`render_runs`).
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_CONDITION_SETS, HIGHWAY_CONDITIONS, HIGHWAY_TEST_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
-from torchrl_srpo.studies.folder import JUDGE, numbers, read_eval
+from torchrl_srpo.studies.folder import JUDGE, numbers, read_eval, read_run_metrics
 from torchrl_srpo.studies.judges import BATCHED, HIGHWAY_ENV, HIGHWAY_JUDGES, comparison_table, judge_comparison, table_rows
 from torchrl_srpo.training.checkpoints import LoadedRun, load_run
 from torchrl_srpo.training.config import ConfigError, parse_options, to_dataclass
@@ -137,7 +138,7 @@ def default_out(run_dirs: Sequence[Path]) -> Path:
     return common / "eval.csv"
 
 
-def scenario_header(options: dict, acc: bool, highway: bool) -> str:
+def scenario_header(options: dict, acc: bool, highway: bool, gym: bool = False) -> str:
     """The line that says what the evaluation scored: only the tasks its runs are on.
 
     Examples:
@@ -152,8 +153,10 @@ def scenario_header(options: dict, acc: bool, highway: bool) -> str:
         'evaluation scenarios: seed 10000 + the run seed, 64 episodes per ACC condition, the oracle on all of them'
         >>> scenario_header({**options, "oracle_episodes": 16, "acc_scenarios": "shared"}, acc=True, highway=False)
         'evaluation scenarios: seed 10000, 64 episodes per ACC condition, the oracle on the first 16 of them'
+        >>> scenario_header(options, acc=False, highway=False, gym=True)
+        "evaluation scenarios: seed 10000 + the run seed, 64 episodes of each gymnasium run's task"
     """
-    per_seed = highway or (acc and options.get("acc_scenarios") == "per_seed")
+    per_seed = highway or gym or (acc and options.get("acc_scenarios") == "per_seed")
     parts = [f"seed {options['seed']}" + (" + the run seed" if per_seed else "")]
     if acc:
         parts.append(f"{options['episodes']} episodes per ACC condition")
@@ -168,6 +171,8 @@ def scenario_header(options: dict, acc: bool, highway: bool) -> str:
         parts.append(f"{options['highway_episodes']} highway-env episodes per test env")
     if highway:
         parts.append(f"{options['planner_episodes']} planner episodes" if options["planner_episodes"] else "no planner")
+    if gym:
+        parts.append(f"{options['episodes']} episodes of each gymnasium run's task")
     return "evaluation scenarios: " + ", ".join(parts)
 
 
@@ -201,9 +206,9 @@ def evaluate_acc_runs(runs: list[LoadedRun], options: dict, progress: bool) -> l
 
 
 def highway_scenario_seed(options: dict, run: LoadedRun) -> int:
-    """The evaluation seed of a highway run's scenarios: ``seed`` + the run's seed, so each seed of a
-    study is judged on its own draw (and every method of one seed on the same one); in its rows'
-    ``eval_seed``.
+    """The evaluation seed of a highway or gymnasium run's scenarios: ``seed`` + the run's seed, so
+    each seed of a study is judged on its own draw (and every method of one seed on the same one);
+    in its rows' ``eval_seed``.
 
     Examples:
         >>> from types import SimpleNamespace
@@ -439,6 +444,73 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
     return rows
 
 
+# ---------------------------------------------------------------------------------------- gymnasium
+TRAIN_RETURN_ITERATIONS = 10
+"""A gym run's end-of-training return (``train_return``) averages the training episodes that ended in
+its last 10 iterations (20,480 frames at the gym defaults' 2,048-frame batches): CleanRL's metric, the
+mean episodic return of the stochastic policy at the end of training."""
+TRAIN_RETURN, TRAIN_EPISODES = "train_return", "train_episodes"  # the gym rows' end-of-training columns
+
+
+def final_training_return(metrics: Sequence[Mapping[str, Any]],
+                          iterations: int = TRAIN_RETURN_ITERATIONS) -> dict[str, float | int]:
+    """The mean return of the training episodes that ended in the last ``iterations`` rows of a run's
+    ``metrics.csv``: each row's ``episode_return`` (the mean of its batch's finished episodes)
+    weighted by its ``episodes``; NaN where none finished.
+
+    Returns:
+        ``train_return`` and ``train_episodes`` (how many episodes it averages).
+
+    Examples:
+        >>> rows = [{"episode_return": "10", "episodes": "1"}, {"episode_return": "40", "episodes": "3"},
+        ...         {"episode_return": "nan", "episodes": "0"}]
+        >>> final_training_return(rows, iterations=2)
+        {'train_return': 40.0, 'train_episodes': 3}
+        >>> final_training_return(rows)
+        {'train_return': 32.5, 'train_episodes': 4}
+    """
+    total, episodes = 0.0, 0
+    for row in list(metrics)[-int(iterations):]:
+        count = int(float(row.get("episodes") or 0))
+        value = float(row.get("episode_return") or "nan")
+        if count > 0 and math.isfinite(value):
+            total, episodes = total + value * count, episodes + count
+    return {TRAIN_RETURN: total / episodes if episodes else math.nan, TRAIN_EPISODES: episodes}
+
+
+def evaluate_gym_runs(runs: list[LoadedRun], options: dict, progress: bool,
+                      trained: Sequence[Mapping[str, Any]] | None = None) -> list[dict]:
+    """Rows ``{run, method, seed, env, frames, condition, <return metrics>, train_return, train_episodes}``,
+    one per gymnasium run: the deterministic policy's episode return on ``options["episodes"]`` fresh
+    episodes of the run's own task (its ``env.gym`` config; the task id is the row's ``condition``),
+    seeded from ``seed`` + the run's seed (:func:`highway_scenario_seed`, the row's ``eval_seed``;
+    training steps its envs from the run's seed + the iteration, so these episodes are new to it),
+    and the run's return at the end of training from its ``metrics.csv`` (:func:`final_training_return`).
+
+    Args:
+        runs: the gymnasium runs.
+        options: the evaluation options (``episodes``, ``seed``).
+        progress: show a progress bar.
+        trained: each run's :func:`final_training_return`, where already read (:func:`main` reads
+            them before any evaluation); default: read here, every run's before the first episode.
+
+    Raises:
+        ConfigError: a run's ``metrics.csv`` is missing or damaged, naming it.
+    """
+    from torchrl_srpo.eval.gym import evaluate_gym
+
+    if trained is None:
+        trained = [final_training_return(read_run_metrics(run.path)) for run in runs]
+    rows = []
+    for run, train in tqdm(list(zip(runs, trained)), desc="gym: evaluating runs", unit="run", disable=not progress,
+                           dynamic_ncols=True):
+        task = to_dataclass(run.cfg.env.gym)
+        metrics = evaluate_gym(run.actor, task, episodes=options["episodes"], seed=highway_scenario_seed(options, run))
+        rows.append({**_run_columns(run), "condition": task.id, **metrics, **train})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- reading
 def read_rows(path: Path) -> list[dict]:
     """The rows of an ``eval.csv``, numbers as numbers (blank cells dropped): read strictly by
     :func:`~torchrl_srpo.studies.folder.read_eval`.
@@ -569,8 +641,9 @@ def _is_nan(value: Any) -> bool:
 
 def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
     """``[(title, header, body rows)]``: one ACC return table, one normalised-score table, the highway tables
-    (from the rows of the judge the tables use, :func:`~torchrl_srpo.studies.judges.table_rows`) and, where
-    runs were judged by both, the two judgements side by side."""
+    (from the rows of the judge the tables use, :func:`~torchrl_srpo.studies.judges.table_rows`), one gym
+    table (per task, the evaluation and the end-of-training return) and, where highway runs were judged
+    by both judges, the two judgements side by side."""
     comparisons = judge_comparison(rows)
     rows = table_rows(rows)
     methods = list(dict.fromkeys(row["method"] for row in rows))
@@ -630,6 +703,16 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
             tables.append(("highway: episode return on the planner's scenarios and the fraction of the planner's, "
                            "(R - R_random) / (R_planner - R_random) (0 = random, 1 = planner; -: the planner does "
                            "not beat random; mean ± std over runs)", ["return (env)"] + header_of("highway")[1:], body))
+    gym_tasks = list(dict.fromkeys(r["condition"] for r in rows if r["env"] == "gym"))
+    if gym_tasks:
+        gym_methods = [m for m in methods if any(r["method"] == m and r["env"] == "gym" for r in rows)]
+        body = [[f"{task}: {what}"] + [_cell(groups.get(("gym", task, m), []), key, std, 2) for m in gym_methods]
+                for task in gym_tasks for what, key, std in (("evaluation", "return_mean", "return_std"),
+                                                             ("end of training", TRAIN_RETURN, None))]
+        tables.append((f"gym: episode return on fresh evaluation episodes (deterministic policy) and at the end of "
+                       f"training (the training episodes of the last {TRAIN_RETURN_ITERATIONS} iterations, "
+                       "stochastic policy); mean ± std over runs; one run: over its evaluation episodes",
+                       ["task: return"] + header_of("gym")[1:], body))
     if comparisons:
         tables.append(comparison_table(comparisons))
     return tables
@@ -695,19 +778,23 @@ def main(argv: list[str] | None = None) -> list[dict]:
         return rescore_planner(runs, options, progress)
     acc_runs = [run for run in runs if run.env_name == "acc"]
     highway_runs = [run for run in runs if run.env_name == "highway"]
+    gym_runs = [run for run in runs if run.env_name == "gym"]
+    trained = [final_training_return(read_run_metrics(run.path)) for run in gym_runs]  # a damaged one: refused now
     rows = []
     if acc_runs:
         rows += evaluate_acc_runs(acc_runs, options, progress)
     if highway_runs:
         out = Path(options["out"])
         rows += evaluate_highway_runs(highway_runs, options, progress, done=out.with_name(f"{out.stem}_progress.jsonl"))
+    if gym_runs:
+        rows += evaluate_gym_runs(gym_runs, options, progress, trained)
     out = Path(options["out"])
     write_csv(out, rows)
     tables = summary_tables(rows)
     summary_path = out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}")
     write_summary_csv(summary_path, tables)
     print(f"{len(runs)} run(s): " + ", ".join(f"{run.method} seed {run.seed}" for run in runs))
-    print(scenario_header(options, acc=bool(acc_runs), highway=bool(highway_runs)) + "\n")
+    print(scenario_header(options, acc=bool(acc_runs), highway=bool(highway_runs), gym=bool(gym_runs)) + "\n")
     print("\n\n".join(format_table(*table) for table in tables))
     print(f"\nper-run rows: {out}\nsummary table: {summary_path}")
     drawn = render_runs(runs, options)

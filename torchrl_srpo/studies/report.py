@@ -65,7 +65,7 @@ from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIONS
 from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.definitions import CURVE_THRESHOLD
-from torchrl_srpo.studies.evaluation import write_csv
+from torchrl_srpo.studies.evaluation import TRAIN_RETURN, TRAIN_RETURN_ITERATIONS, write_csv
 from torchrl_srpo.studies.judges import comparison_section, judge_comparison, table_rows
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.learning_speed import (
@@ -158,6 +158,9 @@ class TableSpec:
         pooled: the cells share one scale and direction, so a mean / IQM over all of them and a
             performance profile mean something.
         paper_note: what to know about the paper's numbers beside ours.
+        published: who published the cells' ``paper`` numbers (``"the paper"``; a gym task's:
+            ``"CleanRL"``), as the report names them.
+        published_label: the same, as a table row's label says it (``"paper"``, ``"CleanRL"``).
     """
 
     name: str
@@ -167,6 +170,8 @@ class TableSpec:
     cells: tuple[Cell, ...]
     pooled: bool = False
     paper_note: str = ""
+    published: str = "the paper"
+    published_label: str = "paper"
 
 
 # The paper's numbers (Table I: highway-v0, adversarial test env; Table II: CARLA ACC, OOD envs).
@@ -232,7 +237,114 @@ TABLES: dict[str, tuple[TableSpec, ...]] = {  # env -> its tables
                              "(docs/highway.md names and justifies these)."),
     ),
 }
-CURVE_SOURCE = {"acc": "Fig. 5", "highway": "Fig. 3"}
+CURVE_SOURCE = {"acc": "Fig. 5", "highway": "Fig. 3", "gym": "Training curve"}
+
+# ---------------------------------------------------------------------------------------- gymnasium tasks
+GYM = "gym"
+CLEANRL_PPO_MUJOCO = {"HalfCheetah": (1442.64, 46.03), "Walker2d": (2287.95, 571.78), "Hopper": (2382.86, 271.74)}
+"""CleanRL's published ``ppo_continuous_action.py`` returns at 1M steps on the MuJoCo v4 tasks, mean ± std
+over its seeds (:data:`CLEANRL_SOURCE`), keyed by the task's name without its version."""
+CLEANRL_SOURCE = ("CleanRL's ppo_continuous_action.py at 1M steps on the MuJoCo v4 tasks, as published in CleanRL's "
+                  "docs/rl-algorithms/ppo.md from openrlbenchmark: the mean episodic training return at the end of "
+                  "training, mean ± std over its seeds")
+
+
+def cleanrl_ppo(task: str) -> tuple[float, float] | None:
+    """CleanRL's published PPO return ``(mean, std)`` on the MuJoCo task ``task`` (any version), or ``None``.
+
+    Examples:
+        >>> cleanrl_ppo("Hopper-v5"), cleanrl_ppo("Pendulum-v1")
+        ((2382.86, 271.74), None)
+    """
+    return CLEANRL_PPO_MUJOCO.get(task.split("-")[0])
+
+
+def gym_section(task: str) -> str:
+    """The report's env key of a gymnasium task: every task its own tables, curves and files.
+
+    Examples:
+        >>> gym_section("Hopper-v5")
+        'gym_Hopper-v5'
+    """
+    return f"{GYM}_" + re.sub(r"[^A-Za-z0-9_.-]", "_", task)
+
+
+def _env_family(env: str) -> str:
+    """``acc``, ``highway`` or ``gym`` (the family of a gym task's env key)."""
+    return GYM if env.startswith(f"{GYM}_") else env
+
+
+def gym_table(task: str) -> TableSpec:
+    """The table of one gymnasium task: the evaluation return (the deterministic policy on fresh episodes)
+    and the end-of-training return (the training episodes of the last iterations, CleanRL's metric),
+    with CleanRL's published PPO return beside the latter where it has one (:func:`cleanrl_ppo`).
+
+    Examples:
+        >>> spec = gym_table("Hopper-v5")
+        >>> spec.name, [cell.column for cell in spec.cells], spec.cells[1].paper
+        ('gym_Hopper-v5', ['return_mean', 'train_return'], {'PPO': (2382.86, 271.74)})
+    """
+    published = cleanrl_ppo(task)
+    note = (f"{CLEANRL_SOURCE}; beside our PPO's end-of-training return (the training episodes of the last "
+            f"{TRAIN_RETURN_ITERATIONS} iterations, on the {task} task): compare the two at the same metric, "
+            "on tasks one version apart." if published else "")
+    return TableSpec(gym_section(task), task, "gym: episode return on fresh evaluation episodes (deterministic "
+                     "policy) and at the end of training (stochastic policy)", gym_section(task),
+                     (Cell("evaluation return", task, "return_mean"),
+                      Cell("end-of-training return", task, TRAIN_RETURN,
+                           paper={"PPO": published} if published else {})),
+                     paper_note=note, published="CleanRL", published_label="CleanRL")
+
+
+def _tables_for(env: str, tasks: Mapping[str, str]) -> tuple[TableSpec, ...]:
+    """An env key's tables: :data:`TABLES`' for ACC and highway, :func:`gym_table` for a gym task
+    (``tasks``: env key -> task id)."""
+    return (gym_table(tasks[env]),) if env in tasks else TABLES[env]
+
+
+def cleanrl_benchmark_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    r"""The MuJoCo benchmark table of docs/benchmarks.md from a study's ``eval.csv`` rows: per task,
+    CleanRL's published PPO return beside each method's end-of-training and evaluation return (mean ±
+    std over its runs, CleanRL's form), PPO first. Rows of other envs are ignored.
+
+    Examples:
+        >>> rows = [{"run": f"s/{m}-hopper-seed{k}", "method": m, "seed": k, "env": "gym", "condition": "Hopper-v5",
+        ...          "return_mean": 1000.0 + k, "train_return": 900.0} for m in ("PPO", "PPO+SRPO") for k in (0, 1)]
+        >>> print("\n".join(cleanrl_benchmark_lines(rows)[2:]))
+        | Hopper-v5 | 2382.86 ± 271.74 | 900.00 ± 0.00 (2) | 1000.50 ± 0.71 (2) | 900.00 ± 0.00 (2) | 1000.50 ± 0.71 (2) |
+    """
+    gym_rows = [row for row in rows if row[ENV] == GYM]
+    methods = list(dict.fromkeys(str(row[METHOD]) for row in gym_rows))
+    methods.sort(key=lambda method: method != "PPO")  # PPO, the one CleanRL's number is for, first
+    tasks = list(dict.fromkeys(str(row[CONDITION]) for row in gym_rows))
+
+    def cell(task: str, method: str, column: str) -> str:
+        values = [float(row[column]) for row in gym_rows if row[CONDITION] == task and row[METHOD] == method
+                  and row.get(column) not in (None, "") and math.isfinite(float(row[column]))]
+        if not values:
+            return "—"
+        spread = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
+        return f"{np.mean(values):.2f}{spread} ({len(values)})"
+
+    header = ["task", "CleanRL PPO (v4, published)"] + [f"{m}: {what}" for m in methods
+                                                         for what in ("end of training", "evaluation")]
+    body = []
+    for task in tasks:
+        published = cleanrl_ppo(task)
+        body.append([task, f"{published[0]:.2f} ± {published[1]:.2f}" if published else "—"]
+                    + [cell(task, m, column) for m in methods for column in (TRAIN_RETURN, "return_mean")])
+    return _markdown_table(header, body)
+
+
+def _cleanrl_section(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """report.md's section that puts our gym results beside CleanRL's published PPO returns."""
+    return ["## Beside CleanRL's PPO", "",
+            f"CleanRL: {CLEANRL_SOURCE}. Ours, per method, mean ± std over runs (their count in brackets): "
+            f"*end of training* = the mean return of the training episodes of each run's last "
+            f"{TRAIN_RETURN_ITERATIONS} iterations (`train_return` in `{EVAL_FILE}`, from its `metrics.csv`; "
+            "the stochastic policy, CleanRL's metric); *evaluation* = the deterministic policy's mean return on "
+            f"fresh evaluation episodes (`return_mean`, seeded `eval_seed`). `python scripts/mujoco_benchmark_table.py "
+            "<study folder>` prints this table.", "", *cleanrl_benchmark_lines(rows), ""]
 
 # stats_<table>.csv columns
 STATS_COLUMNS = (
@@ -346,8 +458,8 @@ def _value(row: Mapping[str, str | None] | None, column: str) -> float:
 
 
 def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]], list[str]]:
-    """``(env, method, seed)`` of the run directories with a ``summary.json``, and the faults of
-    the summaries that cannot be read (each naming its file)."""
+    """``(env, method, seed)`` of the run directories with a ``summary.json`` (a gymnasium run's env:
+    its task's :func:`gym_section`), and the faults of the summaries that cannot be read (each naming its file)."""
     runs, faults = [], []
     for run_dir in run_dirs:
         try:
@@ -356,7 +468,11 @@ def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]]
             faults.append(str(err))
             continue
         if summary is not None:
-            runs.append((str(summary["env"]), str(summary["method"]), int(summary["seed"])))
+            env = str(summary["env"])
+            if env == GYM:
+                task = ((summary.get("config") or {}).get("env") or {}).get(GYM, {}).get("id")
+                env = gym_section(str(task or str(summary.get("simulator", "")).split(" ")[-1]))
+            runs.append((env, str(summary["method"]), int(summary["seed"])))
     return runs, faults
 
 
@@ -822,13 +938,13 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
     for key, what in (("mean", "Mean"), ("iqm", "IQM"))[:2 if show_iqm else 1]:
         paper = key == "mean" and any(c.paper for c in spec.cells)
         lines += [f"{what} over runs [95 % stratified-bootstrap CI]"
-                  + (", the paper's value (± its std) in the row below" if paper else "") + ":", ""]
+                  + (f", {spec.published}'s value (± its std) in the row below" if paper else "") + ":", ""]
         body = []
         for index, cell in enumerate(spec.cells):
             body.append([f"{cell.label} ({_arrow(cell)})"]
                         + [_fmt_interval(stats.per_cell[m][key][index]) for m in methods])
             if paper and cell.paper:
-                body.append([f"{cell.label}: paper"] + [_fmt_paper(*_paper_value(cell, m)) if _paper_value(cell, m)
+                body.append([f"{cell.label}: {spec.published_label}"] + [_fmt_paper(*_paper_value(cell, m)) if _paper_value(cell, m)
                                                         else "—" for m in methods])
         if stats.pooled is not None:
             body.append([f"{ALL_CELLS} conditions"] + [_fmt_interval(stats.pooled[m][key]) for m in methods])
@@ -837,7 +953,7 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
         lines += [f"IQM: with fewer than {MIN_RUNS_FOR_IQM} runs a method's IQM trims nothing and equals its "
                   "mean (the CSV has both).", ""]
     if spec.paper_note:
-        lines += [f"Paper: {spec.paper_note}", ""]
+        lines += [f"{spec.published_label[:1].upper()}{spec.published_label[1:]}: {spec.paper_note}", ""]
     if not stats.comparisons:
         return lines + [f"No {reference} runs in this table: no comparisons.", ""] + _figure_lines(figures)
     lines += [f"{reference} against each baseline (difference = {reference} − baseline; "
@@ -1174,6 +1290,9 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         run_dirs = [path for path in run_dirs if path.name in {Path(r[RUN]).name for r in rows}]
     judges = judge_comparison(rows)  # highway: the batched judge's rows make the tables, highway-env's subset beside
     rows = table_rows(rows)
+    gym_rows = [row for row in rows if row[ENV] == GYM]
+    # every gymnasium task is an env of its own here: its tables, curves and comparisons stay apart
+    rows = [{**row, ENV: gym_section(row[CONDITION])} if row[ENV] == GYM else row for row in rows]
     # a run's curve is part of its results: one missing, damaged or shorter than its summary says is a gap
     curve_faults = _curve_faults(study_dir, rows, run_dirs)
     # the evaluated learning curves likewise: none in the whole study is no gap, one missing once others exist is
@@ -1182,7 +1301,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     speed_faults = study_folder.eval_curve_faults(study_dir, run_names)
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
-    envs = [env for env in TABLES if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
+    tasks = {gym_section(str(row[CONDITION])): str(row[CONDITION]) for row in gym_rows}  # env key -> task id
+    envs = [env for env in [*TABLES, *tasks] if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
     gaps: dict[str, list[str]] = {}  # table name -> what it lacks
     for env in envs:
         expected_methods = list(dict.fromkeys([r[METHOD] for r in rows if r[ENV] == env]
@@ -1190,7 +1310,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         expected_seeds = sorted({int(r[SEED]) for r in rows if r[ENV] == env} | {run[2] for run in recorded
                                                                                 if run[0] == env})
         fields = set(rows[0])
-        for spec in TABLES[env]:
+        for spec in _tables_for(env, tasks):
             evaluated = any(r[ENV] == env and r[CONDITION] in {c.condition for c in spec.cells} for r in rows)
             # a table eval.csv has columns (an oracle-less ACC study: no normalised one) and rows for (a highway
             # study evaluated on the paper's two test envs only: no OOD table)
@@ -1210,7 +1330,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                           f"{len(speed_faults)} run(s) is missing or damaged: {shown}{more} ({PARTIAL_HINT})")
     if (gaps or malformed) and not partial:
         parts = [f"line(s) {_lines(malformed)} cut short or damaged (a truncated file?)"] if malformed else []
-        specs = {spec.name: spec for env in TABLES for spec in TABLES[env]}
+        specs = {spec.name: spec for env in envs for spec in _tables_for(env, tasks)}
         for name, table_gaps in gaps.items():
             shown = "; ".join(table_gaps[:MAX_GAPS_NAMED])
             more = f"; and {len(table_gaps) - MAX_GAPS_NAMED} more" if len(table_gaps) > MAX_GAPS_NAMED else ""
@@ -1244,7 +1364,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     tables_of: dict[str, list[_Table]] = {}
     for env in envs:
         tables_of[env] = []
-        for spec in TABLES[env]:
+        for spec in _tables_for(env, tasks):
             table = _build_table(spec, rows, methods)
             if table is not None:
                 tables_of[env].append(table)
@@ -1277,10 +1397,10 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         for entry in scale:
             entry["lam"] = lams.get(entry["method"], "–")
         curves = sample_efficiency(run_curves, estimator=CURVE_ESTIMATOR, reps=reps, seed=seed) if run_curves else {}
-        sections += [f"## {CURVE_SOURCE[env]} — {env}: training episode return", "", provenance, ""]
+        sections += [f"## {CURVE_SOURCE[_env_family(env)]} — {env}: training episode return", "", provenance, ""]
         if curves:
             name = CURVES_FILE if len(envs) == 1 else f"{env}_{CURVES_FILE}"
-            path = _plot_curves(curves, colors, f"{CURVE_SOURCE[env]}: training episode return, "
+            path = _plot_curves(curves, colors, f"{CURVE_SOURCE[_env_family(env)]}: training episode return, "
                                 f"{CURVE_ESTIMATOR.upper()} over seeds, 95 % bootstrap band", out / name)
             written.append(path)
             counts = ", ".join(f"{m} {len(c)}" for m, c in run_curves.items())
@@ -1323,6 +1443,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
             name = "shaping_scale.csv" if len(envs) == 1 else f"{env}_shaping_scale.csv"
             written.append(_write_csv(out / name, scale, columns=list(scale[0])))
             sections += _shaping_section(scale)
+    if gym_rows:  # the overview of every task first: ours beside CleanRL's published PPO
+        sections = _cleanrl_section(gym_rows) + sections
     header, _ = _provenance(study_dir, first_table, reps, seed, command)
     if curve_faults:
         header += [f"- **Partial report**: the training curve of {len(curve_faults)} run(s) is missing or damaged: "
