@@ -239,6 +239,7 @@ def curve_fault(run_dir: str | Path) -> str | None:
 
 CURVE_TEXT_COLUMNS = frozenset({"condition"})
 CURVE_WHOLE_COLUMNS = frozenset({"iteration", "frames", "episodes", "eval_seed"})
+CURVE_UNSCORED_COLUMNS = frozenset({"collision_rate"})  # NaN where the task has none (a gymnasium task)
 
 
 def read_eval_curve(run_dir: str | Path) -> list[dict[str, Any]]:
@@ -247,7 +248,8 @@ def read_eval_curve(run_dir: str | Path) -> list[dict[str, Any]]:
     Raises:
         ConfigError: the file is missing or unreadable, lacks a column of
             :data:`~torchrl_srpo.training.curves.CURVE_COLUMNS`, holds no row, has a row cut
-            short or damaged, a value that is not a (finite) number, an evaluation repeated or out
+            short or damaged, a value that is not a (finite) number (a ``collision_rate`` may be NaN:
+            a gymnasium task has no collisions), an evaluation repeated or out
             of order, or a first evaluation after frame 0 (the untrained policy is the curve's
             first point): the message names the file (and the line).
 
@@ -280,6 +282,9 @@ def read_eval_curve(run_dir: str | Path) -> list[dict[str, Any]]:
                 number = float(value)
             except ValueError:
                 raise ConfigError(f"'{path}' line {line}: {key} {value!r} is not a number") from None
+            if key in CURVE_UNSCORED_COLUMNS and math.isnan(number):
+                entry[key] = number
+                continue
             if not math.isfinite(number) or (key in CURVE_WHOLE_COLUMNS and number != int(number)):
                 raise ConfigError(f"'{path}' line {line}: {key} {value!r} is not a "
                                   f"{'whole ' if key in CURVE_WHOLE_COLUMNS else 'finite '}number")
