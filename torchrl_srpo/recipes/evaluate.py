@@ -9,9 +9,11 @@
 
 ACC runs are evaluated at the lead-noise variances 0/1/2/4 (Fig. 6) and in the three OOD
 environments (Table II: friction/perception 0.2/1.0, 0.5/0.2, 1.0/1.0); highway runs on the
-nominal and the adversarial test env with the Table I violation metrics. The policy is
-deterministic and every run is scored on the same scenarios (``seed=``), so columns are
-comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
+nominal and the adversarial test env with the Table I violation metrics; gymnasium runs
+(``env.name=gym``) on ``episodes`` fresh episodes of their own task (the row's ``condition``),
+beside their end-of-training return (``train_return``: the training episodes of the last 10
+iterations, from ``metrics.csv``). The policy is deterministic and every run is scored on the
+same scenarios (``seed=``), so columns are comparable. ACC returns are also given as a fraction of the oracle's: the normalised score
 ``(R - R_random) / (R_oracle - R_random)`` (0 = uniform random policy, 1 = oracle), on
 ``oracle_episodes`` scenarios per condition. Highway returns likewise as a fraction of the
 planner's (:mod:`torchrl_srpo.envs.highway.planner`, 0 = random, 1 = planner; the lane-keeping
@@ -33,7 +35,7 @@ every run on the step-exact batched env, ``batched_episodes`` (64) per env in ab
 and the first ``highway_env_seeds`` (2) seeds of every method on highway-env as well, the two
 judgements set side by side in the summary), ``planner_episodes`` (4, 0 = no
 planner), ``seed`` (10000, of the evaluation
-scenarios; a highway run is judged on ``seed`` + its own seed, each row's ``eval_seed``), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``highway_conditions`` (``test``:
+scenarios; a highway or gymnasium run is judged on ``seed`` + its own seed, each row's ``eval_seed``), ``conditions`` (``all``, ``noise`` or ``ood``; ACC), ``highway_conditions`` (``test``:
 nominal and adversarial, ``ood``: the out-of-distribution test envs of docs/highway.md, or ``all``;
 highway), ``out`` (default: beside the
 runs, ``<run dir>/eval.csv`` for one run, ``eval.csv`` in the runs' common folder for several),

@@ -3,6 +3,7 @@
     python recipes/study.py acc                       # Sec. VI-B: Fig. 5, Fig. 6, Table II; 10 seeds (~10 min / seed)
     python recipes/study.py highway                   # Sec. VI-A: Fig. 3, Table I; 10 seeds (~4 min / seed)
     python recipes/study.py acc_sensitivity           # lambda (reward / sigma_J units) and proxy vs PPO; 5 seeds
+    python recipes/study.py mujoco backend=pool workers=16   # PPO and PPO+SRPO on 3 MuJoCo tasks, 1M frames, 3 seeds
     python recipes/study.py acc seeds=0,1,2 methods=srpo,ppo root=studies
     python recipes/study.py acc seeds=0 collector.total_frames=50000   # dotted keys go to every recipe
     python recipes/study.py acc backend=pool workers=2                # 2 runs at once on this machine
@@ -31,6 +32,11 @@ stratified-bootstrap intervals, SRPO's probability of improvement over each base
 permutation tests, the smallest difference the seeds can detect; ``recipes/study_report.py``
 rewrites it from the results). Each invocation's command and machine are appended to
 ``study.json``, which the report cites.
+
+The ``mujoco`` study trains PPO and PPO+SRPO on Hopper-v5, HalfCheetah-v5 and Walker2d-v5
+(``ppo-hopper``, ``srpo-hopper``, ...; about 20 minutes of a free core per run), scores each
+run on 64 fresh episodes of its task beside its end-of-training return, and reports them per
+task beside CleanRL's published PPO returns (docs/benchmarks.md).
 
 The sensitivity studies (``acc_sensitivity``, ``highway_sensitivity``) compare PPO with PPO+SRPO at
 ``lambda`` = 0.1, 1, 10 in reward units and in ``sigma_J`` units and with each rank proxy

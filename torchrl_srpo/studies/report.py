@@ -18,6 +18,12 @@ plus ``sample_efficiency.png`` (IQM of the training return over seeds against fr
 bands: Figs. 3 and 5) and ``report.md``, which puts the tables, the paper's numbers, one plain
 sentence per comparison and the figures together, each table with its seeds, machine and command.
 
+A gymnasium study (``recipes/study.py mujoco``) gets one table per task (``stats_gym_<task>.csv``:
+the evaluation return and the end-of-training return, CleanRL's published PPO return beside our
+PPO's where CleanRL gives one, :data:`CLEANRL_PPO_MUJOCO`), its own training and learning curves,
+and opens with the benchmark table of every task beside CleanRL's (:func:`cleanrl_benchmark_lines`);
+its methods are compared task by task.
+
 Where the study's runs keep evaluated learning curves (``eval_curve.csv``), the report adds a
 learning-speed section (:mod:`torchrl_srpo.studies.learning_speed`): per curve condition
 ``eval_curve_<condition>.png`` (IQM of the evaluated return over seeds against frames, 95 %
@@ -99,7 +105,12 @@ from torchrl_srpo.training.reporting import ADVANTAGE_KEY, SHAPING_KEY, shaping_
 from torchrl_srpo.training.run import RunFiles
 
 __all__ = [
+    "CLEANRL_PPO_MUJOCO",
     "check_publication_folder",
+    "cleanrl_benchmark_lines",
+    "cleanrl_ppo",
+    "gym_section",
+    "gym_table",
     "publish_study_rows",
     "EVAL_FILE",
     "REFERENCE_METHOD",
