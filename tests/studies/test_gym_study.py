@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import random
 import shutil
@@ -154,6 +155,16 @@ def test_report_names_a_missing_gym_score_by_task_method_and_seed(tmp_path):
     with pytest.raises(ConfigError, match=r"table gym_Pendulum-v1 \(Pendulum-v1\) lacks PPO seed 2: "
                                           r"end-of-training return \(pass partial=true"):
         write_study_report(tmp_path, reps=20, reference=SRPO)
+
+
+def test_report_names_a_trained_task_without_any_evaluation_row(tmp_path):
+    evaluate.write_csv(tmp_path / "eval.csv", synthetic_gym_rows(tmp_path, tasks=("Hopper-v5",)))
+    run = tmp_path / "ppo-walker2d-seed0"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps({"env": "gym", "method": "PPO", "seed": 0, "iterations": 0,
+                                                  "config": {"env": {"gym": {"id": "Walker2d-v5"}}}}))
+    with pytest.raises(ConfigError, match=r"table gym_Walker2d-v5 \(Walker2d-v5\) lacks PPO seed 0: no scores"):
+        write_study_report(tmp_path, reps=20, reference=SRPO, run_dirs=[run])
 
 
 def test_benchmark_table_gives_mean_and_std_over_runs_beside_cleanrl():

@@ -468,10 +468,11 @@ def _value(row: Mapping[str, str | None] | None, column: str) -> float:
         return math.nan
 
 
-def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]], list[str]]:
+def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]], list[str], dict[str, str]]:
     """``(env, method, seed)`` of the run directories with a ``summary.json`` (a gymnasium run's env:
-    its task's :func:`gym_section`), and the faults of the summaries that cannot be read (each naming its file)."""
-    runs, faults = [], []
+    its task's :func:`gym_section`), the faults of the summaries that cannot be read (each naming its
+    file), and the gymnasium tasks of the runs (env key -> task id)."""
+    runs, faults, tasks = [], [], {}
     for run_dir in run_dirs:
         try:
             summary = study_folder.read_summary(run_dir)
@@ -482,9 +483,11 @@ def _recorded_runs(run_dirs: Sequence[Path]) -> tuple[list[tuple[str, str, int]]
             env = str(summary["env"])
             if env == GYM:
                 task = ((summary.get("config") or {}).get("env") or {}).get(GYM, {}).get("id")
-                env = gym_section(str(task or str(summary.get("simulator", "")).split(" ")[-1]))
+                task = str(task or str(summary.get("simulator", "")).split(" ")[-1])
+                env = gym_section(task)
+                tasks[env] = task
             runs.append((env, str(summary["method"]), int(summary["seed"])))
-    return runs, faults
+    return runs, faults, tasks
 
 
 def _curve_faults(study_dir: Path, rows: Sequence[Mapping[str, str]], run_dirs: Sequence[Path]) -> dict[str, str]:
@@ -1289,7 +1292,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     if run_dirs is None:
         run_dirs = sorted(path.parent for path in study_dir.glob(f"*/{RunFiles.SUMMARY}"))
     run_dirs = [Path(path) for path in run_dirs]
-    recorded, _ = _recorded_runs(run_dirs)
+    recorded, _, recorded_tasks = _recorded_runs(run_dirs)
     if seeds is not None:
         wanted, present = set(seeds), {int(r[SEED]) for r in rows}
         missing = sorted(wanted - present)
@@ -1312,7 +1315,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     speed_faults = study_folder.eval_curve_faults(study_dir, run_names)
     if reps < 1:
         raise ConfigError(f"reps = {reps}: must be >= 1")
-    tasks = {gym_section(str(row[CONDITION])): str(row[CONDITION]) for row in gym_rows}  # env key -> task id
+    # env key -> task id: every task evaluated or trained (a task with runs but no rows is a gap, named)
+    tasks = {**recorded_tasks, **{gym_section(str(row[CONDITION])): str(row[CONDITION]) for row in gym_rows}}
     envs = [env for env in [*TABLES, *tasks] if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
     gaps: dict[str, list[str]] = {}  # table name -> what it lacks
     for env in envs:
@@ -1322,7 +1326,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                                                                                 if run[0] == env})
         fields = set(rows[0])
         for spec in _tables_for(env, tasks):
-            evaluated = any(r[ENV] == env and r[CONDITION] in {c.condition for c in spec.cells} for r in rows)
+            evaluated = env in tasks or any(r[ENV] == env and r[CONDITION] in {c.condition for c in spec.cells}
+                                            for r in rows)
             # a table eval.csv has columns (an oracle-less ACC study: no normalised one) and rows for (a highway
             # study evaluated on the paper's two test envs only: no OOD table)
             if spec.cells[0].column in fields and evaluated:
