@@ -18,6 +18,7 @@ from torchrl_srpo.studies.learning_speed import (
     condition_speeds,
     frames_to_threshold,
     normalised_auc,
+    settling,
     speed_statistics,
 )
 from torchrl_srpo.studies.report import CURVE_STATS_COLUMNS, write_study_report
@@ -94,20 +95,25 @@ def test_frames_to_threshold_auc_and_censoring_are_as_computed_by_hand(tmp_path)
     assert floats(reach["PPO"]["values"]) == [400] * 4 and reach["PPO"]["censored"] == "0"
     assert floats(reach["SAC"]["values"]) == [400] * 4 and reach["SAC"]["censored"] == "4"  # never reached
     assert {r["horizon"] for r in rows} == {"400.0"} and reach["SAC"]["better"] == "lower"
-    assert float(reach["SAC"]["difference"]) == 150 - 400 and float(reach["SAC"]["p_reference_better"]) == 1.0
-    assert reach["SAC"]["reference_values"] == reach["PPO+SRPO"]["values"]
-    assert reach["SAC"]["compared_censored"] == "4" and reach["SAC"]["reference_censored"] == "0"
+    # every method against PPO, the anchor: difference = method - PPO
+    assert {r["baseline"] for r in rows} == {"PPO", ""} and reach["PPO"]["baseline"] == ""
+    assert float(reach["PPO+SRPO"]["difference"]) == 150 - 400 and float(reach["PPO+SRPO"]["p_method_better"]) == 1.0
+    assert float(reach["SAC"]["difference"]) == 0 and float(reach["SAC"]["p_method_better"]) == 0.5  # both at 400
+    assert reach["SAC"]["method_values"] == reach["SAC"]["values"]
+    assert reach["SAC"]["baseline_values"] == reach["PPO"]["values"]
+    assert reach["SAC"]["method_censored"] == "4" and reach["SAC"]["baseline_censored"] == "0"
 
     auc = by_method(rows, "auc")
     for method, (even, odd) in AUC.items():
         assert floats(auc[method]["values"]) == pytest.approx([even, odd, even, odd], abs=1e-12)
     assert float(auc["PPO+SRPO"]["iqm"]) == pytest.approx((AUC["PPO+SRPO"][0] + AUC["PPO+SRPO"][1]) / 2)
-    assert float(auc["PPO"]["difference"]) == pytest.approx(np.mean(AUC["PPO+SRPO"]) - AUC["PPO"][0])
+    assert float(auc["PPO+SRPO"]["difference"]) == pytest.approx(np.mean(AUC["PPO+SRPO"]) - AUC["PPO"][0])
+    assert float(auc["SAC"]["difference"]) == pytest.approx(AUC["SAC"][0] - AUC["PPO"][0])
     final = by_method(rows, "final")
     assert [floats(final[m]["values"]) for m in ("PPO+SRPO", "PPO", "SAC")] == [[1.0] * 4, [0.0] * 4, [-50.0] * 4]
 
     # the tests join the report's Holm family: 28 table comparisons + 2 conditions x 3 metrics x 2 methods
-    assert {r["family"] for r in rows if r["reference"]} == {"40"}
+    assert {r["family"] for r in rows if r["baseline"]} == {"40"}
     assert {r["family"] for r in read_stats(out / "stats_acc_noise.csv") if r["verdict"]} == {"40"}
     report = (out / "report.md").read_text()
     assert "Holm–Bonferroni over all 40 comparisons" in report and "12 of them the learning-speed numbers" in report
@@ -116,6 +122,8 @@ def test_frames_to_threshold_auc_and_censoring_are_as_computed_by_hand(tmp_path)
     assert "95% of the way from the untrained policy's IQM return" in report and "censored" in report
     assert "| SAC (4) | 400 | 400 [400, 400] | 0 of 4 (4 censored) |" in report
     assert "| PPO+SRPO (4) | 400 | 150 [" in report
+    assert "Each method against PPO (difference = method − PPO" in report
+    assert "PPO+SRPO vs PPO: PPO+SRPO is better than PPO by 250 (lower is better)" in report
     assert "Threshold: −5.00 = −100 + 0.95 × (0.00 − −100)" in report
     assert "Seeds 0, 1, 2, 3, all fresh" in report  # which seeds are fresh
     assert "![eval_curve_nominal](eval_curve_nominal.png)" in report
@@ -127,13 +135,14 @@ def test_a_comparison_of_different_budgets_takes_the_shorter_horizon():
               + [RunCurve("PPO", s, f"ppo-seed{s}", frames, np.array([-100.0, -60, -30, -10, 0])) for s in (0, 1)]
               + [RunCurve("B", s, f"b-seed{s}", short, np.array([-100.0, -80, -70, -60])) for s in (0, 1)]}
     speed, = condition_speeds(curves, ["A", "PPO", "B"], 0.95, reference="A")
-    stats = speed_statistics(speed, "A", reps=20)
-    horizon, ours, theirs, their_cut, our_cut = stats.compared["B"]
-    assert horizon == 300 and their_cut == 2 and our_cut == 0  # B never reaches -5 within its 300 frames
-    assert ours[:, 1].tolist() == [(-7500 - 2600 - 100) / 300] * 2  # A's AUC over the first 300 frames
+    stats = speed_statistics(speed, reps=20)
+    assert stats.baseline == "PPO"  # every method against the anchor
+    horizon, theirs, ppo, their_cut, ppo_cut = stats.compared["B"]
+    assert horizon == 300 and their_cut == 2 and ppo_cut == 2  # within 300 frames neither reaches -5 (PPO: at 400)
+    assert ppo[:, 1].tolist() == [(-8000 - 4500 - 2000) / 300] * 2  # PPO's AUC over the first 300 frames
     assert stats.values["A"][0][:, 1].tolist() == [(-7500 - 2600 - 100 + 50) / 400] * 2  # over its own 400
-    assert ours[:, 2].tolist() == [1.0, 1.0]  # the final return is each run's own
-    assert stats.compared["PPO"][0] == 400
+    assert ppo[:, 2].tolist() == [0.0, 0.0]  # the final return is each run's own
+    assert stats.compared["A"][0] == 400 and "PPO" not in stats.compared
     assert frames_to_threshold(frames, np.array([-100.0, -50, -2, 0, 1]), -5.0, horizon=150) == (150.0, True)
     assert normalised_auc(frames, np.array([0.0, 2, 2, 2, 2]), horizon=250) == pytest.approx((100 + 200 + 100) / 250)
 
@@ -219,8 +228,8 @@ def test_a_published_report_carries_the_curves_and_rebuilds_from_them(tmp_path):
     for row in committed:  # the table's numbers are recomputed from the CSV's own values
         values = floats(row["values"])
         assert math.isclose(float(row["mean"]), np.mean(values), abs_tol=1e-9)
-        if row["reference"]:
-            expected = np.mean(floats(row["reference_values"])) - np.mean(floats(row["compared_values"]))
+        if row["baseline"]:
+            expected = np.mean(floats(row["method_values"])) - np.mean(floats(row["baseline_values"]))
             assert math.isclose(float(row["difference"]), expected, abs_tol=1e-9)
 
 
@@ -241,8 +250,8 @@ def test_against_ppo_as_the_reference_with_the_seed_split(tmp_path):
     report = (folder / "report" / "report.md").read_text()
     assert "for every method, fresh seeds none (screening: 0, 1, 2, 3, exploratory)" in report
     reach = by_method(read_stats(folder / "report" / "stats_curve_nominal.csv"), "frames_to_threshold")
-    assert reach["PPO+SRPO"]["reference"] == "PPO" and float(reach["PPO+SRPO"]["difference"]) == 400 - 150
-    assert reach["PPO"]["reference"] == "" and "`curve_threshold = 0.95` in the definition of study `acc_sensitivity`" in report
+    assert reach["PPO+SRPO"]["baseline"] == "PPO" and float(reach["PPO+SRPO"]["difference"]) == 150 - 400
+    assert reach["PPO"]["baseline"] == "" and "`curve_threshold = 0.95` in the definition of study `acc_sensitivity`" in report
 
 
 def test_runs_evaluated_on_other_conditions_are_refused(tmp_path):
@@ -250,3 +259,28 @@ def test_runs_evaluated_on_other_conditions_are_refused(tmp_path):
     write_curve(folder / "ppo-seed1", RETURNS["ppo"](1), conditions=("nominal",))
     with pytest.raises(ConfigError, match=r"run\(s\) \['ppo-seed1'\] have no condition env1_low_friction"):
         write_study_report(folder, reps=20)
+
+
+# ---------------------------------------------------------------------------------------- settling
+def test_settling_reads_the_last_quarter_of_each_methods_budget(tmp_path):
+    folder = curve_study(tmp_path / "acc")
+    write_study_report(folder, reps=50)
+    rows = by_method(read_stats(folder / "report" / "stats_curve_nominal.csv"), "final")
+    # the window is 300-400 frames: SRPO gains 1 of its 101 rise (tolerance 5.05), PPO 10 of 100 (tolerance 5)
+    # on every seed, SAC 10 of 50 (tolerance 2.5)
+    assert {m: float(r["settling_start"]) for m, r in rows.items()} == {m: 300.0 for m in rows}
+    assert float(rows["PPO+SRPO"]["settling_gain"]) == 1.0 and float(rows["PPO+SRPO"]["settling_rise"]) == 101.0
+    assert rows["PPO+SRPO"]["settling"] == "settled"
+    assert float(rows["PPO"]["settling_gain"]) == 10.0 and rows["PPO"]["settling"] == "still rising"
+    assert float(rows["SAC"]["settling_tolerance"]) == pytest.approx(2.5) and rows["SAC"]["settling"] == "still rising"
+    report = (folder / "report" / "report.md").read_text()
+    assert "| PPO+SRPO | 400 | 300–400 | 1.00 [1.00, 1.00] | 101 | ±5.05 | settled |" in report
+    assert "*settled* where the interval lies within ±5% of the method's own rise" in report
+
+
+def test_a_falling_curve_and_an_unresolved_one():
+    frames = np.array([0.0, 100.0, 200.0, 300.0, 400.0])
+    falling = [RunCurve("A", s, f"a-seed{s}", frames, np.array([-100.0, 0, 0, 0, -20 - s])) for s in range(4)]
+    assert settling(falling, reps=50).verdict == "falling"
+    noisy = [RunCurve("A", s, f"a-seed{s}", frames, np.array([-100.0, 0, 0, 0, (-1) ** s * 30.0])) for s in range(4)]
+    assert settling(noisy, reps=50).verdict == "not resolved"

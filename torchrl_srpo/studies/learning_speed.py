@@ -48,11 +48,15 @@ __all__ = [
     "ConditionSpeed",
     "RunCurve",
     "SpeedMetric",
+    "SETTLING_TOLERANCE",
+    "SETTLING_WINDOW",
+    "Settling",
     "SpeedStats",
     "condition_speeds",
     "frames_to_threshold",
     "normalised_auc",
     "read_run_curves",
+    "settling",
     "speed_comparisons",
     "speed_statistics",
     "speed_threshold",
@@ -288,9 +292,9 @@ def condition_speeds(curves: Mapping[str, Sequence[RunCurve]], methods: Sequence
     return out
 
 
-def speed_comparisons(speed: ConditionSpeed, reference: str) -> int:
-    """How many comparisons the condition tests: each metric against each method but the reference."""
-    if reference not in speed.curves:
+def speed_comparisons(speed: ConditionSpeed) -> int:
+    """How many comparisons the condition tests: each metric of each method against the anchor."""
+    if speed.anchor is None:
         return 0
     return len(speed.metrics) * (len(speed.curves) - 1)
 
@@ -301,48 +305,115 @@ class SpeedStats:
 
     Attributes:
         speed: the condition.
-        reference: the method compared with every other one.
+        baseline: the method every other one is compared with (the condition's anchor, PPO where
+            the study has it).
         values: method -> ``([runs, metrics], censored)`` over its own horizon.
         estimates: method -> ``{"mean", "iqm"}`` -> an :class:`Estimate` per metric.
-        comparisons: baseline -> a :class:`Comparison` per metric (reference against it; Holm-adjusted
-            with the report's family afterwards).
-        compared: baseline -> ``(horizon, reference's values, baseline's values, baseline's censored,
-            reference's censored)`` the comparison is computed from.
+        comparisons: method -> a :class:`Comparison` per metric (the method against the baseline:
+            difference = method - baseline; Holm-adjusted with the report's family afterwards).
+        compared: method -> ``(horizon, method's values, baseline's values, method's censored,
+            baseline's censored)`` the comparison is computed from.
+        settling: method -> its :class:`Settling` over the last part of its budget.
 
     Examples:
         >>> frames = np.array([0.0, 100.0])
         >>> curves = {"nominal": [RunCurve(m, s, f"{m}-seed{s}", frames, np.array([0.0, r + s]))
         ...                       for m, r in (("A", 2.0), ("PPO", 1.0)) for s in (0, 1)]}
-        >>> stats = speed_statistics(condition_speeds(curves, ["A", "PPO"], 0.9, "A")[0], "A", reps=20)
-        >>> [round(c.difference, 2) for c in stats.comparisons["PPO"]]  # frames, AUC, final: A - PPO
-        [0.0, 0.5, 1.0]
+        >>> stats = speed_statistics(condition_speeds(curves, ["A", "PPO"], 0.9, "A")[0], reps=20)
+        >>> stats.baseline, [round(c.difference, 2) for c in stats.comparisons["A"]]  # frames, AUC, final: A - PPO
+        ('PPO', [0.0, 0.5, 1.0])
     """
 
     speed: ConditionSpeed
-    reference: str
+    baseline: str | None
     values: dict[str, tuple[np.ndarray, int]]
     estimates: dict[str, dict[str, list[Estimate]]]
     comparisons: dict[str, list[Comparison]] = field(default_factory=dict)
     compared: dict[str, tuple[float, np.ndarray, np.ndarray, int, int]] = field(default_factory=dict)
+    settling: dict[str, "Settling"] = field(default_factory=dict)
 
 
-def speed_statistics(speed: ConditionSpeed, reference: str, reps: int = DEFAULT_REPS, seed: int = 0,
+SETTLING_WINDOW = 0.25
+"""The last fraction of a method's budget over which :func:`settling` measures its gain."""
+SETTLING_TOLERANCE = 0.05
+"""A gain within this fraction of the method's own rise (untrained to final IQM) counts as settled."""
+
+
+@dataclass(frozen=True)
+class Settling:
+    """Whether a method's evaluated curve has settled by the end of its budget.
+
+    Attributes:
+        start: the frame count the window starts at (``(1 - SETTLING_WINDOW)`` of the budget).
+        gain: the mean over seeds of each run's final return minus its return at ``start`` (the
+            curve interpolated there), with its stratified-bootstrap interval.
+        rise: the method's own rise, its final IQM return minus its untrained IQM return.
+        tolerance: ``SETTLING_TOLERANCE`` of ``|rise|``.
+        verdict: ``settled`` (the gain's interval lies within ``±tolerance``), ``still rising``
+            (its interval is above 0 and it is not settled), ``falling`` (below 0, not settled) or
+            ``not resolved``.
+
+    Examples:
+        >>> frames = np.array([0.0, 100.0, 200.0, 300.0, 400.0])
+        >>> flat = [RunCurve("A", s, f"a-seed{s}", frames, np.array([-100.0, -10, -1, 0, 0]) + s) for s in range(4)]
+        >>> settling(flat, reps=20).verdict
+        'settled'
+        >>> rising = [RunCurve("B", s, f"b-seed{s}", frames, np.array([-100.0, -80, -60, -40, -20 + s])) for s in range(4)]
+        >>> settling(rising, reps=20).verdict, settling(rising, reps=20).gain.point  # from -40 at 300 frames
+        ('still rising', 21.5)
+    """
+
+    start: float
+    gain: Estimate
+    rise: float
+    tolerance: float
+    verdict: str
+
+
+def settling(curves: Sequence[RunCurve], reps: int = DEFAULT_REPS, seed: int = 0) -> Settling:
+    """The gain of ``curves`` (one method's runs) over the last :data:`SETTLING_WINDOW` of their
+    common budget, and whether it is within :data:`SETTLING_TOLERANCE` of their own rise."""
+    horizon = float(min(curve.budget for curve in curves))
+    start = (1.0 - SETTLING_WINDOW) * horizon
+    gains = np.array([[np.interp(horizon, c.frames, c.returns) - np.interp(start, c.frames, c.returns)]
+                      for c in curves])
+    gain = task_estimates({"gain": gains}, reps=reps, seed=seed)["gain"]["mean"][0]
+    first = np.array([c.returns[0] for c in curves])[:, None]
+    last = np.array([np.interp(horizon, c.frames, c.returns) for c in curves])[:, None]
+    rise = float(iqm_per_column(last)[0] - iqm_per_column(first)[0])
+    tolerance = SETTLING_TOLERANCE * abs(rise)
+    if -tolerance <= gain.low and gain.high <= tolerance:
+        verdict = "settled"
+    elif gain.low > 0:
+        verdict = "still rising"
+    elif gain.high < 0:
+        verdict = "falling"
+    else:
+        verdict = "not resolved"
+    return Settling(start, gain, rise, tolerance, verdict)
+
+
+def speed_statistics(speed: ConditionSpeed, reps: int = DEFAULT_REPS, seed: int = 0,
                      permutation_reps: int | None = None) -> SpeedStats:
-    """IQM and mean of each metric over each method's seeds (stratified bootstrap), and the
-    reference against every other method (probability of improvement, Welch, permutation test)."""
+    """IQM and mean of each metric over each method's seeds (stratified bootstrap), every method
+    against the condition's anchor (probability of improvement, Welch, permutation test), and
+    whether each method's curve has settled by the end of its budget."""
     values = {method: speed.values(method) for method in speed.curves}
     estimates = task_estimates({m: v for m, (v, _) in values.items()}, reps=reps, seed=seed)
-    stats = SpeedStats(speed, reference, values, estimates)
-    if reference not in speed.curves:
+    stats = SpeedStats(speed, speed.anchor, values, estimates,
+                       settling={method: settling(curves, reps=reps, seed=seed)
+                                 for method, curves in speed.curves.items()})
+    baseline = speed.anchor
+    if baseline is None:
         return stats
     directions = [metric.higher_is_better for metric in speed.metrics]
     for method in speed.curves:
-        if method == reference:
+        if method == baseline:
             continue
-        horizon = speed.horizon(reference, method)
-        ours, our_cut = speed.values(reference, horizon)
-        theirs, their_cut = speed.values(method, horizon)
-        stats.compared[method] = (horizon, ours, theirs, their_cut, our_cut)
+        horizon = speed.horizon(baseline, method)
+        theirs, their_cut = speed.values(baseline, horizon)
+        ours, our_cut = speed.values(method, horizon)
+        stats.compared[method] = (horizon, ours, theirs, our_cut, their_cut)
         stats.comparisons[method] = compare(ours, theirs, directions, reps=reps, seed=seed,
                                             permutation_reps=permutation_reps)
     return stats

@@ -70,6 +70,8 @@ from torchrl_srpo.studies.judges import comparison_section, judge_comparison, ta
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.learning_speed import (
     ANCHOR_METHOD,
+    SETTLING_TOLERANCE,
+    SETTLING_WINDOW,
     THRESHOLD_METRIC,
     SpeedStats,
     condition_speeds,
@@ -979,14 +981,20 @@ SPEED_CURVE_POINTS = 10_000  # every evaluated point is estimated (curves have a
 CURVE_STATS_COLUMNS = (
     "env", "condition", "metric", "better", "method", "runs", "seeds", "values", "censored", "horizon",
     "eval_seed", "episodes", "threshold_fraction", "anchor", "untrained_iqm", "anchor_final_iqm", "threshold",
-    "mean", "mean_low", "mean_high", "iqm", "iqm_low", "iqm_high", "reference", "comparison_horizon",
-    "reference_values", "compared_values", "reference_censored", "compared_censored", "difference",
-    "p_reference_better", "p_reference_better_low", "p_reference_better_high", "welch_p", "permutation_p",
+    "mean", "mean_low", "mean_high", "iqm", "iqm_low", "iqm_high", "baseline", "comparison_horizon",
+    "method_values", "baseline_values", "method_censored", "baseline_censored", "difference",
+    "p_method_better", "p_method_better_low", "p_method_better_high", "welch_p", "permutation_p",
     "welch_p_holm", "permutation_p_holm", "family", "mde_80", "runs_for_80", "verdict",
+    "settling_start", "settling_gain", "settling_gain_low", "settling_gain_high", "settling_rise",
+    "settling_tolerance", "settling",
 )
 """The columns of ``stats_curve_<condition>.csv``: one row per metric and method; ``values`` are the
-runs' numbers over the method's own horizon (in the order of ``seeds``), ``reference_values`` and
-``compared_values`` those the comparison with the reference is computed from (over ``comparison_horizon``)."""
+runs' numbers over the method's own horizon (in the order of ``seeds``); ``method_values`` and
+``baseline_values`` those the method's comparison with the baseline (PPO where the study has it) is
+computed from (over ``comparison_horizon``), ``difference`` = method - baseline and
+``p_method_better`` the probability of improvement; the ``settling_*`` columns (on every row of the
+method) whether its curve has settled by the end of its budget
+(:class:`~torchrl_srpo.studies.learning_speed.Settling`)."""
 
 
 def _values_text(values: np.ndarray) -> str:
@@ -1013,13 +1021,20 @@ def _speed_rows(env: str, stats: SpeedStats) -> list[dict[str, Any]]:
                    "iqm_low": _csv_number(iqm.low), "iqm_high": _csv_number(iqm.high)}
             if method in stats.comparisons:
                 c = stats.comparisons[method][index]
-                horizon, ours, theirs, their_cut, our_cut = stats.compared[method]
-                row.update({"reference": stats.reference, "comparison_horizon": _csv_number(horizon),
-                            "reference_values": _values_text(ours[:, index]),
-                            "compared_values": _values_text(theirs[:, index]),
-                            "reference_censored": our_cut if metric is THRESHOLD_METRIC else "",
-                            "compared_censored": their_cut if metric is THRESHOLD_METRIC else "",
-                            **_comparison_columns(c)})
+                horizon, ours, theirs, our_cut, their_cut = stats.compared[method]
+                columns = _comparison_columns(c)
+                columns = {key.replace("p_reference_better", "p_method_better"): value for key, value in columns.items()}
+                row.update({"baseline": stats.baseline, "comparison_horizon": _csv_number(horizon),
+                            "method_values": _values_text(ours[:, index]),
+                            "baseline_values": _values_text(theirs[:, index]),
+                            "method_censored": our_cut if metric is THRESHOLD_METRIC else "",
+                            "baseline_censored": their_cut if metric is THRESHOLD_METRIC else "", **columns})
+            settled = stats.settling[method]
+            row.update({"settling_start": _csv_number(settled.start), "settling_gain": _csv_number(settled.gain.point),
+                        "settling_gain_low": _csv_number(settled.gain.low),
+                        "settling_gain_high": _csv_number(settled.gain.high),
+                        "settling_rise": _csv_number(settled.rise), "settling_tolerance": _csv_number(settled.tolerance),
+                        "settling": settled.verdict})
             rows.append(row)
     return rows
 
@@ -1037,8 +1052,9 @@ def _speed_rule_lines(fraction: float, rule_source: str, reference: str) -> list
         f"(`{study_folder.CURVE_FILE}`). The figures show the {CURVE_ESTIMATOR.upper()} over seeds of the "
         f"evaluated return at each evaluated frame count with its {CONFIDENCE:.0%} stratified-bootstrap band "
         "(rliable's sample-efficiency curves), one per condition. From each run's curve, three numbers; per method "
-        f"their IQM over seeds [{CONFIDENCE:.0%} stratified-bootstrap CI], and against {reference} the probability "
-        f"of improvement and Welch's and the permutation test, in the report's Holm family:",
+        f"their IQM over seeds [{CONFIDENCE:.0%} stratified-bootstrap CI], and every method against {ANCHOR_METHOD} "
+        f"({reference} where the study has no {ANCHOR_METHOD}): the probability of improvement and Welch's and the "
+        "permutation test, in the report's Holm family:",
         "",
         f"- **frames to threshold** (↓): the first evaluated frame count whose return is at or above the "
         f"condition's threshold, fixed before the runs ({rule_source}): {fraction:.0%} of the way from the "
@@ -1054,6 +1070,14 @@ def _speed_rule_lines(fraction: float, rule_source: str, reference: str) -> list
         "Horizon: a method's budget (the last evaluated frame count of its runs); a comparison of two methods with "
         "different budgets takes the shorter one for both (the longer curve interpolated linearly at it), so that "
         "neither is censored earlier than the other.",
+        "",
+        f"**Settled by its budget?** Per method, the gain of each run's evaluated return over the last "
+        f"{SETTLING_WINDOW:.0%} of the method's budget (its final return minus its return at "
+        f"{1 - SETTLING_WINDOW:.0%} of the budget, interpolated), the mean over seeds with its {CONFIDENCE:.0%} "
+        f"stratified-bootstrap interval: *settled* where the interval lies within ±{SETTLING_TOLERANCE:.0%} of "
+        "the method's own rise (its final IQM return minus its untrained one), *still rising* where it is above 0 "
+        "and not settled, *falling* where it is below 0 and not settled, else *not resolved*. The rule was fixed "
+        "before the runs it judges.",
         "",
     ]
 
@@ -1087,25 +1111,34 @@ def _speed_section(stats: SpeedStats, figure: Path, reference: str) -> list[str]
                            + (f" ({censored} censored)" if censored else ""))
         body.append(row)
     lines += _markdown_table(header, body) + [""]
+    settled_header = ["method", "budget (frames)", "window (frames)", "gain over the window, mean [95 % CI]",
+                      "own rise (IQM)", "tolerance", "verdict"]
+    settled_body = [[method, _frames(speed.horizon(method)), f"{_frames(s.start)}–{_frames(speed.horizon(method))}",
+                     _fmt_interval(s.gain), _fmt(s.rise), f"±{_fmt(s.tolerance)}", s.verdict]
+                    for method, s in stats.settling.items()]
+    lines += ["Settled by its budget? (the evaluated return's gain over the last quarter of each method's budget):", "",
+              *_markdown_table(settled_header, settled_body), ""]
+    baseline = stats.baseline
     if not stats.comparisons:
-        return lines + [f"No {reference} curves here: no comparisons.", "", f"![{figure.stem}]({figure.name})", ""]
-    lines += [f"{reference} against each method (difference = {reference} − method, of the means; over the "
+        return lines + [f"No {ANCHOR_METHOD} or {reference} curves here: no comparisons.", "",
+                        f"![{figure.stem}]({figure.name})", ""]
+    lines += [f"Each method against {baseline} (difference = method − {baseline}, of the means; over the "
               "comparison's horizon):", ""]
-    header = ["metric", "method", "horizon", "censored (ref. / method)", "difference",
-              f"P({reference} better) [95 % CI]", "Welch p", "Welch p, Holm", "permutation p", "permutation p, Holm",
+    header = ["metric", "method", "horizon", f"censored (method / {baseline})", "difference",
+              "P(method better) [95 % CI]", "Welch p", "Welch p, Holm", "permutation p", "permutation p, Holm",
               "verdict (Holm)"]
     body, sentences = [], []
     for index, metric in enumerate(speed.metrics):
         for method, comparisons in stats.comparisons.items():
             c = comparisons[index]
-            horizon, ours, theirs, their_cut, our_cut = stats.compared[method]
+            horizon, ours, theirs, our_cut, their_cut = stats.compared[method]
             cut = (f"{our_cut} of {len(ours)} / {their_cut} of {len(theirs)}" if metric is THRESHOLD_METRIC else "")
             body.append([metric.label, method, _frames(horizon), cut, _fmt(c.difference),
                          _fmt_interval(c.improvement, PROBABILITY_DECIMALS), _fmt_p(c.welch_p),
                          _fmt_p(c.welch_p_judged), _fmt_p(c.permutation_p), _fmt_p(c.permutation_p_judged),
                          c.verdict()])
             cell = Cell(f"{speed.condition}: {metric.label}", speed.condition, metric.name, metric.higher_is_better)
-            sentences.append(_sentence(cell, reference, method, c))
+            sentences.append(_sentence(cell, method, baseline, c))
     return lines + _markdown_table(header, body) + [""] + sentences + ["", f"![{figure.stem}]({figure.name})", ""]
 
 
@@ -1258,12 +1291,12 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     speeds_of = {env: condition_speeds(curves, methods, fraction, reference, draws)
                  for env, (curves, draws) in run_speed_curves.items() if env in envs}
     # one family: every comparison of the report, Holm-adjusted together before any verdict is written
-    speed_family = sum(speed_comparisons(speed, reference) for speeds in speeds_of.values() for speed in speeds)
+    speed_family = sum(speed_comparisons(speed) for speeds in speeds_of.values() for speed in speeds)
     family = sum(_comparisons_in(table, reference) for tables in tables_of.values() for table in tables) + speed_family
     resamples = permutation_resamples(max(family, 1), reps)
     stats_of = {table.spec.name: _table_stats(table, reference, reps, seed, permutation_reps=resamples)
                 for tables in tables_of.values() for table in tables}
-    speed_stats_of = {env: [speed_statistics(speed, reference, reps, seed, permutation_reps=resamples)
+    speed_stats_of = {env: [speed_statistics(speed, reps, seed, permutation_reps=resamples)
                             for speed in speeds] for env, speeds in speeds_of.items()}
     _adjust_family([*stats_of.values(), *(stats for all_stats in speed_stats_of.values() for stats in all_stats)])
     for env in envs:
