@@ -149,11 +149,11 @@ def acc_run(tmp_path_factory):
     return root / "srpo"
 
 
-def highway_run(path):
+def highway_run(path, seed=0):
     cfg = load_config(PPOTrainConfig, CONFIGS_DIR / "ppo_srpo.yaml",
                       ["env.name=highway", "env.num_envs=1", "env.highway.duration=2",
-                       "env.highway.simulation_frequency=5", "env.highway.vehicles_count=3"])
-    env = builders.make_env(cfg.env, seed=0, num_envs=1)
+                       "env.highway.simulation_frequency=5", "env.highway.vehicles_count=3", f"seed={seed}"])
+    env = builders.make_env(cfg.env, seed=seed, num_envs=1)
     actor, _ = builders.make_ppo_actor_critic(env, cfg.ppo, encoder=make_observation_encoder(cfg.env))
     env.close()
     run = RunDirectory.create(path)
@@ -175,14 +175,25 @@ def test_evaluate_draws_acc_figures_only_when_asked(acc_run, tmp_path):
     )
 
 
-def test_evaluate_writes_a_clip_per_highway_env(tmp_path):
-    run_dir = highway_run(tmp_path / "highway-run")
-    evaluate.main([str(run_dir), "highway_episodes=1", "render_episodes=1", "video_format=gif", "progress=false",
-                   f"out={tmp_path / 'hw.csv'}"])
+def test_evaluate_writes_a_clip_per_highway_env(tmp_path, monkeypatch):
+    import torchrl_srpo.eval.render as render
+
+    seeds, real = [], render.record_highway_episodes
+    monkeypatch.setattr(render, "record_highway_episodes", lambda *a, seed, **k: seeds.append(seed) or real(
+        *a, seed=seed, **k))
+    run_dir = highway_run(tmp_path / "highway-run", seed=3)
+    rows = evaluate.main([str(run_dir), "highway_episodes=1", "render_episodes=1", "video_format=gif",
+                          "planner_episodes=0", "progress=false", f"out={tmp_path / 'hw.csv'}"])
+    assert seeds == [10003, 10003]  # the run's own evaluation seed, as it was judged
     clips = sorted((run_dir / "episodes").iterdir())
     assert [clip.name.split("_")[0] for clip in clips] == ["adversarial-episode0", "nominal-episode0"]
     for clip in clips:
         assert count_video_frames(clip) in (1 + 5, 1 + 2 * 5)  # 1 or 2 agent steps (a crash ends it early)
+    # each clip is the episode its row scored
+    returns = {row["condition"]: row["return_mean"] for row in rows}
+    for clip in clips:
+        condition, rest = clip.name.split("-episode0_return")
+        assert float(rest.split("_")[0]) == pytest.approx(returns[condition], abs=0.05)
 
 
 @pytest.mark.parametrize("option, match", [

@@ -369,3 +369,129 @@ def test_the_batched_judge_scores_every_run_and_highway_env_the_subset(tmp_path,
         highway_eval.evaluate_highway = real
     assert not calls
     assert [r["return_mean"] for r in again] == [r["return_mean"] for r in rows]
+
+
+def planner_draws(monkeypatch) -> list[tuple[int, bool]]:
+    """Records ``(seed, adversarial)`` of every scenario draw the planner scores make."""
+    import torchrl_srpo.envs.highway.planner as planner
+
+    draws, real = [], planner.sample_highway_scenarios
+    monkeypatch.setattr(planner, "sample_highway_scenarios",
+                        lambda config, episodes, *, adversarial, seed: draws.append((seed, adversarial))
+                        or real(config, episodes, adversarial=adversarial, seed=seed))
+    return draws
+
+
+def test_the_planner_scores_each_run_on_its_own_draw_solved_once_per_seed(tmp_path, monkeypatch):
+    runs = [str(untrained_highway_run(tmp_path / name, seed)) for name, seed in (("a-seed3", 3), ("b-seed3", 3),
+                                                                                 ("a-seed4", 4))]
+    draws = planner_draws(monkeypatch)
+    rows = evaluate.main([*runs, "highway_episodes=1", "planner_episodes=1", "progress=false",
+                          f"out={tmp_path / 'hw.csv'}"])
+    # one planner solve per (seed, env), the two runs of seed 3 sharing theirs
+    assert sorted(draws) == [(10003, False), (10003, True), (10004, False), (10004, True)]
+    by = {(Path(r["run"]).name, r["condition"]): r for r in rows}
+    assert {name: by[name, "nominal"]["eval_seed"] for name in ("a-seed3", "b-seed3", "a-seed4")} == {
+        "a-seed3": 10003, "b-seed3": 10003, "a-seed4": 10004}
+    assert not any(evaluate.PLANNER_SEED in row for row in rows)  # the planner's seed is the row's eval_seed
+    references = lambda row: (row["planner_mean"], row["planner_random_mean"], row["planner_idm_mean"])  # noqa: E731
+    for condition in ("nominal", "adversarial"):
+        assert references(by["a-seed3", condition]) == references(by["b-seed3", condition])
+        assert references(by["a-seed3", condition]) != references(by["a-seed4", condition])
+
+
+def test_planner_only_draws_from_each_run_seed_and_names_another_seed_in_the_row(tmp_path, monkeypatch):
+    run = str(untrained_highway_run(tmp_path / "run3"))
+    out = tmp_path / "hw.csv"
+    scored = evaluate.main([run, "highway_episodes=1", "planner_episodes=1", "progress=false", f"out={out}"])
+    draws = planner_draws(monkeypatch)
+    rescored = evaluate.main([run, "planner_only=true", "planner_episodes=1", "progress=false", f"out={out}"])
+    assert sorted(draws) == [(10003, False), (10003, True)]
+    assert [r["planner_mean"] for r in rescored] == pytest.approx([r["planner_mean"] for r in scored])
+    assert evaluate.PLANNER_SEED not in read_csv(out)[0]  # the planner's seed is the rows' eval_seed
+    # rows written before each seed had its own draw carry no eval_seed: the planner's seed goes in planner_seed
+    legacy = read_csv(out)
+    for row in legacy:
+        del row["eval_seed"]
+    evaluate.write_csv(out, legacy)
+    evaluate.main([run, "planner_only=true", "planner_episodes=1", "progress=false", f"out={out}"])
+    assert [row[evaluate.PLANNER_SEED] for row in read_csv(out)] == ["10003", "10003"]
+    assert [float(r["planner_mean"]) for r in read_csv(out)] == pytest.approx([r["planner_mean"] for r in scored])
+    # judged on the planner's seed again: the column goes
+    again = read_csv(out)
+    for row in again:
+        row["eval_seed"] = "10003"
+        del row[evaluate.PLANNER_SEED]
+    evaluate.write_csv(out, again)
+    rows = evaluate.main([run, "planner_only=true", "planner_episodes=1", "progress=false", f"out={out}"])
+    assert all(evaluate.PLANNER_SEED not in row for row in rows)
+
+
+def test_drawn_acc_episodes_are_the_run_seeds_own_scenarios(runs, tmp_path, monkeypatch):
+    import torchrl_srpo.envs.acc.oracle as oracle
+
+    seeds, real = [], oracle.sample_scenarios
+    monkeypatch.setattr(oracle, "sample_scenarios", lambda config, episodes, seed: seeds.append(seed)
+                        or real(config, episodes, seed=seed))
+    loaded = [load_run(runs[name]) for name in ("srpo0", "srpo1", "ppo0")]
+    for draw, expected in (("per_seed", [10000, 10001]), ("shared", [10000])):
+        seeds.clear()
+        _, options = evaluate.parse_arguments(["x", "conditions=ood", "episodes=2", "render_episodes=1",
+                                               "oracle_iterations=2", "progress=false", f"acc_scenarios={draw}"])
+        drawn = evaluate.render_runs(loaded, options, out_dir=tmp_path / draw, conditions=["env1_low_friction"])
+        assert len(drawn) == 3
+        assert sorted(seeds) == expected  # the scenarios each run was scored on; one draw per seed, shared by PPO
+
+
+@pytest.mark.parametrize("value", ["0", "-2"])
+def test_num_threads_below_one_is_refused_in_one_line(value):
+    with pytest.raises(ConfigError, match=f"^option 'num_threads' = {value}: must be >= 1$"):
+        evaluate.parse_arguments(["runs/a", f"num_threads={value}"])
+
+
+def test_num_threads_is_applied_while_evaluating_and_put_back(runs, tmp_path, monkeypatch):
+    import torch
+
+    seen, real = [], evaluate.load_run
+    monkeypatch.setattr(evaluate, "load_run", lambda path: seen.append(torch.get_num_threads()) or real(path))
+    options = [str(runs["ppo0"]), "conditions=noise", "episodes=1", "oracle_episodes=0", "progress=false",
+               f"out={tmp_path / 'eval.csv'}"]
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        evaluate.main(options)  # default: one thread
+        assert seen == [1] and torch.get_num_threads() == 2
+        evaluate.main(options + ["num_threads=3"])
+        assert seen == [1, 3] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_num_threads_is_each_highway_worker_process_count(tmp_path, monkeypatch):
+    import concurrent.futures
+
+    import torch
+
+    seen = []
+
+    class InProcessPool:  # stands for the worker processes: runs the initializer as each of them would
+        def __init__(self, workers, mp_context=None, initializer=None, initargs=()):
+            initializer(*initargs)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, *args):
+            seen.append(torch.get_num_threads())
+            future = concurrent.futures.Future()
+            future.set_result(fn(*args))
+            return future
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", InProcessPool)
+    runs = [str(untrained_highway_run(tmp_path / f"run{seed}", seed)) for seed in (3, 4)]
+    rows = evaluate.main(runs + ["highway_episodes=1", "planner_episodes=0", "progress=false", "workers=2",
+                                 "num_threads=2", f"out={tmp_path / 'hw.csv'}"])
+    assert seen == [2] * 4 and len(rows) == 4  # one job per (run, env) on highway-env

@@ -10,14 +10,15 @@ envs are the plain task.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import Iterator, Optional
 
 import torch
 from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
 
-__all__ = ["GymTaskConfig", "check_gym_task", "gym_episode_steps", "make_gym_env"]
+__all__ = ["GymTaskConfig", "check_gym_task", "close_env", "gym_episode_steps", "make_gym_env", "torch_threads"]
 
 
 @dataclass
@@ -105,6 +106,44 @@ def gym_episode_steps(cfg: GymTaskConfig) -> int:
 def _make_one(gym_id: str, max_episode_steps: int | None, device: str) -> EnvBase:
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
     return TransformedEnv(GymEnv(gym_id, device=device, **kwargs), DoubleToFloat())
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None = None) -> Iterator[None]:
+    """Torch's intra-op thread count set to ``threads`` inside the block (``None``: left as it is),
+    and put back as it was on the way out, however the block ends.
+
+    Examples:
+        >>> before = torch.get_num_threads()
+        >>> with torch_threads(1):
+        ...     torch.get_num_threads()
+        1
+        >>> torch.get_num_threads() == before
+        True
+    """
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def close_env(env: EnvBase) -> None:
+    """Closes ``env`` and keeps torch's thread count as it was: TorchRL's batched envs
+    (``SerialEnv``, ``ParallelEnv``) raise it when they close, which slows whatever this process
+    computes next.
+
+    Examples:
+        >>> with torch_threads(1):
+        ...     close_env(make_gym_env(GymTaskConfig(id="Pendulum-v1"), num_envs=2, seed=0))
+        ...     torch.get_num_threads()
+        1
+    """
+    with torch_threads():
+        env.close()
 
 
 def make_gym_env(cfg: GymTaskConfig, *, num_envs: int = 1, seed: int = 0,

@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_srpo.envs.gym import GymTaskConfig, gym_episode_steps, make_gym_env
+from torchrl_srpo.envs.gym import GymTaskConfig, close_env, gym_episode_steps, make_gym_env
 
 __all__ = ["evaluate_gym", "first_episode_returns"]
 
@@ -60,14 +60,12 @@ def evaluate_gym(
         >>> result["episodes"], result["episode_length_mean"], result["eval_seed"]
         (2, 200.0, 0)
     """
-    threads = torch.get_num_threads()
     env = make_gym_env(cfg, num_envs=int(episodes), seed=int(seed), device=device)
     try:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(gym_episode_steps(cfg), actor, break_when_any_done=False, break_when_all_done=True)
     finally:
-        env.close()
-        torch.set_num_threads(threads)
+        close_env(env)
     rollout = rollout.reshape(int(episodes), -1)
     returns, lengths = first_episode_returns(rollout[reward_key].squeeze(-1).double(),
                                              rollout[done_key].squeeze(-1))

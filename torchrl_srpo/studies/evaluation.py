@@ -23,6 +23,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from tqdm import tqdm
 
+from torchrl_srpo.envs.gym import torch_threads
 from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_CONDITIONS
 from torchrl_srpo.eval.highway import HIGHWAY_CONDITION_SETS, HIGHWAY_CONDITIONS, HIGHWAY_TEST_CONDITIONS
 from torchrl_srpo.eval.render import VIDEO_FORMATS, check_video_writer
@@ -50,6 +51,7 @@ OPTIONS: dict[str, Any] = {
     "video_format": "mp4",
     "workers": 1,
     "planner_only": False,
+    "num_threads": 1,  # torch's intra-op threads, here and in each worker process (as training's num_threads)
 }
 CONDITION_SETS = {"all": ACC_CONDITIONS, "noise": ACC_NOISE_CONDITIONS, "ood": ACC_OOD_CONDITIONS}
 ACC_SCENARIO_DRAWS = ("per_seed", "shared")
@@ -65,6 +67,9 @@ def acc_eval_seed(options: Mapping[str, Any], run_seed: int) -> int:
         (10003, 10000)
     """
     return int(options["seed"]) + (int(run_seed) if options["acc_scenarios"] == "per_seed" else 0)
+
+
+PLANNER_SEED = "planner_seed"  # column of a row whose planner scenarios are not drawn from its eval_seed
 HIGHWAY_METRICS = ("velocity_violation", "time_headway_violation", "impulsivity", "distance_violation")
 
 
@@ -82,7 +87,7 @@ def parse_arguments(argv: Sequence[str]) -> tuple[list[Path], dict[str, Any]]:
     run_dirs = [Path(word) for word in words]
     if not run_dirs:
         raise ConfigError("no run directory given: python recipes/evaluate.py runs/<run dir> [runs/<run dir> ...]")
-    for key in ("episodes", "highway_episodes", "batched_episodes", "workers"):
+    for key in ("episodes", "highway_episodes", "batched_episodes", "workers", "num_threads"):
         if options[key] < 1:
             raise ConfigError(f"option '{key}' = {options[key]}: must be >= 1")
     for key in ("oracle_episodes", "oracle_iterations", "planner_episodes", "render_episodes", "highway_env_seeds"):
@@ -266,7 +271,7 @@ def evaluate_highway_runs(runs: list[LoadedRun], options: dict, progress: bool,
             (run, condition, settings, key))
     with tqdm(total=len(entries), initial=len(entries) - len(todo), desc=f"highway: judging runs ({judge})",
               unit="env", disable=not progress, dynamic_ncols=True) as bar:
-        for key, metrics in _highway_jobs(list(jobs.values()), options["workers"]):
+        for key, metrics in _highway_jobs(list(jobs.values()), options["workers"], options.get("num_threads", 1)):
             results[key] = metrics
             _append_done(done, key, metrics)
             bar.update(1)
@@ -284,9 +289,10 @@ def _judge_settings(judge: str, options: dict, seed: int) -> dict:
     return {"judge": BATCHED, "episodes": options["batched_episodes"], "seed": seed}
 
 
-def _highway_jobs(jobs: list[list[tuple]], workers: int):
+def _highway_jobs(jobs: list[list[tuple]], workers: int, threads: int = 1):
     """Yields ``(key, metrics)`` of every (run, env) of the jobs as it finishes (in this process when
-    ``workers`` is 1); a job is a list of ``(run, condition, settings, key)`` of one run."""
+    ``workers`` is 1, else in that many processes of ``threads`` torch threads each); a job is a list
+    of ``(run, condition, settings, key)`` of one run."""
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             for run, condition, settings, key in job:
@@ -295,9 +301,9 @@ def _highway_jobs(jobs: list[list[tuple]], workers: int):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    # spawn: a forked torch with threads running is not safe; each worker runs one torch thread
+    # spawn: a forked torch with threads running is not safe; each worker runs `threads` torch threads
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
-                             initializer=torch.set_num_threads, initargs=(1,)) as pool:
+                             initializer=torch.set_num_threads, initargs=(int(threads),)) as pool:
         futures = {pool.submit(_evaluate_highway_run_dir, str(job[0][0].path),
                                [(condition, settings) for _, condition, settings, _ in job]): job for job in jobs}
         for future in as_completed(futures):
@@ -361,9 +367,14 @@ def _append_done(path: Path | None, key: str, metrics: dict) -> None:
 
 def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, progress: bool) -> None:
     """Adds ``planner_mean``, ``planner_random_mean``, ``planner_idm_mean``, ``planner_policy_mean``
-    and ``normalized`` to the highway rows: returns on ``planner_episodes`` fixed scenarios per env
-    of the planner (solved once per distinct task), the random policy, the lane-keeping IDM
-    controller and the run's policy."""
+    and ``normalized`` to the highway rows: returns on ``planner_episodes`` scenarios per env of the
+    planner, the random policy, the lane-keeping IDM controller and the run's policy.
+
+    The scenarios are drawn from the run's own evaluation seed (:func:`highway_scenario_seed`), as
+    its judges' are, and the planner is solved once per distinct (task, env, seed): the methods of
+    one seed share it. The seed is the row's ``eval_seed``; a row judged on another seed (e.g. one
+    written before each seed had its own draw, rescored by :func:`rescore_planner`) gets it in
+    ``planner_seed``."""
     from torchrl_srpo.envs.highway.controllers import idm_policy
     from torchrl_srpo.envs.highway.planner import (
         HighwayPlanner,
@@ -373,24 +384,30 @@ def add_planner_scores(rows: list[dict], runs: list[LoadedRun], options: dict, p
         sample_highway_scenarios,
     )
 
-    references: dict[tuple, tuple] = {}  # (task, adversarial) -> (scenario, planner, random, IDM returns)
+    references: dict[tuple, tuple] = {}  # (task, adversarial, seed) -> (scenario, planner, random, IDM returns)
     jobs = [(run, adversarial) for run in runs for adversarial in (False, True)]
     for run, adversarial in tqdm(jobs, desc="highway: planner and scores", unit="env", disable=not progress,
                                  dynamic_ncols=True):
         config = to_dataclass(run.cfg.env.highway)
-        key = (dataclasses.astuple(config), adversarial)
+        seed = highway_scenario_seed(options, run)
+        key = (dataclasses.astuple(config), adversarial, seed)
         if key not in references:
             scenario = sample_highway_scenarios(config, options["planner_episodes"], adversarial=adversarial,
-                                                seed=options["seed"])
-            references[key] = (scenario, HighwayPlanner(config, seed=options["seed"]).run(scenario).returns,
-                               policy_episodes(random_policy(options["seed"]), scenario).returns,
+                                                seed=seed)
+            references[key] = (scenario, HighwayPlanner(config, seed=seed).run(scenario).returns,
+                               policy_episodes(random_policy(seed), scenario).returns,
                                policy_episodes(idm_policy(config), scenario).returns)
         scenario, planner, random, idm = references[key]
         ours = policy_episodes(run.actor, scenario).returns
         condition = "adversarial" if adversarial else "nominal"
         row = next(r for r in rows if r["run"] == str(run.path) and r["condition"] == condition)
         row.update(planner_mean=float(planner.mean()), planner_random_mean=float(random.mean()),
-                   planner_idm_mean=float(idm.mean()), planner_policy_mean=float(ours.mean()), normalized=normalized_score(ours, planner, random))
+                   planner_idm_mean=float(idm.mean()), planner_policy_mean=float(ours.mean()),
+                   normalized=normalized_score(ours, planner, random))
+        if row.get("eval_seed") == seed:
+            row.pop(PLANNER_SEED, None)
+        else:  # judged on another draw than the planner's: said in the row
+            row[PLANNER_SEED] = seed
 
 
 def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> list[dict]:
@@ -399,7 +416,8 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
     atomically; returns all its rows.
 
     highway-env's evaluation is the long part and does not depend on the planner: this redoes
-    only the scores (the planner, random and IDM references and the policy on their scenarios).
+    only the scores (the planner, random and IDM references and the policy on their scenarios),
+    drawn from each run's evaluation seed as :func:`add_planner_scores` draws them.
 
     Raises:
         ConfigError: a run that is not a highway run, ``out`` missing or unreadable, or a run
@@ -431,10 +449,18 @@ def rescore_planner(runs: list[LoadedRun], options: dict, progress: bool) -> lis
     add_planner_scores([copy for _, copy in rescored], runs, options, progress)
     for row, copy in rescored:
         row.update({key: value for key, value in copy.items() if key != "run"})
+        if PLANNER_SEED not in copy:
+            row.pop(PLANNER_SEED, None)
     write_csv(out, rows)
     tables = summary_tables(rows)
     write_summary_csv(out.with_name(f"{out.stem}_summary{out.suffix or '.csv'}"), tables)
-    print(f"planner scores of {len(runs)} run(s) rewritten in {out}\n")
+    print(f"planner scores of {len(runs)} run(s) rewritten in {out}, the planner's scenarios drawn from each run's "
+          f"evaluation seed (seed {options['seed']} + the run seed)")
+    elsewhere = sum(PLANNER_SEED in row for row, _ in rescored)
+    if elsewhere:
+        print(f"{elsewhere} of these rows were judged on another seed (no or another eval_seed): "
+              f"the planner's is in their '{PLANNER_SEED}'")
+    print()
     print("\n\n".join(format_table(*table) for table in tables))
     return rows
 
@@ -464,7 +490,8 @@ def render_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = Non
 
     Args:
         runs: the runs.
-        options: the evaluation options (``render_episodes``, ``video_format``, ``seed``, ...).
+        options: the evaluation options (``render_episodes``, ``video_format``, ``seed``, ...); each
+            run's episodes are those of its own scenario draw, as it was scored.
         out_dir: where the files go: default ``<run dir>/episodes/``; given, all go there, each
             name starting with its run directory's name (so methods sit side by side).
         conditions: the ACC conditions and highway envs (``nominal``, ``adversarial``) to draw;
@@ -473,12 +500,13 @@ def render_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None = Non
     if options["render_episodes"] < 1:
         return []
     written = []
-    acc_runs = [run for run in runs if run.env_name == "acc"]
-    if acc_runs:
-        written += render_acc_runs(acc_runs, options, out_dir, conditions)
-    for run in runs:
-        if run.env_name == "highway":
-            written += render_highway_run(run, options, out_dir, conditions)
+    with torch_threads(options.get("num_threads", 1)):
+        acc_runs = [run for run in runs if run.env_name == "acc"]
+        if acc_runs:
+            written += render_acc_runs(acc_runs, options, out_dir, conditions)
+        for run in runs:
+            if run.env_name == "highway":
+                written += render_highway_run(run, options, out_dir, conditions)
     return written
 
 
@@ -490,23 +518,25 @@ def render_acc_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None =
                     conditions: Sequence[str] | None = None) -> list[Path]:
     """One PNG per run, condition and rendered episode: the policy beside the oracle on the same scenario.
 
-    The scenarios are those of the evaluation (same seed, same episode count), and the oracle
-    is solved once per condition for all runs that share a base task.
+    The scenarios are those the run was scored on (its evaluation seed, :func:`acc_eval_seed`,
+    and the same episode count), and the oracle is solved once per condition for all runs that
+    share a base task and a scenario draw.
     """
     from torchrl_srpo.envs.acc.oracle import oracle_return, sample_scenarios
     from torchrl_srpo.eval.acc import actor_as_policy
     from torchrl_srpo.eval.episode_plots import scenario_episodes, write_acc_episode_figure
 
-    count, seed = options["render_episodes"], options["seed"]
+    count = options["render_episodes"]
     evaluated = CONDITION_SETS[options["conditions"]]
     names = list(evaluated) if conditions is None else [name for name in conditions if name in evaluated]
-    solved: dict[tuple, tuple] = {}  # (base task, condition) -> (config, scenarios, oracle actions)
+    solved: dict[tuple, tuple] = {}  # (base task, eval seed, condition) -> (config, scenarios, oracle actions)
     written = []
     jobs = [(run, name) for run in runs for name in names]
     for run, name in tqdm(jobs, desc="ACC: drawing episodes", unit="figure", disable=not options["progress"],
                           dynamic_ncols=True):
         base = to_dataclass(run.cfg.env.acc)
-        key = (dataclasses.astuple(base), name)
+        seed = acc_eval_seed(options, run.seed)
+        key = (dataclasses.astuple(base), seed, name)
         if key not in solved:
             config = base.replace(**evaluated[name])
             scenario = sample_scenarios(config, options["episodes"], seed=seed)  # the evaluation's scenarios
@@ -529,7 +559,8 @@ def render_acc_runs(runs: list[LoadedRun], options: dict, out_dir: Path | None =
 
 def render_highway_run(run: LoadedRun, options: dict, out_dir: Path | None = None,
                        conditions: Sequence[str] | None = None) -> list[Path]:
-    """One top-down clip per env (nominal, adversarial) and rendered episode of a highway run."""
+    """One top-down clip per env (nominal, adversarial) and rendered episode of a highway run: the
+    first highway-env evaluation episodes of its own evaluation seed (:func:`highway_scenario_seed`)."""
     from torchrl_srpo.eval.render import record_highway_episodes
 
     folder, prefix = _episode_folder(run, out_dir)
@@ -539,7 +570,8 @@ def render_highway_run(run: LoadedRun, options: dict, out_dir: Path | None = Non
             continue
         videos = record_highway_episodes(
             run.actor, to_dataclass(run.cfg.env.highway), episodes=options["render_episodes"],
-            adversarial=condition == "adversarial", seed=options["seed"], out_dir=folder, prefix=prefix,
+            adversarial=condition == "adversarial", seed=highway_scenario_seed(options, run), out_dir=folder,
+            prefix=prefix,
             video_format=options["video_format"],
         )
         written += [video.path for video in videos]
@@ -683,6 +715,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         torchrl_srpo.training.config.ConfigError: run directory 'runs/none' does not exist
     """
     run_dirs, options = parse_arguments(sys.argv[1:] if argv is None else argv)
+    with torch_threads(options["num_threads"]):  # put back as it was for the caller (e.g. recipes/study.py)
+        return _evaluate(run_dirs, options)
+
+
+def _evaluate(run_dirs: list[Path], options: dict) -> list[dict]:
     runs = [load_run(path) for path in run_dirs]  # every run dir is checked before the long work
     options["out"] = options["out"] or str(default_out(run_dirs))
     if options["render_episodes"] > 0 and any(run.env_name == "highway" for run in runs):

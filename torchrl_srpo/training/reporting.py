@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from torchrl_srpo.envs.gym import close_env
 from torchrl_srpo.eval.acc import evaluate_acc
 from torchrl_srpo.eval.metrics import complete_episode_returns
 from torchrl_srpo.training import builders
@@ -116,7 +117,7 @@ def evaluate_against_adversary(actor: nn.Module, adversary: nn.Module, cfg: Any)
         if collisions:
             row["collision_rate"] = float(torch.cat([c.reshape(-1) for c in collisions])[:episodes].mean())
         results[condition] = row
-    env.close()
+    close_env(env)  # a batched env raises torch's thread count when it closes: kept as it was
     return results
 
 
