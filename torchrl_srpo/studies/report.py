@@ -1076,8 +1076,8 @@ def _speed_rule_lines(fraction: float, rule_source: str, reference: str) -> list
         f"{1 - SETTLING_WINDOW:.0%} of the budget, interpolated), the mean over seeds with its {CONFIDENCE:.0%} "
         f"stratified-bootstrap interval: *settled* where the interval lies within ±{SETTLING_TOLERANCE:.0%} of "
         "the method's own rise (its final IQM return minus its untrained one), *still rising* where it is above 0 "
-        "and not settled, *falling* where it is below 0 and not settled, else *not resolved*. The rule was fixed "
-        "before the runs it judges.",
+        "and not settled, *falling* where it is below 0 and not settled, else *not resolved*. The window and the "
+        "tolerance were fixed before the rule was first applied to any study.",
         "",
     ]
 
