@@ -960,8 +960,8 @@ def _table_section(stats: _TableStats, provenance: str, figures: list[Path]) -> 
             body.append([f"{cell.label} ({_arrow(cell)})"]
                         + [_fmt_interval(stats.per_cell[m][key][index]) for m in methods])
             if paper and cell.paper:
-                body.append([f"{cell.label}: {spec.published_label}"] + [_fmt_paper(*_paper_value(cell, m)) if _paper_value(cell, m)
-                                                        else "—" for m in methods])
+                body.append([f"{cell.label}: {spec.published_label}"]
+                            + [_fmt_paper(*_paper_value(cell, m)) if _paper_value(cell, m) else "—" for m in methods])
         if stats.pooled is not None:
             body.append([f"{ALL_CELLS} conditions"] + [_fmt_interval(stats.pooled[m][key]) for m in methods])
         lines += _markdown_table(header, body) + [""]
@@ -1350,7 +1350,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         raise ConfigError(f"reps = {reps}: must be >= 1")
     # env key -> task id: every task evaluated or trained (a task with runs but no rows is a gap, named)
     tasks = {**recorded_tasks, **{gym_section(str(row[CONDITION])): str(row[CONDITION]) for row in gym_rows}}
-    envs = [env for env in [*TABLES, *tasks] if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
+    envs = [env for env in [*TABLES, *tasks]
+            if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
     gaps: dict[str, list[str]] = {}  # table name -> what it lacks
     for env in envs:
         expected_methods = list(dict.fromkeys([r[METHOD] for r in rows if r[ENV] == env]
