@@ -1,12 +1,13 @@
-"""Prints a highway study's tables from its committed rows: the highway-env judgement and the training curve.
+"""Prints a highway study's tables from its committed rows: the judgement and the training curve.
 
     python scripts/highway_study_table.py docs/results/study_highway_recipe
     python scripts/highway_study_table.py docs/results/study_highway --scores
 
-Reads the folder's ``eval.csv`` (each run judged on highway-env: return, crash rate, episode
-length, Table I metrics and, with ``--scores``, the normalised score against the planner) and
+Reads the folder's ``eval.csv`` (each run's judgement: return, crash rate, episode length, Table I
+metrics and, with ``--scores``, the normalised score against the planner; in a study judged on the
+batched env, its rows, the tables' judge, not highway-env's subset beside them) and
 each run's ``metrics.csv`` (its training curve on the batched env), and prints two markdown
-tables, one row per method: the highway-env judgement (mean over seeds, and the seeds' range),
+tables, one row per method: the judgement (mean over seeds, and the seeds' range),
 and the training return at 50k, 100k and 150k frames and at the end (mean over seeds of the
 nearest logged iteration).
 """
@@ -18,6 +19,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from torchrl_srpo.studies.folder import EVAL_FILE, read_eval, read_run_metrics, run_folder
+from torchrl_srpo.studies.judges import table_judge, table_rows
 from torchrl_srpo.training.config import ConfigError
 
 JUDGED = (  # (eval.csv column, condition, header, digits)
@@ -43,7 +45,8 @@ def _cell(values: list[float], digits: int) -> str:
 
 
 def main(folder: Path, scores: bool = False) -> None:
-    rows = read_eval(folder / EVAL_FILE)[0]
+    all_rows = read_eval(folder / EVAL_FILE)[0]
+    rows, judge = table_rows(all_rows), table_judge(all_rows)
     methods = list(dict.fromkeys(row["method"] for row in rows))
     if scores and not any(row.get("normalized") not in (None, "") for row in rows):
         sys.exit(f"error: --scores: {folder / 'eval.csv'} has no 'normalized' column (evaluated with planner_episodes=0)")
@@ -64,7 +67,8 @@ def main(folder: Path, scores: bool = False) -> None:
             if log[-1][0] >= frames:
                 curves[row["method"]][frames].append(min(log, key=lambda point: abs(point[0] - frames))[1])
         curves[row["method"]]["end"].append(statistics.mean(value for _, value in log[-5:]))
-    print(f"Judged on highway-env ({folder / 'eval.csv'}); mean over seeds [min, max]\n")
+    judged_on = "the batched env" if judge == "batched" else "highway-env"
+    print(f"Judged on {judged_on} ({folder / 'eval.csv'}); mean over seeds [min, max]\n")
     print("| method | seeds | " + " | ".join(header for _, _, header, _ in columns) + " |")
     print("|---|---|" + "---|" * len(columns))
     for method in methods:
