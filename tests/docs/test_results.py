@@ -75,3 +75,23 @@ def test_a_published_report_is_recomputed_from_its_rows(folder, tmp_path):
                 assert again["mean"] == row["mean"], (name, row)
             else:
                 assert math.isclose(float(again["mean"]), float(row["mean"]), rel_tol=1e-9, abs_tol=1e-12), (name, row)
+
+
+def test_the_highway_table_script_reads_the_tables_judge_only(capsys):
+    """A study judged on the batched env also holds highway-env's rows of seeds 0 and 1: the docs'
+    table is the batched judgement, each run counted once."""
+    import importlib.util
+
+    folder = RESULTS / "study_highway_rerun"
+    spec = importlib.util.spec_from_file_location("highway_study_table", RESULTS.parents[1] / "scripts" / "highway_study_table.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    script.main(folder)
+    out = capsys.readouterr().out
+    assert out.startswith(f"Judged on the batched env ({folder / EVAL_FILE})")
+    rows = [row for row in read(folder / EVAL_FILE) if row["method"] == "PPO" and row["condition"] == "nominal"]
+    assert {row["judge"] for row in rows} == {"batched", "highway_env"}
+    batched = [float(row["return_mean"]) for row in rows if row["judge"] == "batched"]
+    assert len(batched) == 10
+    line = next(line for line in out.splitlines() if line.startswith("| PPO |"))
+    assert line.split(" | ")[1] == "10" and line.split(" | ")[5].startswith(f"{sum(batched) / len(batched):.1f} [")
