@@ -99,9 +99,12 @@ def test_ray_grid_interrupted_then_continued_trains_the_same_runs(tmp_path, loca
                     and not (run / RunFiles.SUMMARY).is_file()]
     assert stopped_runs  # a run in training stopped at its next iteration's end, with a checkpoint there:
     for run in stopped_runs:  # nothing it logged is lost
-        with open(run / RunFiles.METRICS, newline="") as handle:
-            logged = len(list(csv.DictReader(handle)))
+        logged = 0  # a run stopped before its first batch checkpoints its initial evaluation, no rows yet
+        if (run / RunFiles.METRICS).is_file():
+            with open(run / RunFiles.METRICS, newline="") as handle:
+                logged = len(list(csv.DictReader(handle)))
         assert read_checkpoint(run / RunFiles.CHECKPOINT)["run_state"]["iteration"] == logged < 20
+    assert any((run / RunFiles.METRICS).is_file() for run in stopped_runs) or any(root.glob(f"*/{RunFiles.SUMMARY}"))
 
     capsys.readouterr()
     study.main(argv)  # the same command continues the grid

@@ -15,6 +15,7 @@ Algorithm 1 of the paper, with stock TorchRL pieces and the SRPO object:
   3.   srpo(data): score each trajectory against J_ref (Eqs. 2-4) and spread the score over its
        steps by rank (Eqs. 6-8): ("next", "shaped_reward") = r + lambda g w
   4.   GAE on the shaped reward (srpo.wire(loss) points the loss's GAE at it), clipped PPO epochs
+       (gym tasks: the shaped reward divided by a running std of the env's returns, the rate annealed)
   5.   srpo.step(data): every K iterations pi_ref <- pi, J_ref <- returns of the batch that made it
 """
 from __future__ import annotations
@@ -48,9 +49,11 @@ def main(argv: list[str] | None = None) -> dict | None:
                                                 lam_horizon_frames=cfg.collector.total_frames,
                                                 **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(loss)  # the loss and its GAE read ("next", "shaped_reward")
+        reward_scaling = builders.make_reward_scaling(loss, cfg.ppo)  # gym: ("next", "scaled_reward"), what the loss reads
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
         train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
-        experiment.track(actor=actor, critic=critic, optimizer=optimizer, srpo=srpo)  # resume loads them
+        experiment.track(actor=actor, critic=critic, optimizer=optimizer, srpo=srpo,
+                         reward_scaling=reward_scaling)  # resume loads them
 
         state = experiment.state  # iteration, frames, clock, initial evaluation, RNG states
         if state.initial_eval is None:
@@ -61,13 +64,17 @@ def main(argv: list[str] | None = None) -> dict | None:
             t0 = time.perf_counter()
             if srpo is not None:
                 data = srpo(data)  # score, rank credit: ("next", "shaped_reward"); the env reward is untouched
+            if reward_scaling is not None:
+                data = reward_scaling(data)  # the loss's reward / running std of the env's discounted returns
+            lr = updates.schedule_learning_rate(optimizer, cfg.ppo, state.iteration, experiment.budget.iterations)
             with torch.no_grad():
                 loss.value_estimator(data)  # GAE: "advantage" and "value_target"
             losses = updates.ppo_epochs(train_loss, optimizer, data, cfg.ppo)  # clipped PPO, minibatch epochs
             if srpo is not None:
                 srpo.step(data)  # pi_ref: hard copy every K iterations (or EMA); running |A|
             builders.update_observation_statistics(encoder, data)  # after the update: the next batch normalises by them
-            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, srpo), **losses,
+            scale = {} if reward_scaling is None else {"reward_scale": reward_scaling.scale.item()}
+            experiment.log(data.numel(), {**batch_metrics(data, cfg.ppo.gamma, srpo), **losses, "lr": lr, **scale,
                                           "update_s": time.perf_counter() - t0})
         return finish_run(experiment, actor)
 

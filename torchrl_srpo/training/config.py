@@ -110,9 +110,23 @@ class CollectorConfig:
     rollout_steps: Optional[int] = None
 
 
+LR_SCHEDULES = ("constant", "linear")
+
+
 @dataclass
 class PPOConfig:
-    """PPO hyper-parameters (clipped objective, GAE)."""
+    """PPO hyper-parameters (clipped objective, GAE).
+
+    Attributes:
+        lr_schedule: ``constant``, or ``linear``: the learning rate falls from ``lr`` towards 0
+            over the run's iterations, ``lr (1 - i / iterations)`` at iteration ``i`` (CleanRL's
+            annealing). It is computed from the iteration count, so a resumed run follows it.
+        reward_scaling: divide the reward the loss sees by a running standard deviation of the
+            discounted return, clipped at ``reward_clip`` (CleanRL's and SB3's MuJoCo reward
+            normalisation; :class:`~torchrl_srpo.transforms.RunningReturnScaling`). The env's
+            reward, the logged returns and SRPO's score are left in the task's units.
+        reward_clip: bound of the scaled reward.
+    """
 
     gamma: float = 0.99
     gae_lambda: float = 0.95
@@ -125,6 +139,9 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     init_log_std: float = -0.5
+    lr_schedule: str = "constant"
+    reward_scaling: bool = False
+    reward_clip: float = 10.0
 
 
 @dataclass
@@ -580,6 +597,16 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
         _check(p.critic_coef > 0, "ppo.critic_coef", p.critic_coef,
                "must be > 0 (the weight of the critic's loss: every PPO recipe trains a critic)")
         _check(p.max_grad_norm > 0, "ppo.max_grad_norm", p.max_grad_norm, "must be > 0")
+        _check(p.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule", p.lr_schedule, f"must be one of {LR_SCHEDULES}")
+        _check(p.reward_clip > 0, "ppo.reward_clip", p.reward_clip, "must be > 0")
+        if p.reward_scaling:
+            _check(c.srpo.max_shaping_advantage_multiple is None, "srpo.max_shaping_advantage_multiple",
+                   c.srpo.max_shaping_advantage_multiple,
+                   "must be null with ppo.reward_scaling=true (the advantage is in scaled units, SRPO's "
+                   "shaping in the task's)")
+        if c.recipe == "rarl":
+            _check(p.lr_schedule == "constant", "ppo.lr_schedule", p.lr_schedule, "recipe rarl trains at a constant rate")
+            _check(not p.reward_scaling, "ppo.reward_scaling", p.reward_scaling, "recipe rarl does not scale rewards")
         _check(len(p.hidden_sizes) >= 1 and all(h >= 1 for h in p.hidden_sizes), "ppo.hidden_sizes",
                list(p.hidden_sizes), "must be a non-empty list of positive sizes")
     if c.get("num_threads") is not None:

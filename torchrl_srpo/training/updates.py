@@ -9,9 +9,32 @@ from tensordict.utils import NestedKey
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.objectives import ClipPPOLoss, SACLoss, SoftUpdate
 
-__all__ = ["PPO_LOGGED_TERMS", "ppo_epochs", "ppo_minibatch_keys", "sac_update"]
+__all__ = ["PPO_LOGGED_TERMS", "ppo_epochs", "ppo_minibatch_keys", "sac_update", "schedule_learning_rate"]
 
 PPO_LOGGED_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
+
+
+def schedule_learning_rate(optimizer: torch.optim.Optimizer, ppo_cfg: Any, iteration: int, iterations: int) -> float:
+    """Sets the learning rate of the update after ``iteration`` batches of ``iterations`` (``ppo.lr_schedule``).
+
+    ``constant``: ``ppo.lr``; ``linear``: ``ppo.lr * (1 - iteration / iterations)``, CleanRL's
+    annealing (the last update still moves, at ``lr / iterations``).
+
+    Returns:
+        The rate set.
+
+    Examples:
+        >>> from torchrl_srpo.training.config import PPOConfig
+        >>> optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
+        >>> schedule_learning_rate(optimizer, PPOConfig(lr=3e-4, lr_schedule="linear"), 250, 1000)
+        0.000225
+    """
+    lr = float(ppo_cfg.lr)
+    if ppo_cfg.lr_schedule == "linear":
+        lr *= 1.0 - iteration / max(1, iterations)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 def ppo_minibatch_keys(loss: ClipPPOLoss) -> list[NestedKey]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from torchrl_srpo.training.builders.collectors import FrameBudget, make_collector, make_replay_buffer
 from torchrl_srpo.training.builders.envs import episode_steps, make_adversary_env, make_env
-from torchrl_srpo.training.builders.losses import make_ppo_loss, make_sac_loss
+from torchrl_srpo.training.builders.losses import make_ppo_loss, make_reward_scaling, make_sac_loss
 from torchrl_srpo.training.builders.models import (
     make_adversary_actor_critic,
     make_encoder,
@@ -38,6 +38,7 @@ __all__ = [
     "make_env",
     "make_ppo_actor_critic",
     "make_ppo_loss",
+    "make_reward_scaling",
     "make_probe_srpo",
     "make_replay_buffer",
     "make_sac_actor_critic",

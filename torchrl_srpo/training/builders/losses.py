@@ -7,8 +7,9 @@ from torch import nn
 from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo.training.builders.rarl import PlayerKeys
+from torchrl_srpo.transforms import RunningReturnScaling
 
-__all__ = ["make_ppo_loss", "make_sac_loss"]
+__all__ = ["make_ppo_loss", "make_reward_scaling", "make_sac_loss"]
 
 
 def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, keys: PlayerKeys | None = None) -> ClipPPOLoss:
@@ -37,6 +38,21 @@ def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, keys: Pl
                       advantage=keys.advantage, value_target=keys.value_target)
     loss.make_value_estimator(gamma=ppo_cfg.gamma, lmbda=ppo_cfg.gae_lambda)
     return loss
+
+
+def make_reward_scaling(loss: ClipPPOLoss, ppo_cfg: Any) -> RunningReturnScaling | None:
+    """The loss's reward scaling when ``ppo.reward_scaling`` is on (``None`` otherwise), wired into ``loss``.
+
+    Call it after ``srpo.wire(loss)``: the scaling divides the reward the loss reads (SRPO's shaped
+    one) by the running scale of the environment's returns, and points the loss and its GAE at
+    the scaled reward.
+    """
+    if not ppo_cfg.reward_scaling:
+        return None
+    scaling = RunningReturnScaling(ppo_cfg.gamma, clip=ppo_cfg.reward_clip, reward=("next", loss.tensor_keys.reward))
+    scaled = scaling.tensor_keys.scaled_reward
+    loss.set_keys(reward=scaled[1:] if len(scaled) > 2 else scaled[1])
+    return scaling
 
 
 def make_sac_loss(actor: nn.Module, qvalue: nn.Module, sac_cfg: Any) -> SACLoss:

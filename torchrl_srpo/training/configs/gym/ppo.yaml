@@ -12,14 +12,17 @@
 # + clip, torchrl's VecNorm + ClipTransform), kept in the networks (env.observation_encoder=auto ->
 # running_norm), saved in the checkpoint with them; its statistics are updated from each batch
 # after the batch's update.
-# Rewards: left as the environment's, as torchrl's sota PPO-MuJoCo does (CleanRL also divides them by a
-# running std of the discounted return and clips at +-10): the reward SRPO ranks and the returns we
-# log and evaluate are then the task's own.
-# Where we differ from CleanRL (stated, not hidden): the learning rate is constant (CleanRL anneals it
-# to 0), the value loss is not clipped, the actor is a TanhNormal with a learned state-independent
-# std starting at 1 (CleanRL: a Normal whose sample the env clips), and every batch starts from
-# freshly reset envs (CleanRL carries episodes across batches); a trajectory cut by the batch end
-# bootstraps from the critic, a time limit too (GAE reads "terminated", not "truncated").
+# Rewards: the reward the loss sees is divided by a running standard deviation of the discounted
+# return and clipped at +-10 (CleanRL's NormalizeReward + clip; ppo.reward_scaling). The env's reward,
+# SRPO's score and the returns we log and evaluate stay in the task's units. Without it the critic's
+# gradient (value targets in the hundreds on Hopper) swamps the actor's under the shared gradient-norm
+# clip of 0.5: our PPO ended Hopper at 1810 +- 280 against CleanRL's 2383 (docs/benchmarks.md).
+# The learning rate falls linearly to 0 over the run (CleanRL's anneal_lr; ppo.lr_schedule).
+# Where we still differ from CleanRL (stated, not hidden): the value loss is not clipped, the actor is
+# a TanhNormal with a learned state-independent std starting at 1 (CleanRL: a Normal whose sample the
+# env clips), the return statistics are updated once per batch (CleanRL: every step), and every batch
+# starts from freshly reset envs (CleanRL carries episodes across batches); a trajectory cut by the
+# batch end bootstraps from the critic, a time limit too (GAE reads "terminated", not "truncated").
 env:
   name: gym
   num_envs: 1
@@ -40,6 +43,9 @@ ppo:
   max_grad_norm: 0.5
   hidden_sizes: [64, 64]
   init_log_std: 0.0
+  lr_schedule: linear
+  reward_scaling: true
+  reward_clip: 10.0
 eval:
   episodes: 10  # deterministic episodes, seeds 10_000 + seed, 10_001 + seed, ... (fresh: training uses seed + iteration)
   oracle_episodes: 0  # no oracle outside ACC
