@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 
@@ -13,8 +15,9 @@ from recipe_helpers import ROOT, read_rows
 from torchrl_srpo.modules.encoders import RunningObservationNorm
 from torchrl_srpo.recipes import ppo_srpo, rarl, sac_srpo
 from torchrl_srpo.training.config import ConfigError, PPOTrainConfig, SACTrainConfig, load_config
+from torchrl_srpo.training.experiment import Experiment
 from torchrl_srpo.training.registry import get_recipe
-from torchrl_srpo.training.run import read_checkpoint
+from torchrl_srpo.training.run import RunInterrupted, read_checkpoint
 
 QUIET = ["run.progress=false", "run.checkpoint_interval=1"]
 # InvertedPendulum-v5 (MuJoCo) capped at 200 steps: an untrained policy drops the pole in ~25 steps
@@ -37,6 +40,10 @@ def test_bad_gym_id_fails_in_one_line_before_a_run_directory(tmp_path):
 @pytest.mark.parametrize("overrides, match", [
     (["env.gym.id=CartPole-v1"], "env.gym.id.*Discrete.*continuous control"),
     (["env.gym.max_episode_steps=0"], "env.gym.max_episode_steps"),
+    (["ppo.lr_schedule=cosine"], r"ppo.lr_schedule.*must be one of \('constant', 'linear'\)"),
+    (["ppo.reward_scaling=true", "ppo.reward_clip=0"], "ppo.reward_clip"),
+    (["ppo.reward_scaling=true", "srpo.max_shaping_advantage_multiple=2"],
+     "srpo.max_shaping_advantage_multiple.*scaled units"),
 ])
 def test_gym_config_errors(overrides, match):
     with pytest.raises(ConfigError, match=match):
@@ -48,6 +55,8 @@ def test_rarl_and_sac_running_norm_refuse_gym_in_one_line(tmp_path):
         rarl.main(["env.name=gym", f"run.root={tmp_path}"])
     with pytest.raises(ConfigError, match="env.observation_encoder.*running_norm is for the PPO recipes"):
         sac_srpo.main(["env.name=gym", "env.observation_encoder=running_norm", f"run.root={tmp_path}"])
+    with pytest.raises(ConfigError, match="ppo.reward_scaling.*rarl does not scale rewards"):
+        rarl.main(["ppo.reward_scaling=true", f"run.root={tmp_path}"])
     assert not any(tmp_path.iterdir())
 
 
@@ -57,6 +66,9 @@ def test_gym_defaults_are_cleanrl_mujoco_ppo():
     assert (cfg.env.num_envs, cfg.collector.rollout_steps, cfg.ppo.minibatch_size, cfg.ppo.epochs) == (1, 2048, 64, 10)
     assert (cfg.ppo.lr, cfg.ppo.entropy_coef, cfg.ppo.init_log_std, cfg.env.gym.id) == (3e-4, 0.0, 0.0, "Hopper-v5")
     assert (cfg.srpo.enabled, cfg.srpo.lam, cfg.srpo.lam_units) == (True, 1.0, "sigma")
+    assert (cfg.ppo.lr_schedule, cfg.ppo.reward_scaling, cfg.ppo.reward_clip) == ("linear", True, 10.0)
+    assert (load_config(PPOTrainConfig).ppo.lr_schedule, load_config(PPOTrainConfig).ppo.reward_scaling) == (
+        "constant", False)  # ACC and highway keep theirs
     sac = get_recipe("sac")
     cfg = load_config(SACTrainConfig, sac.defaults_files("gym"), ["env.name=gym"])
     assert (cfg.env.observation_encoder, cfg.sac.batch_size, cfg.sac.utd_ratio, cfg.srpo.enabled) == ("none", 256, 1.0, False)
@@ -84,10 +96,14 @@ def test_ppo_learns_inverted_pendulum(tmp_path):
     assert counts and all(float(count) == 3072 for count in counts)
 
 
+TINY_PENDULUM = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=1", "collector.rollout_steps=200",
+                 "ppo.epochs=2", "ppo.minibatch_size=100", "eval.episodes=2", "eval.curve_interval=400",
+                 "eval.curve_episodes=2", *QUIET]
+
+
 def test_gym_resume_is_exact_with_the_observation_statistics(tmp_path):
-    tiny = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=1", "collector.rollout_steps=200",
-            "ppo.epochs=2", "ppo.minibatch_size=100", "eval.episodes=2", "eval.curve_interval=400",
-            "eval.curve_episodes=2", *QUIET]
+    # A run extended to a larger budget: a linear rate would stretch its schedule over the new budget
+    tiny = [*TINY_PENDULUM, "ppo.lr_schedule=constant"]
     ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=800"])
     ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=400"])
     ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=800"])
@@ -103,6 +119,55 @@ def test_gym_resume_is_exact_with_the_observation_statistics(tmp_path):
             assert torch.equal(states[0][name][key], states[1][name][key]), (name, key)
     assert any(key.endswith(".mean") for key in states[0]["actor"])  # the statistics are among them
     assert (tmp_path / "straight" / "eval_curve.csv").read_text() == (tmp_path / "split" / "eval_curve.csv").read_text()
+
+
+def test_an_interrupted_gym_run_resumes_on_its_rate_schedule_and_reward_scale(tmp_path, monkeypatch):
+    tiny = [*TINY_PENDULUM, f"run.root={tmp_path}", "collector.total_frames=800"]  # the gym defaults: both on
+    ppo_srpo.main([*tiny, "run.name=straight"])
+    log = Experiment.log
+
+    def log_then_interrupt(self, frames, row, **postfix):  # Ctrl-C during the second batch's update
+        log(self, frames, row, **postfix)
+        if self.state.iteration == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(Experiment, "log", log_then_interrupt)
+    with pytest.raises(RunInterrupted, match="stopped at iteration 2"):
+        ppo_srpo.main([*tiny, "run.name=split"])
+    monkeypatch.undo()
+    ppo_srpo.main([f"resume={tmp_path / 'split'}"])
+    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
+    for row_a, row_b in zip(a, b, strict=True):
+        row_a.pop("update_s"), row_b.pop("update_s")
+        assert row_a == row_b
+    assert [float(row["lr"]) for row in a] == pytest.approx([3e-4 * (1 - i / 4) for i in range(4)])
+    scales = [float(row["reward_scale"]) for row in a]
+    assert all(scale > 0 for scale in scales) and len(set(scales)) == 4  # a running statistic, batch by batch
+    states = [read_checkpoint(tmp_path / name / "checkpoint.pt")["state"] for name in ("straight", "split")]
+    assert float(states[0]["reward_scaling"]["count"]) == pytest.approx(800 + 1e-4)
+    for key, value in states[0]["reward_scaling"].items():
+        assert torch.equal(value, states[1]["reward_scaling"][key]), key
+
+
+def test_the_loss_reads_the_scaled_shaped_reward():
+    spec = get_recipe("ppo_srpo")
+    cfg = load_config(spec.schema, spec.defaults_files("gym"), ["env.name=gym", "env.gym.id=Pendulum-v1"])
+    from torchrl_srpo.training import builders
+    from torchrl_srpo.training.config import to_dataclass
+
+    env = builders.make_env(cfg.env, seed=0, device="cpu")
+    try:
+        actor, critic = builders.make_ppo_actor_critic(env, cfg.ppo, "cpu", encoder=builders.make_encoder(cfg.env, env))
+        loss = builders.make_ppo_loss(actor, critic, cfg.ppo)
+        srpo = to_dataclass(cfg.srpo).build(actor, cfg.ppo.gamma, critic=critic, gae_lambda=cfg.ppo.gae_lambda)
+        srpo.wire(loss)
+        scaling = builders.make_reward_scaling(loss, cfg.ppo)
+    finally:
+        env.close()
+    assert scaling.tensor_keys.reward == ("next", "shaped_reward")  # SRPO's shaping, divided
+    assert scaling.tensor_keys.return_reward == ("next", "reward")  # by the scale of the env's returns
+    assert loss.tensor_keys.reward == "scaled_reward" and loss.value_estimator.tensor_keys.reward == "scaled_reward"
+    assert builders.make_reward_scaling(loss, load_config(PPOTrainConfig).ppo) is None  # off outside gym
 
 
 def test_running_observation_norm_matches_the_batch_statistics():

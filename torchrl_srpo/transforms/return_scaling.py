@@ -28,6 +28,8 @@ def accumulated_returns(segments: TrajectorySegments, rewards: torch.Tensor, gam
     """
     position = segments.position.to(torch.float64)
     r = rewards.to(torch.float64)
+    if gamma == 0.0:
+        return r
     if gamma == 1.0:
         weighted, undo = r, None
     else:
