@@ -23,3 +23,20 @@ def read_rows(run_dir: Path) -> list[dict]:
     """The rows of a run directory's ``metrics.csv``."""
     with open(Path(run_dir) / "metrics.csv", newline="") as handle:
         return list(csv.DictReader(handle))
+
+
+def untimed(rows: list[dict]) -> list[dict]:
+    """``rows`` without their wall-clock column (``update_s``), the one thing two identical runs differ in."""
+    return [{key: value for key, value in row.items() if key != "update_s"} for row in rows]
+
+
+def train_straight_and_split(main, args: list[str], root: Path, frames: int) -> tuple[list[dict], list[dict]]:
+    """Trains ``frames`` frames in one go (run ``straight``) and as half, then resumed to all (run ``split``).
+
+    Returns:
+        The metrics rows of both runs, without their timings: a resume is exact when they are equal.
+    """
+    main([*args, f"run.root={root}", "run.name=straight", f"collector.total_frames={frames}"])
+    main([*args, f"run.root={root}", "run.name=split", f"collector.total_frames={frames // 2}"])
+    main([f"resume={Path(root) / 'split'}", f"collector.total_frames={frames}"])
+    return untimed(read_rows(Path(root) / "straight")), untimed(read_rows(Path(root) / "split"))

@@ -10,7 +10,7 @@ import sys
 import pytest
 import torch
 
-from recipe_helpers import ROOT, read_rows
+from recipe_helpers import ROOT, read_rows, train_straight_and_split, untimed
 
 from torchrl_srpo.modules.encoders import RunningObservationNorm
 from torchrl_srpo.recipes import ppo_srpo, rarl, sac_srpo
@@ -103,15 +103,8 @@ TINY_PENDULUM = ["env.name=gym", "env.gym.id=Pendulum-v1", "env.num_envs=1", "co
 
 def test_gym_resume_is_exact_with_the_observation_statistics(tmp_path):
     # A run extended to a larger budget: a linear rate would stretch its schedule over the new budget
-    tiny = [*TINY_PENDULUM, "ppo.lr_schedule=constant"]
-    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=800"])
-    ppo_srpo.main(tiny + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=400"])
-    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=800"])
-    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
-    assert len(a) == len(b) == 4
-    for row_a, row_b in zip(a, b):
-        row_a.pop("update_s"), row_b.pop("update_s")
-        assert row_a == row_b
+    a, b = train_straight_and_split(ppo_srpo.main, [*TINY_PENDULUM, "ppo.lr_schedule=constant"], tmp_path, frames=800)
+    assert len(a) == len(b) == 4 and a == b
     states = [read_checkpoint(tmp_path / name / "checkpoint.pt")["state"] for name in ("straight", "split")]
     for name in ("actor", "critic"):
         assert states[0][name].keys() == states[1][name].keys()
@@ -136,10 +129,8 @@ def test_an_interrupted_gym_run_resumes_on_its_rate_schedule_and_reward_scale(tm
         ppo_srpo.main([*tiny, "run.name=split"])
     monkeypatch.undo()
     ppo_srpo.main([f"resume={tmp_path / 'split'}"])
-    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
-    for row_a, row_b in zip(a, b, strict=True):
-        row_a.pop("update_s"), row_b.pop("update_s")
-        assert row_a == row_b
+    a, b = untimed(read_rows(tmp_path / "straight")), untimed(read_rows(tmp_path / "split"))
+    assert len(a) == 4 and a == b
     assert [float(row["lr"]) for row in a] == pytest.approx([3e-4 * (1 - i / 4) for i in range(4)])
     scales = [float(row["reward_scale"]) for row in a]
     assert all(scale > 0 for scale in scales) and len(set(scales)) == 4  # a running statistic, batch by batch

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows, train_straight_and_split
 
 from torchrl_srpo.recipes import ppo_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
@@ -97,18 +97,10 @@ def test_print_config_does_nothing_else(tmp_path, capsys):
 
 
 def test_resume_is_deterministic(tmp_path):
-    straight = TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=2000"]
-    ppo_srpo.main(straight)
-    first_half = TINY + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=1000"]
-    ppo_srpo.main(first_half)
-    ppo_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=2000"])
-    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
-    assert len(a) == len(b) == 10
-    for row_a, row_b in zip(a, b):
-        row_a.pop("update_s"), row_b.pop("update_s")
-        assert row_a == row_b
+    a, b = train_straight_and_split(ppo_srpo.main, TINY, tmp_path, frames=2000)
+    assert len(a) == len(b) == 10 and a == b
     with pytest.raises(ConfigError, match="already holds a run"):
-        ppo_srpo.main(straight)
+        ppo_srpo.main(TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=2000"])
 
 
 def test_resume_errors(tmp_path):

@@ -8,7 +8,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows, train_straight_and_split
 
 from torchrl_srpo.recipes import rarl
 from torchrl_srpo.training.registry import CONFIGS_DIR
@@ -105,15 +105,8 @@ def test_adversary_writes_its_own_keys_and_disturbs_the_lead():
 
 
 def test_resume_is_deterministic(tmp_path):
-    straight = TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=800"]
-    rarl.main(straight)
-    rarl.main(TINY + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=400"])
-    rarl.main([f"resume={tmp_path / 'split'}", "collector.total_frames=800"])
-    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
-    assert len(a) == len(b) == 4
-    for row_a, row_b in zip(a, b):
-        row_a.pop("update_s"), row_b.pop("update_s")
-        assert row_a == row_b
+    a, b = train_straight_and_split(rarl.main, TINY, tmp_path, frames=800)
+    assert len(a) == len(b) == 4 and a == b
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows
+from recipe_helpers import ROOT, RUN_FILES, TINY_COMMON, read_rows, train_straight_and_split
 
 from torchrl_srpo.recipes import sac_srpo
 from torchrl_srpo.training.registry import CONFIGS_DIR
@@ -100,16 +100,8 @@ def test_srpo_shaping_happens_at_buffer_write_time_on_whole_trajectories():
 
 
 def test_resume_is_deterministic(tmp_path):
-    straight = TINY + [f"run.root={tmp_path}", "run.name=straight", "collector.total_frames=400"]
-    sac_srpo.main(straight)
-    first_half = TINY + [f"run.root={tmp_path}", "run.name=split", "collector.total_frames=200"]
-    sac_srpo.main(first_half)
-    sac_srpo.main([f"resume={tmp_path / 'split'}", "collector.total_frames=400"])
-    a, b = read_rows(tmp_path / "straight"), read_rows(tmp_path / "split")
-    assert len(a) == len(b) == 2
-    for row_a, row_b in zip(a, b):
-        row_a.pop("update_s"), row_b.pop("update_s")
-        assert row_a == row_b
+    a, b = train_straight_and_split(sac_srpo.main, TINY, tmp_path, frames=400)
+    assert len(a) == len(b) == 2 and a == b
     assert int(b[1]["gradient_steps"]) > 0  # the resumed iteration trained on the restored buffer
 
 

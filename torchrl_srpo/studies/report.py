@@ -726,11 +726,14 @@ def _fmt_paper(mean: float, std: float) -> str:
 PROBABILITY_DECIMALS = 2
 
 
-def _comparison_columns(c: Comparison) -> dict[str, Any]:
-    """A comparison's columns of a stats CSV: the difference, P(improvement), both tests raw and Holm, power, verdict."""
-    return {"difference": _csv_number(c.difference), "p_reference_better": _csv_number(c.improvement.point),
-            "p_reference_better_low": _csv_number(c.improvement.low),
-            "p_reference_better_high": _csv_number(c.improvement.high),
+def _comparison_columns(c: Comparison, subject: str = "reference") -> dict[str, Any]:
+    """A comparison's columns of a stats CSV: the difference, P(improvement), both tests raw and Holm, power, verdict.
+
+    ``subject`` names the side whose improvement is estimated, in ``p_<subject>_better``.
+    """
+    better = f"p_{subject}_better"
+    return {"difference": _csv_number(c.difference), better: _csv_number(c.improvement.point),
+            f"{better}_low": _csv_number(c.improvement.low), f"{better}_high": _csv_number(c.improvement.high),
             "welch_p": _csv_number(c.welch_p), "permutation_p": _csv_number(c.permutation_p),
             "welch_p_holm": _csv_number(c.welch_p_judged), "permutation_p_holm": _csv_number(c.permutation_p_judged),
             "family": c.family, "mde_80": _csv_number(c.mde),
@@ -1152,8 +1155,7 @@ def _speed_rows(env: str, stats: SpeedStats) -> list[dict[str, Any]]:
             if method in stats.comparisons:
                 c = stats.comparisons[method][index]
                 horizon, ours, theirs, our_cut, their_cut = stats.compared[method]
-                columns = _comparison_columns(c)
-                columns = {key.replace("p_reference_better", "p_method_better"): value for key, value in columns.items()}
+                columns = _comparison_columns(c, subject="method")
                 row.update({"baseline": stats.baseline, "comparison_horizon": _csv_number(horizon),
                             "method_values": _values_text(ours[:, index]),
                             "baseline_values": _values_text(theirs[:, index]),
