@@ -60,6 +60,11 @@ def test_gym_rows_score_fresh_episodes_of_each_runs_task_beside_its_training_ret
         expected = evaluate_gym(run.actor, to_dataclass(run.cfg.env.gym), episodes=3, seed=10_000 + run.seed)
         assert row["return_mean"] == pytest.approx(expected["return_mean"])
         assert row["return_std"] == pytest.approx(expected["return_std"])
+        # the stochastic policy on the same episodes, its draws seeded by the episodes' seed: reproducible
+        sampled = evaluate_gym(run.actor, to_dataclass(run.cfg.env.gym), episodes=3, seed=10_000 + run.seed,
+                               deterministic=False)
+        assert row["sampled_return"] == pytest.approx(sampled["return_mean"])
+        assert row["sampled_return_std"] == pytest.approx(sampled["return_std"])
         # CleanRL's metric: the training episodes of the last iterations, from the run's metrics.csv
         logged = read_run_metrics(gym_runs[name])
         episodes = [int(float(r["episodes"])) for r in logged]
@@ -72,6 +77,9 @@ def test_gym_rows_score_fresh_episodes_of_each_runs_task_beside_its_training_ret
                                                                   ("InvertedPendulum-v5", "10001")]
     summary = out.with_name("eval_summary.csv").read_text()
     assert "Pendulum-v1: evaluation" in summary and "InvertedPendulum-v5: end of training" in summary
+    assert "Pendulum-v1: sampled actions" in summary
+    # sampling changes what the untrained pendulum policy earns: the two scores are not one
+    assert by_task["Pendulum-v1"]["sampled_return"] != by_task["Pendulum-v1"]["return_mean"]
 
 
 def test_a_damaged_training_log_is_refused_before_any_gym_evaluation(gym_runs, tmp_path):
@@ -116,8 +124,8 @@ def synthetic_gym_rows(root: Path, tasks=("Hopper-v5", "Pendulum-v1"), seeds=ran
                 rows.append({"run": str(root / f"{name}-{short}-seed{seed}"), "method": label, "seed": seed,
                              "env": "gym", "frames": 4096, "condition": task,
                              "return_mean": 1000 + shift + rng.gauss(0, 30), "return_std": 5.0, "episodes": 8,
-                             "eval_seed": 10_000 + seed, "train_return": 900 + shift + rng.gauss(0, 30),
-                             "train_episodes": 20})
+                             "eval_seed": 10_000 + seed, "sampled_return": 950 + shift + rng.gauss(0, 30),
+                             "train_return": 900 + shift + rng.gauss(0, 30), "train_episodes": 20})
     return rows
 
 
@@ -128,8 +136,8 @@ def test_report_compares_the_methods_task_by_task_with_cleanrl_beside_ppo(tmp_pa
     names = {path.name for path in written}
     assert {"stats_gym_Hopper-v5.csv", "stats_gym_Pendulum-v1.csv"} <= names
     report = (tmp_path / "report" / "report.md").read_text()
-    # one comparison per task and score, all in one Holm family: 2 tasks x 2 scores
-    assert "Holm–Bonferroni over all 4 comparisons" in report
+    # one comparison per task and score, all in one Holm family: 2 tasks x 3 scores
+    assert "Holm–Bonferroni over all 6 comparisons" in report
     assert "## Hopper-v5 — gym:" in report and "## Pendulum-v1 — gym:" in report
     assert "| end-of-training return: CleanRL | — | 2383 ± 272 |" in report  # beside PPO only, Hopper only
     assert report.count(": CleanRL |") == 1
@@ -137,8 +145,9 @@ def test_report_compares_the_methods_task_by_task_with_cleanrl_beside_ppo(tmp_pa
     for task in ("Hopper-v5", "Pendulum-v1"):
         stats = read_csv(tmp_path / "report" / f"stats_gym_{task}.csv")
         compared = [r for r in stats if r["reference"] and r["cell"] != "all"]
-        assert [(r["method"], r["metric"]) for r in compared] == [("PPO", "return_mean"), ("PPO", "train_return")]
-        assert all(r["family"] == "4" for r in compared)
+        assert [(r["method"], r["metric"]) for r in compared] == [("PPO", "return_mean"), ("PPO", "sampled_return"),
+                                                                  ("PPO", "train_return")]
+        assert all(r["family"] == "6" for r in compared)
         for r in compared:  # the difference is that of this task's runs alone
             ours = [x[r["metric"]] for x in rows if x["condition"] == task and x["method"] == SRPO]
             theirs = [x[r["metric"]] for x in rows if x["condition"] == task and x["method"] == "PPO"]
@@ -170,13 +179,26 @@ def test_report_names_a_trained_task_without_any_evaluation_row(tmp_path):
 def test_benchmark_table_gives_mean_and_std_over_runs_beside_cleanrl():
     rows = synthetic_gym_rows(Path("s"), tasks=("Walker2d-v5",), seeds=range(2))
     lines = cleanrl_benchmark_lines(rows)
-    assert lines[0] == (f"| task | CleanRL PPO (v4, published) | PPO: end of training | PPO: evaluation | "
-                        f"{SRPO}: end of training | {SRPO}: evaluation |")
+    assert lines[0] == (f"| task | CleanRL PPO (v4, published) | PPO: end of training | PPO: sampled actions | "
+                        f"PPO: evaluation | {SRPO}: end of training | {SRPO}: sampled actions | {SRPO}: evaluation |")
     cells = [cell.strip() for cell in lines[2].strip("|").split("|")]
     assert cells[:2] == ["Walker2d-v5", "2287.95 ± 571.78"]
     ppo_train = [r["train_return"] for r in rows if r["method"] == "PPO"]
     mean, std = sum(ppo_train) / 2, abs(ppo_train[0] - ppo_train[1]) / math.sqrt(2)
     assert cells[2] == f"{mean:.2f} ± {std:.2f} (2)"
+    ppo_sampled = [r["sampled_return"] for r in rows if r["method"] == "PPO"]
+    assert cells[3].startswith(f"{sum(ppo_sampled) / 2:.2f} ± ")
+
+
+def test_a_study_evaluated_before_sampled_actions_were_scored_reports_without_them(tmp_path):
+    rows = synthetic_gym_rows(tmp_path, tasks=("Hopper-v5",))
+    for row in rows:
+        del row["sampled_return"]
+    evaluate.write_csv(tmp_path / "eval.csv", rows)
+    write_study_report(tmp_path, reps=20, reference=SRPO)
+    stats = read_csv(tmp_path / "report" / "stats_gym_Hopper-v5.csv")
+    assert {r["metric"] for r in stats} - {""} == {"return_mean", "train_return"}
+    assert "| — |" in cleanrl_benchmark_lines(rows)[2]
 
 
 def test_mujoco_study_plans_ppo_and_srpo_on_each_task_at_1m_frames(tmp_path):

@@ -1,4 +1,4 @@
-"""Evaluation on a gymnasium task: the deterministic policy's episode return on seeded episodes."""
+"""Evaluation on a gymnasium task: the policy's episode return on seeded episodes, deterministic or sampled."""
 from __future__ import annotations
 
 from typing import Any
@@ -42,12 +42,18 @@ def evaluate_gym(
     device: str | torch.device = "cpu",
     reward_key: NestedKey = ("next", "reward"),
     done_key: NestedKey = ("next", "done"),
+    deterministic: bool = True,
 ) -> dict[str, Any]:
-    """The deterministic ``actor``'s return on ``episodes`` episodes of the task, seeded ``seed, seed + 1, ...``.
+    """The ``actor``'s return on ``episodes`` episodes of the task, seeded ``seed, seed + 1, ...``.
 
     The episodes run side by side, one copy of the task each (a ``SerialEnv``), until each copy's
     first episode has ended (at most one episode horizon); each copy's first episode is scored.
     Torch's thread count is left as it was (closing a ``SerialEnv`` raises it).
+
+    ``deterministic=False`` samples the actions, as training does: the policy whose return a
+    training curve shows, here on whole fresh episodes. Its draws come from torch's generator
+    seeded with ``seed`` in a forked RNG state, so the score is reproducible and the caller's
+    random stream is left as it was.
 
     Returns:
         ``return_mean``, ``return_std``, ``return_min``, ``return_max``, ``episode_length_mean``,
@@ -61,8 +67,12 @@ def evaluate_gym(
         (2, 200.0, 0)
     """
     env = make_gym_env(cfg, num_envs=int(episodes), seed=int(seed), device=device)
+    exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    on = torch.device(device)
+    forked = [on.index or 0] if on.type == "cuda" else []  # the generators the draws come from
     try:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.random.fork_rng(devices=forked), set_exploration_type(exploration):
+            torch.manual_seed(int(seed))
             rollout = env.rollout(gym_episode_steps(cfg), actor, break_when_any_done=False, break_when_all_done=True)
     finally:
         close_env(env)

@@ -476,6 +476,9 @@ TRAIN_RETURN_ITERATIONS = 10
 its last 10 iterations (20,480 frames at the gym defaults' 2,048-frame batches): CleanRL's metric, the
 mean episodic return of the stochastic policy at the end of training."""
 TRAIN_RETURN, TRAIN_EPISODES = "train_return", "train_episodes"  # the gym rows' end-of-training columns
+SAMPLED_RETURN, SAMPLED_RETURN_STD = "sampled_return", "sampled_return_std"
+"""The gym rows' return of the stochastic policy (actions sampled, as in training) on the fresh evaluation
+episodes: the final policy's counterpart of ``train_return``, on whole episodes no batch end cut."""
 
 
 def final_training_return(metrics: Sequence[Mapping[str, Any]],
@@ -506,12 +509,14 @@ def final_training_return(metrics: Sequence[Mapping[str, Any]],
 
 def evaluate_gym_runs(runs: list[LoadedRun], options: dict, progress: bool,
                       trained: Sequence[Mapping[str, Any]] | None = None) -> list[dict]:
-    """Rows ``{run, method, seed, env, frames, condition, <return metrics>, train_return, train_episodes}``,
-    one per gymnasium run: the deterministic policy's episode return on ``options["episodes"]`` fresh
-    episodes of the run's own task (its ``env.gym`` config; the task id is the row's ``condition``),
-    seeded from ``seed`` + the run's seed (:func:`highway_scenario_seed`, the row's ``eval_seed``;
-    training steps its envs from the run's seed + the iteration, so these episodes are new to it),
-    and the run's return at the end of training from its ``metrics.csv`` (:func:`final_training_return`).
+    """Rows ``{run, method, seed, env, frames, condition, <return metrics>, sampled_return,
+    sampled_return_std, train_return, train_episodes}``, one per gymnasium run: the deterministic
+    policy's episode return on ``options["episodes"]`` fresh episodes of the run's own task (its
+    ``env.gym`` config; the task id is the row's ``condition``), seeded from ``seed`` + the run's seed
+    (:func:`highway_scenario_seed`, the row's ``eval_seed``; training steps its envs from the run's
+    seed + the iteration, so these episodes are new to it); the stochastic policy's return on the
+    same episodes (``sampled_return``, its action draws seeded by ``eval_seed``); and the run's return
+    at the end of training from its ``metrics.csv`` (:func:`final_training_return`).
 
     Args:
         runs: the gymnasium runs.
@@ -531,8 +536,11 @@ def evaluate_gym_runs(runs: list[LoadedRun], options: dict, progress: bool,
     for run, train in tqdm(list(zip(runs, trained)), desc="gym: evaluating runs", unit="run", disable=not progress,
                            dynamic_ncols=True):
         task = to_dataclass(run.cfg.env.gym)
-        metrics = evaluate_gym(run.actor, task, episodes=options["episodes"], seed=highway_scenario_seed(options, run))
-        rows.append({**_run_columns(run), "condition": task.id, **metrics, **train})
+        seed = highway_scenario_seed(options, run)
+        metrics = evaluate_gym(run.actor, task, episodes=options["episodes"], seed=seed)
+        sampled = evaluate_gym(run.actor, task, episodes=options["episodes"], seed=seed, deterministic=False)
+        rows.append({**_run_columns(run), "condition": task.id, **metrics, SAMPLED_RETURN: sampled["return_mean"],
+                     SAMPLED_RETURN_STD: sampled["return_std"], **train})
     return rows
 
 
@@ -740,10 +748,12 @@ def summary_tables(rows: list[dict]) -> list[tuple[str, list[str], list[list[str
         gym_methods = [m for m in methods if any(r["method"] == m and r["env"] == "gym" for r in rows)]
         body = [[f"{task}: {what}"] + [_cell(groups.get(("gym", task, m), []), key, std, 2) for m in gym_methods]
                 for task in gym_tasks for what, key, std in (("evaluation", "return_mean", "return_std"),
+                                                             ("sampled actions", SAMPLED_RETURN, SAMPLED_RETURN_STD),
                                                              ("end of training", TRAIN_RETURN, None))]
-        tables.append((f"gym: episode return on fresh evaluation episodes (deterministic policy) and at the end of "
-                       f"training (the training episodes of the last {TRAIN_RETURN_ITERATIONS} iterations, "
-                       "stochastic policy); mean ± std over runs; one run: over its evaluation episodes",
+        tables.append((f"gym: episode return on fresh evaluation episodes (deterministic policy; sampled actions: "
+                       f"the stochastic policy on the same episodes) and at the end of training (the training "
+                       f"episodes of the last {TRAIN_RETURN_ITERATIONS} iterations, stochastic policy); mean ± std "
+                       "over runs; one run: over its evaluation episodes",
                        ["task: return"] + header_of("gym")[1:], body))
     if comparisons:
         tables.append(comparison_table(comparisons))

@@ -71,7 +71,7 @@ from torchrl_srpo.eval.acc import ACC_CONDITIONS, ACC_NOISE_CONDITIONS, ACC_OOD_
 from torchrl_srpo.eval.highway import HIGHWAY_METRIC_TERMS, HIGHWAY_OOD_CONDITIONS
 from torchrl_srpo.studies import folder as study_folder
 from torchrl_srpo.studies.definitions import CURVE_THRESHOLD
-from torchrl_srpo.studies.evaluation import TRAIN_RETURN, TRAIN_RETURN_ITERATIONS, write_csv
+from torchrl_srpo.studies.evaluation import SAMPLED_RETURN, TRAIN_RETURN, TRAIN_RETURN_ITERATIONS, write_csv
 from torchrl_srpo.studies.judges import comparison_section, judge_comparison, table_rows
 from torchrl_srpo.studies.folder import CONDITION, ENV, EVAL_FILE, METHOD, RUN, SEED, STUDY_FILE, lines_text
 from torchrl_srpo.studies.learning_speed import (
@@ -287,44 +287,49 @@ def _env_family(env: str) -> str:
     return GYM if env.startswith(f"{GYM}_") else env
 
 
-def gym_table(task: str) -> TableSpec:
-    """The table of one gymnasium task: the evaluation return (the deterministic policy on fresh episodes)
-    and the end-of-training return (the training episodes of the last iterations, CleanRL's metric),
-    with CleanRL's published PPO return beside the latter where it has one (:func:`cleanrl_ppo`).
+def gym_table(task: str, sampled: bool = True) -> TableSpec:
+    """The table of one gymnasium task: the evaluation return (the deterministic policy on fresh episodes),
+    the sampled-action return (the stochastic policy on the same episodes) and the end-of-training
+    return (the training episodes of the last iterations, CleanRL's metric), with CleanRL's published
+    PPO return beside the last where it has one (:func:`cleanrl_ppo`). ``sampled=False``: without the
+    sampled-action return (a study evaluated before it was scored).
 
     Examples:
         >>> spec = gym_table("Hopper-v5")
-        >>> spec.name, [cell.column for cell in spec.cells], spec.cells[1].paper
-        ('gym_Hopper-v5', ['return_mean', 'train_return'], {'PPO': (2382.86, 271.74)})
+        >>> spec.name, [cell.column for cell in spec.cells], spec.cells[2].paper
+        ('gym_Hopper-v5', ['return_mean', 'sampled_return', 'train_return'], {'PPO': (2382.86, 271.74)})
     """
     published = cleanrl_ppo(task)
     note = (f"{CLEANRL_SOURCE}; beside our PPO's end-of-training return (the training episodes of the last "
             f"{TRAIN_RETURN_ITERATIONS} iterations, on the {task} task): compare the two at the same metric, "
             "on tasks one version apart." if published else "")
     return TableSpec(gym_section(task), task, "gym: episode return on fresh evaluation episodes (deterministic "
-                     "policy) and at the end of training (stochastic policy)", gym_section(task),
+                     "policy, and with sampled actions) and at the end of training (stochastic policy)",
+                     gym_section(task),
                      (Cell("evaluation return", task, "return_mean"),
+                      *([Cell("sampled-action return", task, SAMPLED_RETURN)] if sampled else []),
                       Cell("end-of-training return", task, TRAIN_RETURN,
                            paper={"PPO": published} if published else {})),
                      paper_note=note, published="CleanRL", published_label="CleanRL")
 
 
-def _tables_for(env: str, tasks: Mapping[str, str]) -> tuple[TableSpec, ...]:
+def _tables_for(env: str, tasks: Mapping[str, str], sampled: bool = True) -> tuple[TableSpec, ...]:
     """An env key's tables: :data:`TABLES`' for ACC and highway, :func:`gym_table` for a gym task
-    (``tasks``: env key -> task id)."""
-    return (gym_table(tasks[env]),) if env in tasks else TABLES[env]
+    (``tasks``: env key -> task id; ``sampled``: whether the rows score sampled actions)."""
+    return (gym_table(tasks[env], sampled),) if env in tasks else TABLES[env]
 
 
 def cleanrl_benchmark_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     r"""The MuJoCo benchmark table of docs/benchmarks.md from a study's ``eval.csv`` rows: per task,
-    CleanRL's published PPO return beside each method's end-of-training and evaluation return (mean ±
-    std over its runs, CleanRL's form), PPO first. Rows of other envs are ignored.
+    CleanRL's published PPO return beside each method's end-of-training, sampled-action and evaluation
+    return (mean ± std over its runs, CleanRL's form; ``—`` where the rows lack the column), PPO first.
+    Rows of other envs are ignored.
 
     Examples:
         >>> rows = [{"run": f"s/{m}-hopper-seed{k}", "method": m, "seed": k, "env": "gym", "condition": "Hopper-v5",
         ...          "return_mean": 1000.0 + k, "train_return": 900.0} for m in ("PPO", "PPO+SRPO") for k in (0, 1)]
         >>> print("\n".join(cleanrl_benchmark_lines(rows)[2:]))
-        | Hopper-v5 | 2382.86 ± 271.74 | 900.00 ± 0.00 (2) | 1000.50 ± 0.71 (2) | 900.00 ± 0.00 (2) | 1000.50 ± 0.71 (2) |
+        | Hopper-v5 | 2382.86 ± 271.74 | 900.00 ± 0.00 (2) | — | 1000.50 ± 0.71 (2) | 900.00 ± 0.00 (2) | — | 1000.50 ± 0.71 (2) |
     """
     gym_rows = [row for row in rows if row[ENV] == GYM]
     methods = list(dict.fromkeys(str(row[METHOD]) for row in gym_rows))
@@ -340,12 +345,14 @@ def cleanrl_benchmark_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
         return f"{np.mean(values):.2f}{spread} ({len(values)})"
 
     header = ["task", "CleanRL PPO (v4, published)"] + [f"{m}: {what}" for m in methods
-                                                         for what in ("end of training", "evaluation")]
+                                                         for what in ("end of training", "sampled actions",
+                                                                      "evaluation")]
     body = []
     for task in tasks:
         published = cleanrl_ppo(task)
         body.append([task, f"{published[0]:.2f} ± {published[1]:.2f}" if published else "—"]
-                    + [cell(task, m, column) for m in methods for column in (TRAIN_RETURN, "return_mean")])
+                    + [cell(task, m, column) for m in methods
+                       for column in (TRAIN_RETURN, SAMPLED_RETURN, "return_mean")])
     return _markdown_table(header, body)
 
 
@@ -355,8 +362,9 @@ def _cleanrl_section(rows: Sequence[Mapping[str, Any]]) -> list[str]:
             f"CleanRL: {CLEANRL_SOURCE}. Ours, per method, mean ± std over runs (their count in brackets): "
             f"*end of training* = the mean return of the training episodes of each run's last "
             f"{TRAIN_RETURN_ITERATIONS} iterations (`train_return` in `{EVAL_FILE}`, from its `metrics.csv`; "
-            "the stochastic policy, CleanRL's metric); *evaluation* = the deterministic policy's mean return on "
-            f"fresh evaluation episodes (`return_mean`, seeded `eval_seed`). `python scripts/mujoco_benchmark_table.py "
+            "the stochastic policy, CleanRL's metric); *sampled actions* = the final stochastic policy's mean "
+            "return on the fresh evaluation episodes (`sampled_return`); *evaluation* = the deterministic policy's "
+            f"mean return on them (`return_mean`, seeded `eval_seed`). `python scripts/mujoco_benchmark_table.py "
             "<study folder>` prints this table.", "", *cleanrl_benchmark_lines(rows), ""]
 
 # stats_<table>.csv columns
@@ -1352,6 +1360,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         raise ConfigError(f"reps = {reps}: must be >= 1")
     # env key -> task id: every task evaluated or trained (a task with runs but no rows is a gap, named)
     tasks = {**recorded_tasks, **{gym_section(str(row[CONDITION])): str(row[CONDITION]) for row in gym_rows}}
+    sampled = any(SAMPLED_RETURN in row for row in gym_rows)
     envs = [env for env in [*TABLES, *tasks]
             if any(r[ENV] == env for r in rows) or any(run[0] == env for run in recorded)]
     gaps: dict[str, list[str]] = {}  # table name -> what it lacks
@@ -1361,7 +1370,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
         expected_seeds = sorted({int(r[SEED]) for r in rows if r[ENV] == env} | {run[2] for run in recorded
                                                                                 if run[0] == env})
         fields = set(rows[0])
-        for spec in _tables_for(env, tasks):
+        for spec in _tables_for(env, tasks, sampled):
             evaluated = env in tasks or any(r[ENV] == env and r[CONDITION] in {c.condition for c in spec.cells}
                                             for r in rows)
             # a table eval.csv has columns (an oracle-less ACC study: no normalised one) and rows for (a highway
@@ -1382,7 +1391,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
                           f"{len(speed_faults)} run(s) is missing or damaged: {shown}{more} ({PARTIAL_HINT})")
     if (gaps or malformed) and not partial:
         parts = [f"line(s) {_lines(malformed)} cut short or damaged (a truncated file?)"] if malformed else []
-        specs = {spec.name: spec for env in envs for spec in _tables_for(env, tasks)}
+        specs = {spec.name: spec for env in envs for spec in _tables_for(env, tasks, sampled)}
         for name, table_gaps in gaps.items():
             shown = "; ".join(table_gaps[:MAX_GAPS_NAMED])
             more = f"; and {len(table_gaps) - MAX_GAPS_NAMED} more" if len(table_gaps) > MAX_GAPS_NAMED else ""
@@ -1416,7 +1425,7 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     tables_of: dict[str, list[_Table]] = {}
     for env in envs:
         tables_of[env] = []
-        for spec in _tables_for(env, tasks):
+        for spec in _tables_for(env, tasks, sampled):
             table = _build_table(spec, rows, methods)
             if table is not None:
                 tables_of[env].append(table)
