@@ -16,9 +16,9 @@ from dataclasses import dataclass
 from typing import Iterator, Optional
 
 import torch
-from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, ParallelEnv, SerialEnv, Transform, TransformedEnv
 
-__all__ = ["GymTaskConfig", "check_gym_task", "close_env", "gym_episode_steps", "make_gym_env", "torch_threads"]
+__all__ = ["ClipAction", "GymTaskConfig", "check_gym_task", "close_env", "gym_episode_steps", "make_gym_env", "torch_threads"]
 
 
 @dataclass
@@ -103,9 +103,40 @@ def gym_episode_steps(cfg: GymTaskConfig) -> int:
     return int(steps)
 
 
+class ClipAction(Transform):
+    """Clips the action into the bounds of the env's action spec before the env steps with it.
+
+    The action entry of the tensordict keeps the policy's own sample (what its log-probability
+    was computed on); only the env sees the clipped one, as gymnasium's ``ClipAction`` wrapper
+    does. The bounds are read from the parent env's spec, per dimension. A bounded actor's
+    action passes unchanged.
+
+    Args:
+        in_keys_inv: the action entry (default ``["action"]``).
+
+    Examples:
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(DoubleToFloat(), ClipAction()))
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([5.0])
+        >>> env.step(td)["action"]  # the sample is kept; Pendulum stepped with 2.0
+        tensor([5.])
+    """
+
+    def __init__(self, in_keys_inv: list | None = None) -> None:
+        in_keys_inv = ["action"] if in_keys_inv is None else list(in_keys_inv)
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=in_keys_inv, out_keys_inv=list(in_keys_inv))
+        self._bounds: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        if self._bounds is None:
+            space = self.parent.full_action_spec[self.in_keys_inv[0]].space
+            self._bounds = (space.low.to(action), space.high.to(action))
+        return action.clamp(*self._bounds)
+
+
 def _make_one(gym_id: str, max_episode_steps: int | None, device: str) -> EnvBase:
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-    return TransformedEnv(GymEnv(gym_id, device=device, **kwargs), DoubleToFloat())
+    return TransformedEnv(GymEnv(gym_id, device=device, **kwargs), Compose(DoubleToFloat(), ClipAction()))
 
 
 @contextlib.contextmanager

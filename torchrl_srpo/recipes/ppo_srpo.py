@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> dict | None:
                                                 **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(loss)  # the loss and its GAE read ("next", "shaped_reward")
         reward_scaling = builders.make_reward_scaling(loss, cfg.ppo)  # gym: ("next", "scaled_reward"), what the loss reads
-        optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)  # one kernel for all parameters
+        optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps, fused=True)  # one kernel for all parameters
         train_loss = builders.maybe_compile(loss, cfg.compile)  # compile=true: torch.compile'd forward/backward
         experiment.track(actor=actor, critic=critic, optimizer=optimizer, srpo=srpo,
                          reward_scaling=reward_scaling)  # resume loads them

@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> dict | None:
                                                 lam_horizon_frames=round(protagonist_share * cfg.collector.total_frames),
                                                 **builders.RECIPE_SRPO_CHECKS)  # the run logs what they check
             srpo.wire(players["protagonist"])
-        optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, fused=True)
+        optimizers = {name: torch.optim.Adam(loss.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps, fused=True)
                       for name, loss in players.items()}
         train_losses = {name: builders.maybe_compile(loss, cfg.compile) for name, loss in players.items()}
         experiment.track(actor=actor, critic=critic, adversary=adversary, adversary_critic=adversary_critic,

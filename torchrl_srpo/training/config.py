@@ -111,6 +111,9 @@ class CollectorConfig:
 
 
 LR_SCHEDULES = ("constant", "linear")
+PPO_INITS = ("default", "orthogonal")
+CRITIC_LOSSES = ("smooth_l1", "l2")
+ACTION_DISTRIBUTIONS = ("tanh_normal", "clipped_normal")
 
 
 @dataclass
@@ -126,6 +129,17 @@ class PPOConfig:
             normalisation; :class:`~torchrl_srpo.transforms.RunningReturnScaling`). The env's
             reward, the logged returns and SRPO's score are left in the task's units.
         reward_clip: bound of the scaled reward.
+        init: ``default`` (PyTorch's layer init, the actor's output layer scaled by 0.01) or
+            ``orthogonal`` (CleanRL's: orthogonal weights of gain sqrt(2), the actor's output
+            layer 0.01 and the critic's 1, zero biases).
+        adam_eps: Adam's epsilon (CleanRL's PPO: 1e-5; PyTorch's default 1e-8).
+        critic_loss: the critic's distance, ``smooth_l1`` (torchrl's default) or ``l2``; it is
+            weighted by ``critic_coef`` (CleanRL's ``vf_coef * 0.5 * MSE`` is ``l2`` at 0.25).
+        clip_value: clip the value update to ``clip_epsilon`` around the collecting critic's
+            value, as the policy ratio is (CleanRL's ``clip_vloss``).
+        action_distribution: ``tanh_normal`` (the Gaussian squashed into the action bounds) or
+            ``clipped_normal`` (an unbounded Gaussian whose sample the env clips into its bounds,
+            CleanRL's; gymnasium tasks only).
     """
 
     gamma: float = 0.99
@@ -142,6 +156,11 @@ class PPOConfig:
     lr_schedule: str = "constant"
     reward_scaling: bool = False
     reward_clip: float = 10.0
+    init: str = "default"
+    adam_eps: float = 1e-8
+    critic_loss: str = "smooth_l1"
+    clip_value: bool = False
+    action_distribution: str = "tanh_normal"
 
 
 @dataclass
@@ -599,6 +618,15 @@ def validate_config(cfg: Any, check_device: bool = True) -> None:
         _check(p.max_grad_norm > 0, "ppo.max_grad_norm", p.max_grad_norm, "must be > 0")
         _check(p.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule", p.lr_schedule, f"must be one of {LR_SCHEDULES}")
         _check(p.reward_clip > 0, "ppo.reward_clip", p.reward_clip, "must be > 0")
+        _check(p.init in PPO_INITS, "ppo.init", p.init, f"must be one of {PPO_INITS}")
+        _check(p.adam_eps > 0, "ppo.adam_eps", p.adam_eps, "must be > 0")
+        _check(p.critic_loss in CRITIC_LOSSES, "ppo.critic_loss", p.critic_loss, f"must be one of {CRITIC_LOSSES}")
+        _check(p.action_distribution in ACTION_DISTRIBUTIONS, "ppo.action_distribution", p.action_distribution,
+               f"must be one of {ACTION_DISTRIBUTIONS}")
+        if p.action_distribution == "clipped_normal":
+            _check(c.env.name == "gym", "ppo.action_distribution", p.action_distribution,
+                   "needs env.name=gym (the gym envs clip the action into its bounds; the ACC and highway "
+                   "envs take bounded actions: use tanh_normal)")
         if p.reward_scaling:
             _check(c.srpo.max_shaping_advantage_multiple is None, "srpo.max_shaping_advantage_multiple",
                    c.srpo.max_shaping_advantage_multiple,

@@ -15,6 +15,9 @@ __all__ = ["make_ppo_loss", "make_reward_scaling", "make_sac_loss"]
 def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, keys: PlayerKeys | None = None) -> ClipPPOLoss:
     """``ClipPPOLoss`` with GAE, reading the environment's reward (``SRPO.wire(loss)`` points it at the shaped one).
 
+    The critic's distance is ``ppo.critic_loss``, weighted by ``ppo.critic_coef``; with
+    ``ppo.clip_value`` the value update is clipped as the policy ratio is.
+
     The loss is not functional (``functional=False``: PPO has no target networks, so there are
     no parameter copies to swap into the modules at each call) and does not compute the
     explained variance we do not log; the objective is the stock one.
@@ -29,6 +32,8 @@ def make_ppo_loss(actor: nn.Module, critic: nn.Module, ppo_cfg: Any, *, keys: Pl
         entropy_bonus=ppo_cfg.entropy_coef > 0,
         entropy_coeff=ppo_cfg.entropy_coef,
         critic_coeff=ppo_cfg.critic_coef,
+        loss_critic_type=ppo_cfg.critic_loss,
+        clip_value=bool(ppo_cfg.clip_value),  # True: clipped at clip_epsilon
         normalize_advantage=True,
         functional=False,  # no target networks: skip swapping parameter copies in at every call
         log_explained_variance=False,  # a diagnostic we do not log

@@ -9,7 +9,7 @@ from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, 
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 
 from torchrl_srpo.modules.encoders import make_observation_encoder
 from torchrl_srpo.training.builders.rarl import ADVERSARY_KEYS, PlayerKeys
@@ -49,6 +49,15 @@ def _mlp(in_features: int, out_features: int, hidden_sizes, device) -> MLP:
     )
 
 
+@torch.no_grad()
+def _orthogonal_init(net: nn.Module, output_gain: float) -> None:
+    """CleanRL's layer init: orthogonal weights of gain sqrt(2) (``output_gain`` for the last layer), zero biases."""
+    layers = [module for module in net.modules() if isinstance(module, nn.Linear)]
+    for layer in layers:
+        nn.init.orthogonal_(layer.weight, gain=output_gain if layer is layers[-1] else math.sqrt(2.0))
+        nn.init.zeros_(layer.bias)
+
+
 def _state_independent_gaussian(loc_net: nn.Module, action_dim: int, init_log_std: float) -> nn.Sequential:
     """``obs -> (loc, scale)`` with a learned, state-independent log standard deviation (floored at e^-5).
 
@@ -85,7 +94,8 @@ class _EncodedQValue(nn.Module):
 def make_ppo_actor_critic(
     env: EnvBase, ppo_cfg: Any, device: str | torch.device = "cpu", *, encoder: nn.Module | None = None
 ):
-    """A TanhNormal Gaussian actor and a value critic, both MLPs on ``"observation"``.
+    """A Gaussian actor (``ppo.action_distribution``: TanhNormal, or a Normal the env clips) and a
+    value critic, both MLPs on ``"observation"``, initialised as ``ppo.init`` says.
 
     Args:
         env: the env (its observation and action specs size the networks).
@@ -102,19 +112,29 @@ def make_ppo_actor_critic(
     action_spec = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
     action_dim = action_spec.shape[-1]
     loc_net = _mlp(obs_dim, action_dim, ppo_cfg.hidden_sizes, device)
-    with torch.no_grad():  # small initial actions: the policy starts near "coast"
-        loc_net[-1].weight.mul_(0.01)
-        loc_net[-1].bias.zero_()
+    value_net = _mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device)
+    if ppo_cfg.init == "orthogonal":
+        _orthogonal_init(loc_net, output_gain=0.01)
+        _orthogonal_init(value_net, output_gain=1.0)
+    else:
+        with torch.no_grad():  # small initial actions: the policy starts near "coast"
+            loc_net[-1].weight.mul_(0.01)
+            loc_net[-1].bias.zero_()
     policy_net = _state_independent_gaussian(loc_net, action_dim, ppo_cfg.init_log_std).to(device)
+    if ppo_cfg.action_distribution == "clipped_normal":  # the env clips the sample into the bounds
+        distribution_class, distribution_kwargs = IndependentNormal, {}
+    else:
+        distribution_class = TanhNormal
+        distribution_kwargs = {"low": action_spec.space.low, "high": action_spec.space.high}
     actor = ProbabilisticActor(
         TensorDictModule(_encoded(policy_net, encoder), in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        distribution_class=distribution_class,
+        distribution_kwargs=distribution_kwargs,
         spec=action_spec,
         return_log_prob=True,
     )
-    critic = ValueOperator(_encoded(_mlp(obs_dim, 1, ppo_cfg.hidden_sizes, device), encoder), in_keys=["observation"])
+    critic = ValueOperator(_encoded(value_net, encoder), in_keys=["observation"])
     return actor, critic
 
 

@@ -5,24 +5,23 @@
 # behind its published 1M-step MuJoCo returns), which torchrl's sota-implementations/ppo/config_mujoco.yaml
 # shares except where noted:
 #   1 env, 2048 steps per batch, 10 epochs, minibatches of 64 (CleanRL: 32 minibatches of 2048; torchrl: 64),
-#   lr 3e-4, gamma 0.99, GAE lambda 0.95, clip 0.2, no entropy bonus, value coefficient 0.5
-#   (torchrl: 0.25), gradient norm 0.5, 64x64 tanh MLPs, advantages normalised per minibatch,
-#   1M frames.
+#   lr 3e-4 falling linearly to 0 over the run (CleanRL's anneal_lr; ppo.lr_schedule), Adam eps 1e-5,
+#   gamma 0.99, GAE lambda 0.95, clip 0.2 on the ratio and on the value update (CleanRL's clip_vloss),
+#   no entropy bonus, critic loss 0.25 x squared error (CleanRL's vf_coef 0.5 x 0.5 MSE; torchrl's
+#   critic_coef 0.25 with an l2 loss), gradient norm 0.5, 64x64 tanh MLPs with CleanRL's orthogonal
+#   init, a Gaussian actor with a learned state-independent std starting at 1 whose sample the env
+#   clips into the action bounds (CleanRL's ClipAction), advantages normalised per minibatch, 1M frames.
 # Observations: running mean/variance normalisation clipped at +-10 (CleanRL's NormalizeObservation
 # + clip, torchrl's VecNorm + ClipTransform), kept in the networks (env.observation_encoder=auto ->
 # running_norm), saved in the checkpoint with them; its statistics are updated from each batch
 # after the batch's update.
 # Rewards: the reward the loss sees is divided by a running standard deviation of the discounted
 # return and clipped at +-10 (CleanRL's NormalizeReward + clip; ppo.reward_scaling). The env's reward,
-# SRPO's score and the returns we log and evaluate stay in the task's units. Without it the critic's
-# gradient (value targets in the hundreds on Hopper) swamps the actor's under the shared gradient-norm
-# clip of 0.5: our PPO ended Hopper at 1810 +- 280 against CleanRL's 2383 (docs/benchmarks.md).
-# The learning rate falls linearly to 0 over the run (CleanRL's anneal_lr; ppo.lr_schedule).
-# Where we still differ from CleanRL (stated, not hidden): the value loss is not clipped, the actor is
-# a TanhNormal with a learned state-independent std starting at 1 (CleanRL: a Normal whose sample the
-# env clips), the return statistics are updated once per batch (CleanRL: every step), and every batch
-# starts from freshly reset envs (CleanRL carries episodes across batches); a trajectory cut by the
-# batch end bootstraps from the critic, a time limit too (GAE reads "terminated", not "truncated").
+# SRPO's score and the returns we log and evaluate stay in the task's units.
+# Where we still differ from CleanRL (stated, not hidden): the observation and return statistics
+# are updated once per batch (CleanRL: every step), every batch starts from freshly reset envs
+# (CleanRL carries episodes across batches), and a trajectory cut by the batch end bootstraps from
+# the critic, a time limit too (GAE reads "terminated", not "truncated"; CleanRL stops at both).
 env:
   name: gym
   num_envs: 1
@@ -39,10 +38,15 @@ ppo:
   gae_lambda: 0.95
   clip_epsilon: 0.2
   entropy_coef: 0.0
-  critic_coef: 0.5
+  critic_coef: 0.25
   max_grad_norm: 0.5
   hidden_sizes: [64, 64]
   init_log_std: 0.0
+  init: orthogonal
+  adam_eps: 1.0e-5
+  critic_loss: l2
+  clip_value: true
+  action_distribution: clipped_normal
   lr_schedule: linear
   reward_scaling: true
   reward_clip: 10.0
