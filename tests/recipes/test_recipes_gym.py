@@ -67,6 +67,11 @@ def test_gym_defaults_are_cleanrl_mujoco_ppo():
     assert (cfg.ppo.lr, cfg.ppo.entropy_coef, cfg.ppo.init_log_std, cfg.env.gym.id) == (3e-4, 0.0, 0.0, "Hopper-v5")
     assert (cfg.srpo.enabled, cfg.srpo.lam, cfg.srpo.lam_units) == (True, 1.0, "sigma")
     assert (cfg.ppo.lr_schedule, cfg.ppo.reward_scaling, cfg.ppo.reward_clip) == ("linear", True, 10.0)
+    assert (cfg.ppo.init, cfg.ppo.adam_eps, cfg.ppo.critic_loss, cfg.ppo.critic_coef, cfg.ppo.clip_value,
+            cfg.ppo.action_distribution) == ("orthogonal", 1e-5, "l2", 0.25, True, "clipped_normal")
+    acc = load_config(PPOTrainConfig).ppo
+    assert (acc.init, acc.adam_eps, acc.critic_loss, acc.clip_value, acc.action_distribution) == (
+        "default", 1e-8, "smooth_l1", False, "tanh_normal")  # what ACC and highway runs trained with
     assert (load_config(PPOTrainConfig).ppo.lr_schedule, load_config(PPOTrainConfig).ppo.reward_scaling) == (
         "constant", False)  # ACC and highway keep theirs
     sac = get_recipe("sac")
@@ -78,7 +83,7 @@ def test_ppo_learns_inverted_pendulum(tmp_path):
     """A few thousand frames of PPO+SRPO lift the deterministic return on the same ten evaluation episodes.
 
     Measured at this budget on seeds 0-3: the untrained policy holds the pole 23-25 steps, the
-    trained one 2.1x-8.5x as long on the final evaluation (2.2x-7.6x on the curve's episodes). The
+    trained one 2.5x-3.7x as long on the final evaluation (2.6x-3.8x on the curve's episodes). The
     assertion asks for 1.5x on both, which a policy that did not learn (about 1x) fails.
     """
     summary = ppo_srpo.main(PENDULUM + ["collector.total_frames=3072", "eval.curve_interval=1024",
