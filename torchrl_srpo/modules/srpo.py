@@ -16,7 +16,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_srpo.modules.reference import ReferencePolicy
 from torchrl_srpo.transforms import AdvantageEstimate, RankCreditAssignment, SelfReflectionScore, TrajectoryBatchTransform
-from torchrl_srpo.transforms.segments import read_step_tensor
+from torchrl_srpo.transforms.segments import key_under_next, read_step_tensor
 
 __all__ = ["LAM_SCHEDULES", "LAM_UNITS", "SRPO", "SRPOWarning", "lam_factor"]
 
@@ -272,17 +272,8 @@ class SRPO(TrajectoryBatchTransform):
         self.credit.set_keys(reward=keys.reward, score=keys.score, valid=keys.valid, weight=keys.weight,
                              shaped_reward=keys.shaped_reward, advantage=keys.advantage, **segmentation)
         if self.advantage_estimate is not None:
-            self.advantage_estimate.set_keys(advantage=keys.advantage, reward=self._under_next(keys.reward, "reward"))
+            self.advantage_estimate.set_keys(advantage=keys.advantage, reward=key_under_next(keys.reward, "SRPO: the reward key"))
         super()._set_in_keys()
-
-    @staticmethod
-    def _under_next(key: NestedKey, name: str) -> NestedKey:
-        """The part of ``key`` below ``"next"``, as torchrl's losses and value estimators name rewards."""
-        if not (isinstance(key, tuple) and len(key) > 1 and key[0] == "next"):
-            raise ValueError(
-                f"SRPO: the {name} key must sit under 'next' (where torchrl's losses read rewards), got {key!r}."
-            )
-        return key[1] if len(key) == 2 else key[1:]
 
     @property
     def shaped_reward_key(self) -> NestedKey:
@@ -321,7 +312,7 @@ class SRPO(TrajectoryBatchTransform):
         """
         if not readers:
             raise TypeError("SRPO.wire: pass the loss and/or value estimator(s) that read the reward.")
-        leaf = self._under_next(self.shaped_reward_key, "shaped_reward")
+        leaf = key_under_next(self.shaped_reward_key, "SRPO: the shaped_reward key")
         for reader in readers:
             if not isinstance(reader, (LossModule, ValueEstimatorBase)):
                 raise TypeError(

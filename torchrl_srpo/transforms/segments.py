@@ -23,8 +23,29 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["TrajectorySegments", "complete_trajectories", "flagged_starts", "segment_batch", "read_step_tensor",
-           "write_step_tensor"]
+__all__ = ["TrajectorySegments", "complete_trajectories", "flagged_starts", "key_under_next", "segment_batch",
+           "read_step_tensor", "write_step_tensor"]
+
+
+def key_under_next(key: NestedKey, what: str) -> NestedKey:
+    """The part of ``key`` below ``"next"``: how torchrl's losses and value estimators name a reward.
+
+    Args:
+        key: a reward entry of a collected batch, e.g. ``("next", "shaped_reward")``.
+        what: names the key in the error (e.g. ``"SRPO: the shaped_reward key"``).
+
+    Raises:
+        ValueError: ``key`` does not sit under ``"next"``.
+
+    Examples:
+        >>> key_under_next(("next", "shaped_reward"), "the shaped reward")
+        'shaped_reward'
+        >>> key_under_next(("next", "agent", "reward"), "the reward")
+        ('agent', 'reward')
+    """
+    if not (isinstance(key, tuple) and len(key) > 1 and key[0] == "next"):
+        raise ValueError(f"{what} must sit under 'next' (where torchrl's losses read rewards), got {key!r}.")
+    return key[1] if len(key) == 2 else key[1:]
 
 
 @dataclass

@@ -8,6 +8,7 @@ from torchrl.objectives import ClipPPOLoss, SACLoss
 
 from torchrl_srpo.training.builders.rarl import PlayerKeys
 from torchrl_srpo.transforms import RunningReturnScaling
+from torchrl_srpo.transforms.segments import key_under_next
 
 __all__ = ["make_ppo_loss", "make_reward_scaling", "make_sac_loss"]
 
@@ -55,8 +56,7 @@ def make_reward_scaling(loss: ClipPPOLoss, ppo_cfg: Any) -> RunningReturnScaling
     if not ppo_cfg.reward_scaling:
         return None
     scaling = RunningReturnScaling(ppo_cfg.gamma, clip=ppo_cfg.reward_clip, reward=("next", loss.tensor_keys.reward))
-    scaled = scaling.tensor_keys.scaled_reward
-    loss.set_keys(reward=scaled[1:] if len(scaled) > 2 else scaled[1])
+    loss.set_keys(reward=key_under_next(scaling.tensor_keys.scaled_reward, "ppo.reward_scaling: the scaled_reward key"))
     return scaling
 
 
