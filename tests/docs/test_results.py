@@ -95,3 +95,29 @@ def test_the_highway_table_script_reads_the_tables_judge_only(capsys):
     assert len(batched) == 10
     line = next(line for line in out.splitlines() if line.startswith("| PPO |"))
     assert line.split(" | ")[1] == "10" and line.split(" | ")[5].startswith(f"{sum(batched) / len(batched):.1f} [")
+
+
+def test_the_study_comparison_script_compares_one_methods_runs_across_two_folders(capsys):
+    """Our PPO on Hopper before and after reward scaling: the sides are the folders' own rows, the
+    p-values Holm-adjusted over the printed comparisons, a column one folder lacks left out and named."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("compare_studies", RESULTS.parents[1] / "scripts" / "compare_studies.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    before, after = RESULTS / "study_mujoco_hopper", RESULTS / "study_mujoco_scaling"
+    script.main([str(before), str(after), "reps=200"])
+    lines = capsys.readouterr().out.splitlines()
+    body = [line.split(" | ") for line in lines if line.startswith("| Hopper-v5 |")]
+    assert [cells[1] for cells in body] == ["train_return", "return_mean"]  # sampled_return: not in the older rows
+    assert "left out: sampled_return" in lines[-1] and "Holm over the 2 comparisons" in lines[-1]
+    for cells in body:
+        for folder, cell in ((before, cells[2]), (after, cells[3])):
+            values = [float(row[cells[1]]) for row in read(folder / EVAL_FILE) if row["method"] == "PPO"]
+            assert cell.startswith(f"{sum(values) / len(values):.0f} ±") and cell.endswith(f"({len(values)})")
+        raw_welch, adjusted_welch = cells[6].replace(")", "").split(" (")
+        assert float(adjusted_welch) >= float(raw_welch)
+        low, high = (float(v) for v in cells[4].split("[")[1].rstrip("]").split(", "))
+        assert low <= float(cells[4].split(" [")[0]) <= high
+    with pytest.raises(script.ConfigError, match="holds no runs of method 'SAC'"):
+        script.main([str(before), str(after), "method=SAC"])
