@@ -70,6 +70,9 @@ def make_env(
             base = make_highway_parallel_env(num_envs, highway_cfg, adversarial=adversarial, device=device, seed=seed)
         else:
             base = make_highway_env(highway_cfg, adversarial=adversarial, device=device, seed=seed)
+    if isinstance(base, TransformedEnv):  # one GymEnv: extend its transforms rather than nest a TransformedEnv
+        base.append_transform(InitTracker())
+        return base
     return TransformedEnv(base, InitTracker())
 
 
