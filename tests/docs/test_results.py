@@ -121,3 +121,26 @@ def test_the_study_comparison_script_compares_one_methods_runs_across_two_folder
         assert low <= float(cells[4].split(" [")[0]) <= high
     with pytest.raises(script.ConfigError, match="holds no runs of method 'SAC'"):
         script.main([str(before), str(after), "method=SAC"])
+
+
+def test_each_tasks_sections_cite_the_study_commands_that_trained_its_runs(tmp_path):
+    """The MuJoCo study was trained task by task: a task's tables name its own invocations, the header all."""
+    import json
+
+    from torchrl_srpo.studies.report import write_study_report
+
+    folder = RESULTS / "study_mujoco"
+    commands = [call["command"] for call in json.loads((folder / "study.json").read_text())["invocations"]]
+    write_study_report(folder, tmp_path, reps=20)
+    lines = (tmp_path / "report.md").read_text().splitlines()
+    header = next(line for line in lines if line.startswith("- Study:"))
+    assert all(command in header for command in commands)
+    tasks = sorted({row["condition"] for row in read(folder / EVAL_FILE)})
+    assert len(tasks) >= 2
+    for task in tasks:
+        name = task.split("-")[0].lower()
+        sections = [i for i, line in enumerate(lines) if line.startswith("## ") and task in line]
+        assert sections, task
+        for index in sections:
+            cited = [command for command in commands if f"`{command}`" in lines[index + 2]]
+            assert cited and all(f"methods=ppo-{name}," in command for command in cited), (task, lines[index + 2])

@@ -1019,15 +1019,38 @@ def _figure_lines(figures: list[Path]) -> list[str]:
     return [f"![{path.stem}]({path.name})" for path in figures] + [""]
 
 
+def invocations_of(invocations: list[dict], run_names: Sequence[str]) -> list[dict]:
+    """The study invocations that trained some of ``run_names``: those whose ``methods=`` names one
+    of their methods, or that name no ``methods=`` (every method of the study); all of them when none does.
+
+    Examples:
+        >>> calls = [{"command": "python recipes/study.py mujoco methods=ppo-hopper,srpo-hopper"},
+        ...          {"command": "python recipes/study.py mujoco methods=ppo-walker2d seeds=0"}]
+        >>> [c["command"][-9:] for c in invocations_of(calls, ["ppo-walker2d-seed0"])]
+        ['d seeds=0']
+        >>> len(invocations_of(calls + [{"command": "python recipes/study.py mujoco"}], ["ppo-hopper-seed1"]))
+        2
+    """
+    methods = {re.sub(r"-seed\d+$", "", name) for name in run_names}
+
+    def trained_here(invocation: dict) -> bool:
+        named = [word.split("=", 1)[1] for word in invocation["command"].split() if word.startswith("methods=")]
+        return not named or bool(methods & set(named[-1].split(",")))
+
+    return [invocation for invocation in invocations if trained_here(invocation)] or list(invocations)
+
+
 def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
-                command: str | None) -> tuple[list[str], str]:
-    """The report's header lines, and the one-line provenance every table repeats."""
+                command: str | None, run_names: Sequence[str] = ()) -> tuple[list[str], str]:
+    """The report's header lines, and the one-line provenance every table of the runs ``run_names``
+    repeats (the study commands that trained them; every run of the study when empty)."""
     record = study_folder.read_study_record(study_dir) or {}
     invocations = record.get("invocations", [])
     if invocations:
         commands = "; ".join(f"`{i['command']}` ({i['started']}, {i['machine']})" for i in invocations)
-        study_command = f"`{invocations[-1]['command']}`"
-        study_machine = invocations[-1]["machine"]
+        own = invocations_of(invocations, run_names) if run_names else invocations[-1:]
+        study_command = ", ".join(f"`{i['command']}`" for i in own)
+        study_machine = ", ".join(dict.fromkeys(i["machine"] for i in own))
     else:
         commands = f"not recorded (no {STUDY_FILE} in the study folder)"
         study_command, study_machine = "not recorded", "not recorded"
@@ -1043,7 +1066,8 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
         "p-values; *welch only* = Welch's test alone does (it assumes roughly normal scores, which a few seeds "
         "cannot check); otherwise *not resolved*. With fewer than 4 runs the IQM trims nothing and equals the mean.",
     ]
-    line = f"_Seeds {', '.join(map(str, seeds)) or 'none'}; study command {study_command}; machine: {study_machine}._"
+    noun = "study commands" if study_command.count("`") > 2 else "study command"
+    line = f"_Seeds {', '.join(map(str, seeds)) or 'none'}; {noun} {study_command}; machine: {study_machine}._"
     return header, line
 
 
@@ -1450,7 +1474,8 @@ def write_study_report(study_dir: str | Path, out_dir: str | Path | None = None,
     for env in envs:
         tables = tables_of[env]
         first_table = first_table or (tables[0] if tables else None)
-        _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command)
+        _, provenance = _provenance(study_dir, tables[0] if tables else None, reps, seed, command,
+                                    run_names=[Path(row[RUN]).name for row in rows if row[ENV] == env])
         logs = _run_metrics(study_dir, rows, env, methods, faulty=curve_faults)
         run_curves = _training_curves(logs)
         scale = _shaping_scale(logs)
