@@ -1051,9 +1051,10 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
         own = invocations_of(invocations, run_names) if run_names else invocations[-1:]
         study_command = ", ".join(f"`{i['command']}`" for i in own)
         study_machine = ", ".join(dict.fromkeys(i["machine"] for i in own))
+        noun = "study commands" if len(own) > 1 else "study command"
     else:
         commands = f"not recorded (no {STUDY_FILE} in the study folder)"
-        study_command, study_machine = "not recorded", "not recorded"
+        study_command, study_machine, noun = "not recorded", "not recorded", "study command"
     seeds = sorted({s for seeds in (table.seeds.values() if table else []) for s in seeds})
     header = [
         f"- Study: `{study_dir}`; the study command(s), where each was run: {commands}.",
@@ -1066,7 +1067,6 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
         "p-values; *welch only* = Welch's test alone does (it assumes roughly normal scores, which a few seeds "
         "cannot check); otherwise *not resolved*. With fewer than 4 runs the IQM trims nothing and equals the mean.",
     ]
-    noun = "study commands" if study_command.count("`") > 2 else "study command"
     line = f"_Seeds {', '.join(map(str, seeds)) or 'none'}; {noun} {study_command}; machine: {study_machine}._"
     return header, line
 
