@@ -70,10 +70,8 @@ def make_env(
             base = make_highway_parallel_env(num_envs, highway_cfg, adversarial=adversarial, device=device, seed=seed)
         else:
             base = make_highway_env(highway_cfg, adversarial=adversarial, device=device, seed=seed)
-    if isinstance(base, TransformedEnv):  # one GymEnv: extend its transforms rather than nest a TransformedEnv
-        base.append_transform(InitTracker())
-        return base
-    return TransformedEnv(base, InitTracker())
+    # A single GymEnv is already a TransformedEnv: extend its transforms rather than nest a second one.
+    return TransformedEnv(base, InitTracker(), auto_unwrap=True)
 
 
 def make_adversary_env(env: EnvBase, env_cfg: Any, rarl_cfg: Any, keys: PlayerKeys = ADVERSARY_KEYS) -> EnvBase:
