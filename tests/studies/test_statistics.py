@@ -513,6 +513,21 @@ def test_the_default_reference_is_the_study_commands_own(tmp_path):
             if r.get("reference")} == {"PPO"}
 
 
+def test_a_study_continued_by_the_same_command_cites_it_once(tmp_path):
+    from torchrl_srpo.studies.report import record_invocation
+
+    folder = fake_study(tmp_path / "acc", seeds=(0, 1), curves=False)
+    command = "python recipes/study.py acc backend=pool workers=2 root=studies"
+    record_invocation(folder, command)
+    record_invocation(folder, command)  # interrupted, then continued
+    write_study_report(folder, tmp_path / "out", reps=20)
+    lines = (tmp_path / "out" / "report.md").read_text().splitlines()
+    header = next(line for line in lines if line.startswith("- Study:"))
+    assert header.count(f"`{command}`") == 2  # the header keeps every invocation, with its start time
+    cited = [line for line in lines if line.startswith("_Seeds")]
+    assert cited and all(f"; study command `{command}`; machine:" in line for line in cited)
+
+
 def test_acc_collision_rates_get_their_table_lower_is_better(tmp_path):
     folder = fake_study(tmp_path / "acc", curves=False)
     rows = read_stats(folder / "eval.csv")
@@ -556,7 +571,7 @@ def test_a_p_resolved_uncorrected_is_not_after_holm(tmp_path):
 
 def test_the_seed_split_names_screening_and_fresh_seeds(tmp_path):
     from torchrl_srpo.studies.definitions import STUDIES
-    from torchrl_srpo.studies.report import _seed_split_lines
+    from torchrl_srpo.studies.report import _fresh_line, _seed_split_lines
 
     grid = ("highway_sensitivity", STUDIES["highway_sensitivity"])
     both = "\n".join(_seed_split_lines(grid, list(range(10)), ["PPO"]))
@@ -568,6 +583,12 @@ def test_the_seed_split_names_screening_and_fresh_seeds(tmp_path):
     assert "PPO+SRPO (lambda=10 sigma_J)'s setting: chosen on seeds 0, 1, 2, 3, 4, 5, 6, 7, 8, 9" in chosen
     assert "Fresh seeds: none." in chosen
     assert "are fresh" in _seed_split_lines(study, [0, 1], ["PPO", "PPO+SRPO"])[0]  # the paper's lambda: no screen
+    acc = "\n".join(_seed_split_lines(("acc", STUDIES["acc"]), list(range(10)), ["PPO", "PPO+SRPO"]))
+    assert "PPO+SRPO's setting: chosen on seeds 0, 1, 2, 3, 4; verdicts over seeds 0, 1, 2, 3, 4" in acc  # the 300k grid's
+    assert "(screening: 0, 1, 2, 3, 4, exploratory)" in _fresh_line(("acc", STUDIES["acc"]), list(range(10)), ["PPO+SRPO"])
+    replication = _fresh_line(("acc", STUDIES["acc"]), [5, 6, 7, 8, 9], ["PPO", "PPO+SRPO"])
+    assert "PPO+SRPO's setting, all fresh (it was chosen on seeds 0, 1, 2, 3, 4)" in replication
+    assert "screening: none" not in replication
     folder = fake_study(tmp_path / "acc", seeds=(0, 1))  # no study.json: the split cannot be named
     write_study_report(folder, reps=20)
     assert "this study's definition is not known" in (folder / "report" / "report.md").read_text()

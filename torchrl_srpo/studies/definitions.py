@@ -198,8 +198,10 @@ STUDIES: dict[str, Study] = {
         # 1,024 episodes per condition and run seed, the oracle on all of them: the standard error of a
         # run's mean return is then 0.15-0.43 of the spread over seeds (docs/studies.md)
         evaluation=("conditions=all", "episodes=1024", "oracle_episodes=1024"),
-        # lambda = 10 sigma_J, the ACC default for a while, was picked on the 150k sensitivity grid's seeds
-        chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(5))},
+        # lambda = 10 sigma_J, the ACC default for a while, was picked on the 150k sensitivity grid's seeds;
+        # the paper's lambda = 1 was kept as the default after the 300k grid, whose PPO+SRPO runs on seeds
+        # 0-4 are this study's (same config and seeds; training is deterministic given the seed)
+        chosen_on={"PPO+SRPO (lambda=10 sigma_J)": tuple(range(5)), "PPO+SRPO": tuple(range(5))},
     ),
     "highway": Study(
         "Sec. VI-A (highway-v0): training curves (Fig. 3), the Table I violation metrics on the "

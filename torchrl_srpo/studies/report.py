@@ -1049,9 +1049,10 @@ def _provenance(study_dir: Path, table: _Table | None, reps: int, seed: int,
     if invocations:
         commands = "; ".join(f"`{i['command']}` ({i['started']}, {i['machine']})" for i in invocations)
         own = invocations_of(invocations, run_names) if run_names else invocations[-1:]
-        study_command = ", ".join(f"`{i['command']}`" for i in own)
+        own_commands = list(dict.fromkeys(i["command"] for i in own))  # a study continued by the same command
+        study_command = ", ".join(f"`{c}`" for c in own_commands)
         study_machine = ", ".join(dict.fromkeys(i["machine"] for i in own))
-        noun = "study commands" if len(own) > 1 else "study command"
+        noun = "study commands" if len(own_commands) > 1 else "study command"
     else:
         commands = f"not recorded (no {STUDY_FILE} in the study folder)"
         study_command, study_machine, noun = "not recorded", "not recorded", "study command"
@@ -1110,7 +1111,9 @@ def _fresh_line(study: tuple[str, Any] | None, seeds: Sequence[int], methods: Se
     if not screens:
         return f"Seeds {_seed_range(seeds)}, all fresh (the study's definition names no screening seeds here)."
     parts = [f"for {what}, fresh seeds {_seed_range([s for s in seeds if s not in screening])} (screening: "
-             f"{_seed_range([s for s in seeds if s in screening])}, exploratory)" for what, screening in screens]
+             f"{_seed_range([s for s in seeds if s in screening])}, exploratory)"
+             if set(seeds) & set(screening) else f"for {what}, all fresh (it was chosen on seeds {_seed_range(screening)})"
+             for what, screening in screens]
     return f"Seeds {_seed_range(seeds)}; as in the seed split above, {'; '.join(parts)}."
 
 
