@@ -125,7 +125,8 @@ def test_frames_to_threshold_auc_and_censoring_are_as_computed_by_hand(tmp_path)
     assert "Each method against PPO (difference = method − PPO" in report
     assert "PPO+SRPO vs PPO: PPO+SRPO is better than PPO by 250 (lower is better)" in report
     assert "Threshold: −5.00 = −100 + 0.95 × (0.00 − −100)" in report
-    assert "Seeds 0, 1, 2, 3, all fresh" in report  # which seeds are fresh
+    # which seeds are fresh: the ACC study chose PPO+SRPO's lambda on seeds 0-4
+    assert "Seeds 0, 1, 2, 3; as in the seed split above, for PPO+SRPO's setting, fresh seeds none" in report
     assert "![eval_curve_nominal](eval_curve_nominal.png)" in report
 
 
